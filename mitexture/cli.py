@@ -1,0 +1,97 @@
+"""The ``mitexture`` command line. Heavy imports live inside the command handlers so that
+``mitexture --help`` stays fast."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+
+
+def _common_run_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--config", help="YAML preset (see configs/)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a config key, e.g. --set optim.lr=0.01 (repeatable)")
+    p.add_argument("--resume", action="store_true", help="continue a killed run from its checkpoint")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing result in --out")
+    p.add_argument("--seed", type=int, help="random seed")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--help-config", action="store_true", help="list every config key and exit")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="mitexture",
+        description="Image-guided, relightable PBR textures (albedo, roughness, metallic) "
+                    "for meshes, on Mitsuba 3.",
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+
+    p = sub.add_parser("fit", help="fit texture maps to calibrated photos under a known envmap")
+    p.add_argument("--views", required=True, help="folder with transforms.json and images")
+    p.add_argument("--mesh", required=True, help="mesh file (OBJ, PLY, glTF/GLB)")
+    p.add_argument("--envmap", required=True, help="HDR environment map (.hdr or .exr)")
+    p.add_argument("--out", required=True, help="result folder")
+    p.add_argument("--steps", type=int, help="optimisation steps")
+    p.add_argument("--res", type=int, help="render resolution (views are resampled to it)")
+    p.add_argument("--spp", type=int, help="samples per pixel per optimisation render")
+    p.add_argument("--texture-res", type=int, help="texture resolution")
+    p.add_argument("--max-depth", type=int, help="path depth (2 = direct light)")
+    p.add_argument("--batch", type=int, help="views rendered per step")
+    _common_run_args(p)
+
+    p = sub.add_parser("relight", help="render a result under new envmaps")
+    p.add_argument("result", help="result folder")
+    p.add_argument("--envmap", action="append", required=True, help="envmap (repeatable)")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--views", type=int, default=None, help="number of views (default: the 4 standard ones)")
+    g.add_argument("--turntable", type=int, default=None, metavar="N", help="also write an N-frame turntable")
+    p.add_argument("--out", help="output folder (default RESULT/relight)")
+    p.add_argument("--res", type=int, default=512, help="image size")
+    p.add_argument("--spp", type=int, default=64, help="samples per pixel")
+    p.add_argument("--scale", type=float, default=1.0, help="envmap scale")
+    p.add_argument("--rotation", type=float, default=0.0, help="envmap rotation about +Y (degrees)")
+
+    p = sub.add_parser("export", help="regenerate a result's exports from its checkpoint")
+    p.add_argument("result", help="result folder")
+    p.add_argument("--format", choices=["glb", "obj", "mitsuba", "all"], default="all")
+    p.add_argument("--texture-res", type=int, help="re-sample the maps to this resolution")
+
+    p = sub.add_parser("demo", help="generate a sample (mesh, textures, sky, views) and fit it")
+    p.add_argument("--out", default="demo_out", help="output folder (default: demo_out)")
+    p.add_argument("--steps", type=int, help="optimisation steps")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing demo result")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.command is None:
+        parser.print_help()
+        return 2
+    from .errors import MitextureError
+
+    try:
+        from . import commands
+
+        return getattr(commands, f"cmd_{args.command}")(args) or 0
+    except MitextureError as exc:
+        print(f"mitexture: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("mitexture: interrupted (a run with checkpoints continues with --resume)",
+              file=sys.stderr)
+        return 130
+    except Exception as exc:  # an unexpected failure: one line unless debugging
+        if os.environ.get("MITEXTURE_DEBUG"):
+            raise
+        msg = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        print(f"mitexture: internal error: {type(exc).__name__}: {msg} "
+              "(set MITEXTURE_DEBUG=1 for a traceback)", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,341 @@
+"""Typed dataclass configs; YAML presets in configs/ map onto them; ``a.b=c`` overrides.
+
+Every field carries an attribute docstring (the string literal under it); ``field_docs``
+reads them back for ``--help-config``. Unknown keys, wrong types and out-of-range values are
+``MitextureError``s naming the key.
+"""
+
+from __future__ import annotations
+
+import ast
+import dataclasses
+import inspect
+import textwrap
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, TypeVar
+
+from .errors import MitextureError
+
+T = TypeVar("T")
+
+
+# --------------------------------------------------------------------------- config classes
+@dataclass
+class RenderConfig:
+    """How renders are made during optimisation."""
+
+    res: int = 256
+    """Render resolution in pixels (square images; fit uses the views' own size)."""
+    spp: int = 4
+    """Samples per pixel of each optimisation render."""
+    max_depth: int = 2
+    """prb path depth: 2 = direct light only, 3 = one indirect bounce."""
+    variant: str = "llvm_ad_rgb"
+    """Mitsuba variant: llvm_ad_rgb (CPU) or cuda_ad_rgb (GPU)."""
+    threads: int = 0
+    """Threads for Dr.Jit and torch together (0 = all cores)."""
+    rfilter: str = "box"
+    """Film reconstruction filter (box integrates each pixel exactly)."""
+
+    def validate(self) -> None:
+        _positive(self, "res", "spp")
+        if self.max_depth < 2:
+            raise MitextureError("render.max_depth must be >= 2 (2 = direct lighting)")
+        if self.rfilter not in ("box", "gaussian", "tent"):
+            raise MitextureError(f"render.rfilter must be box, gaussian or tent, not {self.rfilter!r}")
+
+
+@dataclass
+class TextureConfig:
+    """The optimised texture maps (albedo, roughness, metallic)."""
+
+    res: int = 1024
+    """Texture resolution in texels (square maps)."""
+    kind: str = "bitmap"
+    """Parameterisation: bitmap (texels optimised directly)."""
+    levels: int = 5
+    """Multi-resolution levels of the bitmap parameterisation: the map is the sum of
+    upsampled levels at res, res/2, ...; coarse levels fill texels that few pixels see
+    (1 = a plain bitmap)."""
+    init_albedo: float = 0.5
+    """Initial linear albedo (grey)."""
+    init_roughness: float = 0.5
+    """Initial roughness."""
+    init_metallic: float = 0.0
+    """Initial metallic."""
+    roughness_min: float = 0.05
+    """Lower bound of roughness (near-mirror surfaces are unstable to fit)."""
+    roughness_max: float = 1.0
+    """Upper bound of roughness."""
+
+    def validate(self) -> None:
+        _positive(self, "res", "levels")
+        if self.kind not in ("bitmap",):
+            raise MitextureError(f"texture.kind must be 'bitmap', not {self.kind!r}")
+        if not 0.0 <= self.roughness_min < self.roughness_max <= 1.0:
+            raise MitextureError("texture.roughness_min/max must satisfy 0 <= min < max <= 1")
+        if self.res >> (self.levels - 1) < 4:
+            raise MitextureError("texture.levels too many for texture.res (coarsest level < 4)")
+
+
+@dataclass
+class EnvmapConfig:
+    """Lighting: the envmap is used as given unless scaled or rotated here."""
+
+    scale: float = 1.0
+    """Multiplier on the envmap's radiance."""
+    rotation_deg: float = 0.0
+    """Rotation of the envmap about the world's +Y axis, in degrees."""
+
+    def validate(self) -> None:
+        if not self.scale > 0:
+            raise MitextureError("envmap.scale must be > 0")
+
+
+@dataclass
+class OptimConfig:
+    """Adam on the texture maps, with a cosine-decayed learning rate."""
+
+    steps: int = 1000
+    """Optimisation steps."""
+    batch: int = 1
+    """Views rendered per step."""
+    lr: float = 0.03
+    """Adam learning rate (on every level of the texture pyramid)."""
+    lr_final: float = 0.003
+    """Learning rate reached at the last step (cosine decay)."""
+    loss: str = "l1"
+    """Photometric loss on sRGB-encoded, coverage-premultiplied colours: l1 or l2."""
+    tv_roughness: float = 0.01
+    """Total-variation smoothness weight on roughness."""
+    tv_metallic: float = 0.01
+    """Total-variation smoothness weight on metallic."""
+    checkpoint_every: int = 100
+    """Steps between checkpoints (resume points)."""
+
+    def validate(self) -> None:
+        _positive(self, "steps", "batch", "checkpoint_every")
+        if not (self.lr > 0 and self.lr_final > 0):
+            raise MitextureError("optim.lr and optim.lr_final must be > 0")
+        if self.loss not in ("l1", "l2"):
+            raise MitextureError(f"optim.loss must be l1 or l2, not {self.loss!r}")
+        if self.tv_roughness < 0 or self.tv_metallic < 0:
+            raise MitextureError("optim.tv_* weights must be >= 0")
+
+
+@dataclass
+class FitConfig:
+    """``mitexture fit``: photometric multi-view fit of the maps to calibrated views."""
+
+    seed: int = 0
+    """Random seed (view order, Monte Carlo samples)."""
+    render: RenderConfig = field(default_factory=RenderConfig)
+    texture: TextureConfig = field(default_factory=TextureConfig)
+    envmap: EnvmapConfig = field(default_factory=EnvmapConfig)
+    optim: OptimConfig = field(default_factory=OptimConfig)
+
+    def validate(self) -> None:
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            if dataclasses.is_dataclass(v):
+                v.validate()
+
+
+def _positive(obj, *names: str) -> None:
+    section = _SECTION.get(type(obj), type(obj).__name__)
+    for n in names:
+        if getattr(obj, n) <= 0:
+            raise MitextureError(f"{section}.{n} must be > 0, got {getattr(obj, n)}")
+
+
+_SECTION = {RenderConfig: "render", TextureConfig: "texture", EnvmapConfig: "envmap",
+            OptimConfig: "optim"}
+
+
+# --------------------------------------------------------------------------- (de)serialisation
+def to_dict(cfg: Any) -> dict:
+    """Plain nested dict of a config (for YAML)."""
+    return dataclasses.asdict(cfg)
+
+
+def from_dict(cls: type[T], data: dict, prefix: str = "") -> T:
+    """Build ``cls`` from a nested dict; unknown keys and wrong types are errors."""
+    if not isinstance(data, dict):
+        raise MitextureError(f"config section {prefix or '<root>'!r} must be a mapping")
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    for key in data:
+        if key not in names:
+            raise MitextureError(f"unknown config key {prefix + str(key)!r}")
+    kwargs = {}
+    for f in dataclasses.fields(cls):
+        if f.name not in data:
+            continue
+        tp = hints[f.name]
+        if dataclasses.is_dataclass(tp):
+            kwargs[f.name] = from_dict(tp, data[f.name], prefix + f.name + ".")
+        else:
+            kwargs[f.name] = _coerce(data[f.name], tp, prefix + f.name)
+    return cls(**kwargs)
+
+
+def _coerce(value: Any, tp: Any, key: str) -> Any:
+    origin = typing.get_origin(tp)
+    if origin in (typing.Union, types.UnionType):
+        args = typing.get_args(tp)
+        if value is None and type(None) in args:
+            return None
+        for a in args:
+            if a is type(None):
+                continue
+            try:
+                return _coerce(value, a, key)
+            except MitextureError:
+                pass
+        raise MitextureError(f"config key {key!r}: cannot use {value!r} as {tp}")
+    if origin in (list, tuple):
+        (inner, *_) = typing.get_args(tp) or (Any,)
+        if not isinstance(value, (list, tuple)):
+            raise MitextureError(f"config key {key!r} must be a list, got {value!r}")
+        items = [_coerce(v, inner, key) for v in value]
+        return tuple(items) if origin is tuple else items
+    if tp is bool:
+        if isinstance(value, bool):
+            return value
+        if isinstance(value, str) and value.lower() in ("true", "false", "yes", "no", "1", "0"):
+            return value.lower() in ("true", "yes", "1")
+        raise MitextureError(f"config key {key!r} must be true or false, got {value!r}")
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            if isinstance(value, float) and value.is_integer():
+                return int(value)
+            raise MitextureError(f"config key {key!r} must be an integer, got {value!r}")
+        return value
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise MitextureError(f"config key {key!r} must be a number, got {value!r}")
+        return float(value)
+    if tp is str:
+        if not isinstance(value, str):
+            raise MitextureError(f"config key {key!r} must be a string, got {value!r}")
+        return value
+    return value
+
+
+def parse_override(text: str) -> tuple[list[str], Any]:
+    """``a.b=c`` -> (['a', 'b'], yaml-parsed c)."""
+    import yaml
+
+    if "=" not in text:
+        raise MitextureError(f"--set expects key=value, got {text!r}")
+    key, raw = text.split("=", 1)
+    key = key.strip()
+    if not key:
+        raise MitextureError(f"--set expects key=value, got {text!r}")
+    try:
+        value = yaml.safe_load(raw) if raw.strip() else ""
+    except yaml.YAMLError:
+        value = raw
+    return key.split("."), value
+
+
+def apply_override(data: dict, path: list[str], value: Any, cls: type) -> None:
+    """Set ``data[path]`` after checking that the key exists in ``cls``."""
+    node, node_cls = data, cls
+    for i, part in enumerate(path):
+        names = {f.name: f for f in dataclasses.fields(node_cls)}
+        if part not in names:
+            raise MitextureError(f"unknown config key {'.'.join(path)!r}")
+        if i == len(path) - 1:
+            node[part] = value
+        else:
+            sub = typing.get_type_hints(node_cls)[part]
+            if not dataclasses.is_dataclass(sub):
+                raise MitextureError(f"unknown config key {'.'.join(path)!r}")
+            node = node.setdefault(part, {})
+            if not isinstance(node, dict):
+                raise MitextureError(f"config section {part!r} must be a mapping")
+            node_cls = sub
+
+
+def load_config(
+    cls: type[T],
+    yaml_path: str | Path | None = None,
+    overrides: list[str] | None = None,
+    base: dict | None = None,
+) -> T:
+    """Defaults <- ``base`` dict <- YAML file <- ``key=value`` overrides, then validated."""
+    import yaml
+
+    data = to_dict(cls())
+    _merge(data, base or {})
+    if yaml_path is not None:
+        p = Path(yaml_path)
+        if not p.is_file():
+            raise MitextureError(f"config file not found: {p}")
+        try:
+            loaded = yaml.safe_load(p.read_text()) or {}
+        except yaml.YAMLError as exc:
+            raise MitextureError(f"config file {p} is not valid YAML: {str(exc).splitlines()[0]}") from None
+        if not isinstance(loaded, dict):
+            raise MitextureError(f"config file {p} must hold a mapping")
+        from_dict(cls, loaded)  # reject unknown keys with their full names
+        _merge(data, loaded)
+    for text in overrides or []:
+        path, value = parse_override(text)
+        apply_override(data, path, value, cls)
+    cfg = from_dict(cls, data)
+    cfg.validate()
+    return cfg
+
+
+def _merge(dst: dict, src: dict) -> None:
+    for k, v in src.items():
+        if isinstance(v, dict) and isinstance(dst.get(k), dict):
+            _merge(dst[k], v)
+        else:
+            dst[k] = v
+
+
+def save_config(cfg: Any, path: str | Path) -> None:
+    """Write the fully resolved config as YAML."""
+    import yaml
+
+    Path(path).write_text(yaml.safe_dump(to_dict(cfg), sort_keys=False))
+
+
+def field_docs(cls: type, prefix: str = "") -> list[tuple[str, Any, str]]:
+    """(dotted key, default, docstring) for every leaf field, read from attribute docstrings."""
+    docs = _attribute_docstrings(cls)
+    out = []
+    default = cls()
+    hints = typing.get_type_hints(cls)
+    for f in dataclasses.fields(cls):
+        tp = hints[f.name]
+        if dataclasses.is_dataclass(tp):
+            out += field_docs(tp, prefix + f.name + ".")
+        else:
+            out.append((prefix + f.name, getattr(default, f.name), docs.get(f.name, "")))
+    return out
+
+
+def _attribute_docstrings(cls: type) -> dict[str, str]:
+    try:
+        tree = ast.parse(textwrap.dedent(inspect.getsource(cls)))
+    except (OSError, TypeError):
+        return {}
+    body = tree.body[0].body
+    docs = {}
+    for node, nxt in zip(body, body[1:]):
+        if (
+            isinstance(node, ast.AnnAssign)
+            and isinstance(node.target, ast.Name)
+            and isinstance(nxt, ast.Expr)
+            and isinstance(nxt.value, ast.Constant)
+            and isinstance(nxt.value.value, str)
+        ):
+            docs[node.target.id] = " ".join(nxt.value.value.split())
+    return docs

@@ -1,0 +1,1 @@
+"""Optimisation loops (fit, and later transfer) and the result folder they write."""

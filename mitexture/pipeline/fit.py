@@ -1,0 +1,299 @@
+"""``mitexture fit``: recover albedo, roughness and metallic maps from calibrated views.
+
+Photometric multi-view optimisation: each step renders ``optim.batch`` training views with
+the current maps (``Renderer.render``), compares them with the photos in sRGB space
+(coverage-premultiplied, so silhouette pixels compare like with like), adds light TV priors
+on roughness and metallic, and takes an Adam step on the texture pyramid.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..config import FitConfig, save_config, to_dict
+from ..errors import MitextureError
+from . import result as R
+
+
+@dataclass
+class Timings:
+    """Seconds spent per phase, summed over steps."""
+
+    render: float = 0.0
+    backward: float = 0.0
+    optimizer: float = 0.0
+    steps: int = 0
+    extra: dict = field(default_factory=dict)
+
+    def as_dict(self) -> dict:
+        n = max(self.steps, 1)
+        return {
+            "steps": self.steps,
+            "render_s": self.render,
+            "backward_s": self.backward,
+            "optimizer_s": self.optimizer,
+            "ms_per_step": 1000 * (self.render + self.backward + self.optimizer) / n,
+            **self.extra,
+        }
+
+
+def photometric_loss(render, target, kind: str = "l1"):
+    """Loss between premultiplied linear RGB images, in sRGB space, over the union mask.
+
+    ``render``/``target``: (H, W, 4) linear, RGB premultiplied by A.
+    """
+    import torch
+
+    from ..assets.images import linear_to_srgb_torch
+
+    mask = ((render[..., 3:4].detach() > 0) | (target[..., 3:4] > 0)).float()
+    diff = linear_to_srgb_torch(render[..., :3]) - linear_to_srgb_torch(target[..., :3])
+    err = diff.abs() if kind == "l1" else diff.square()
+    return (err * mask).sum() / torch.clamp(mask.sum() * 3, min=1.0)
+
+
+def lr_at(step: int, steps: int, lr: float, lr_final: float, warmup: int = 20) -> float:
+    """Short linear warm-up, then cosine decay from ``lr`` to ``lr_final``."""
+    if step < warmup:
+        return lr * (step + 1) / warmup
+    t = (step - warmup) / max(1, steps - warmup)
+    return lr_final + 0.5 * (lr - lr_final) * (1 + math.cos(math.pi * min(t, 1.0)))
+
+
+def premultiplied_targets(images: np.ndarray):
+    """(N, H, W, 4) straight-alpha linear images -> torch (N, H, W, 4) premultiplied."""
+    import torch
+
+    t = torch.from_numpy(np.ascontiguousarray(images, np.float32)).clone()
+    t[..., :3] *= t[..., 3:4]
+    return t
+
+
+def make_texture(cfg: FitConfig, device: str = "cpu"):
+    """The texture parameterisation named by ``cfg.texture``."""
+    from ..texture.bitmap import BitmapTexture
+
+    tc = cfg.texture
+    return BitmapTexture(
+        tc.res,
+        tc.levels,
+        init_albedo=tc.init_albedo,
+        init_roughness=tc.init_roughness,
+        init_metallic=tc.init_metallic,
+        roughness_range=(tc.roughness_min, tc.roughness_max),
+        device=device,
+    )
+
+
+def fit_textures(renderer, cameras, targets, cfg: FitConfig, *, texture=None, optimizer=None,
+                 start_step: int = 0, on_checkpoint=None, progress: bool = True,
+                 timings: Timings | None = None):
+    """Run the photometric optimisation; returns (texture, optimizer, last loss, timings).
+
+    ``on_checkpoint(step, texture, optimizer)`` is called every ``optim.checkpoint_every``
+    steps and at the end.
+    """
+    import torch
+    from tqdm import tqdm
+
+    from ..texture.bitmap import total_variation
+
+    oc = cfg.optim
+    texture = texture if texture is not None else make_texture(cfg, renderer.device)
+    if optimizer is None:
+        optimizer = torch.optim.Adam(texture.parameters(), lr=oc.lr, betas=(0.9, 0.99), eps=1e-8)
+    timings = timings or Timings()
+    n = len(cameras)
+    # the view order is a function of (seed, step) so a resumed run continues identically
+    order_rng = np.random.default_rng(cfg.seed)
+    order = np.concatenate([order_rng.permutation(n) for _ in range(
+        math.ceil(oc.steps * oc.batch / n) + 1)])
+    loss_val = float("nan")
+    bar = tqdm(range(start_step, oc.steps), initial=start_step, total=oc.steps,
+               disable=not progress, desc="fit", unit="step", dynamic_ncols=True)
+    ema = None
+    for step in bar:
+        for g in optimizer.param_groups:
+            g["lr"] = lr_at(step, oc.steps, oc.lr, oc.lr_final)
+        optimizer.zero_grad(set_to_none=True)
+        total = 0.0
+        for b in range(oc.batch):
+            i = int(order[step * oc.batch + b])
+            t0 = time.perf_counter()
+            maps = texture.maps()
+            img = renderer.render(maps, cameras[i], spp=cfg.render.spp,
+                                  seed=(cfg.seed * 1_000_003 + step * oc.batch + b))
+            loss = photometric_loss(img, targets[i], oc.loss)
+            if oc.tv_roughness > 0:
+                loss = loss + oc.tv_roughness * total_variation(maps["roughness"])
+            if oc.tv_metallic > 0:
+                loss = loss + oc.tv_metallic * total_variation(maps["metallic"])
+            t1 = time.perf_counter()
+            (loss / oc.batch).backward()
+            t2 = time.perf_counter()
+            timings.render += t1 - t0
+            timings.backward += t2 - t1
+            total += float(loss) / oc.batch
+        t3 = time.perf_counter()
+        if not math.isfinite(total):
+            raise MitextureError(f"fit diverged at step {step}: loss is {total}")
+        optimizer.step()
+        timings.optimizer += time.perf_counter() - t3
+        timings.steps += 1
+        loss_val = total
+        ema = total if ema is None else 0.95 * ema + 0.05 * total
+        bar.set_postfix(loss=f"{ema:.4f}")
+        done = step + 1
+        if on_checkpoint and (done % oc.checkpoint_every == 0 or done == oc.steps):
+            on_checkpoint(done, texture, optimizer)
+    bar.close()
+    return texture, optimizer, loss_val, timings
+
+
+def psnr(a: np.ndarray, b: np.ndarray, mask: np.ndarray | None = None) -> float:
+    """PSNR (dB) of two images in [0, 1], over ``mask`` when given."""
+    d = (np.asarray(a, np.float64) - np.asarray(b, np.float64)) ** 2
+    if mask is not None:
+        m = np.asarray(mask, bool)
+        d = d[m]
+    mse = float(d.mean()) if d.size else 0.0
+    return float("inf") if mse == 0 else 10 * math.log10(1.0 / mse)
+
+
+def run_fit(
+    views_dir: str | Path,
+    mesh_path: str | Path,
+    envmap_path: str | Path,
+    out: str | Path,
+    cfg: FitConfig,
+    *,
+    resume: bool = False,
+    overwrite: bool = False,
+    progress: bool = True,
+) -> dict:
+    """The whole ``mitexture fit`` command: load inputs, optimise, write the result folder."""
+    import torch
+
+    from ..assets.envmap import load_envmap
+    from ..assets.mesh import load_mesh
+    from ..assets.views import load_views
+    from ..config import load_config
+    from ..render.bridge import Renderer
+    from ..render.camera import Camera
+
+    t_start = time.perf_counter()
+    out = Path(out)
+    ckpt_dir = out / R.CKPT
+    if resume:
+        R.prepare_out(out, resume=True, overwrite=False)
+        saved = ckpt_dir / "config.yaml"
+        if saved.is_file():  # a resumed run continues with its own configuration
+            cfg = load_config(FitConfig, saved)
+    # every input is read and checked before anything is written
+    views = load_views(views_dir)
+    mesh = load_mesh(mesh_path)
+    envmap = load_envmap(envmap_path)
+    if not resume:
+        R.prepare_out(out, resume=False, overwrite=overwrite)
+    t_load = time.perf_counter() - t_start
+
+    created = not out.exists()
+    try:
+        ckpt_dir.mkdir(parents=True, exist_ok=True)
+        save_config(cfg, ckpt_dir / "config.yaml")
+        R.save_mesh(ckpt_dir / "mesh.npz", mesh)
+        R.atomic_write_json(ckpt_dir / "run.json", {
+            "command": "fit", "views": str(Path(views_dir).resolve()),
+            "mesh": str(Path(mesh_path).resolve()), "envmap": str(Path(envmap_path).resolve()),
+        })
+        renderer = Renderer(
+            mesh, envmap, texture_res=cfg.texture.res, envmap_scale=cfg.envmap.scale,
+            envmap_rotation_deg=cfg.envmap.rotation_deg, max_depth=cfg.render.max_depth,
+            variant=cfg.render.variant, threads=cfg.render.threads, rfilter=cfg.render.rfilter,
+        )
+        h, w = views.images.shape[1:3]
+        cameras = [Camera(m, views.fov_x_deg, w, h) for m in views.to_world]
+        targets = premultiplied_targets(views.images)
+        texture = make_texture(cfg, renderer.device)
+        optimizer = torch.optim.Adam(texture.parameters(), lr=cfg.optim.lr, betas=(0.9, 0.99))
+        start, timings = 0, Timings()
+        if resume:
+            state = torch.load(ckpt_dir / "state.pt", weights_only=False)
+            texture.load_state_dict(state["texture"])
+            optimizer.load_state_dict(state["optimizer"])
+            start = int(state["step"])
+            timings = Timings(**state.get("timings", {}))
+
+        def checkpoint(step, tex, opt):
+            R.save_torch(ckpt_dir / "state.pt", {
+                "step": step, "texture": tex.state_dict(), "optimizer": opt.state_dict(),
+                "timings": {k: getattr(timings, k) for k in ("render", "backward", "optimizer", "steps")},
+                "config": to_dict(cfg),
+            })
+
+        t_opt = time.perf_counter()
+        texture, optimizer, loss, timings = fit_textures(
+            renderer, cameras, targets, cfg, texture=texture, optimizer=optimizer,
+            start_step=start, on_checkpoint=checkpoint, progress=progress, timings=timings)
+        t_opt = time.perf_counter() - t_opt
+
+        maps = texture.maps_numpy()
+        # how well the maps explain the training views (a few, at higher spp)
+        train_psnr = []
+        with torch.no_grad():
+            for i in np.linspace(0, len(cameras) - 1, min(4, len(cameras))).astype(int):
+                img = renderer.render(maps, cameras[i], spp=max(16, cfg.render.spp), seed=7 + i)
+                train_psnr.append(psnr_foreground(img.numpy(), targets[i].numpy()))
+        metrics = {
+            "command": "fit",
+            "final_loss": loss,
+            "train_psnr_db": float(np.mean(train_psnr)),
+            "timings": {"load_s": t_load, "optimize_s": t_opt, **timings.as_dict()},
+        }
+        finalize_result(out, renderer, mesh, maps, cfg, metrics, envmap_path=envmap_path,
+                        t_start=t_start)
+        return metrics
+    except BaseException:
+        # keep resumable state; remove a folder that holds nothing of value
+        if created and not (ckpt_dir / "state.pt").exists():
+            import shutil
+
+            shutil.rmtree(out, ignore_errors=True)
+        raise
+
+
+def psnr_foreground(render: np.ndarray, target: np.ndarray) -> float:
+    """sRGB PSNR over the target's foreground of two premultiplied RGBA images."""
+    from ..assets.images import linear_to_srgb
+
+    mask = target[..., 3] > 0.5
+    a = linear_to_srgb(np.clip(render[..., :3], 0, 1))
+    b = linear_to_srgb(np.clip(target[..., :3], 0, 1))
+    return psnr(a, b, mask)
+
+
+def finalize_result(out: Path, renderer, mesh, maps: dict, cfg, metrics: dict, *,
+                    envmap_path, t_start: float) -> None:
+    """Write textures, exports, standard renders, config and (last) metrics.json."""
+    from ..export import export_all
+    from ..render.camera import standard_views
+    from ..texture.bake import bake_texels
+    from .render_io import save_render_png
+
+    t0 = time.perf_counter()
+    bake = bake_texels(mesh, cfg.texture.res)
+    export_all(out, mesh, maps, envmap_path=str(Path(envmap_path).resolve()),
+               envmap_scale=cfg.envmap.scale, dilate_coverage=bake.coverage)
+    (out / "renders").mkdir(exist_ok=True)
+    for name, cam in standard_views(mesh.center, mesh.radius, res=512).items():
+        img = renderer.render(maps, cam, spp=64, seed=1).numpy()
+        save_render_png(out / "renders" / f"{name}.png", img)
+    save_config(cfg, out / "config.yaml")
+    metrics.setdefault("timings", {})["export_s"] = time.perf_counter() - t0
+    metrics["timings"]["total_s"] = time.perf_counter() - t_start
+    R.atomic_write_json(out / "metrics.json", metrics)

@@ -1,0 +1,1 @@
+"""Texture parameterisations (bitmap pyramid), texel baking and seam dilation."""

@@ -1,0 +1,101 @@
+"""Bitmap texture parameters: albedo (3), roughness (1), metallic (1) as torch tensors.
+
+The maps are the sum of ``levels`` bitmaps at res, res/2, res/4, ... upsampled bilinearly
+(a Laplacian-pyramid parameterisation). With one level this is a plain bitmap; with more,
+coarse levels are shared by many texels, so texels that few pixels observe still converge
+and Monte Carlo gradient noise is averaged over neighbourhoods. Values are kept in range by
+a straight-through clamp: the forward pass clamps, the backward pass lets gradients through,
+so a texel pushed past a bound can still come back.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from ..render.scene import MAPS
+
+# channel slices of the packed (5, H, W) tensor
+SLICES = {"albedo": slice(0, 3), "roughness": slice(3, 4), "metallic": slice(4, 5)}
+
+
+class _ClampST(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, x, lo, hi):
+        return torch.maximum(torch.minimum(x, hi), lo)
+
+    @staticmethod
+    def backward(ctx, g):
+        return g, None, None
+
+
+class BitmapTexture(torch.nn.Module):
+    """Albedo/roughness/metallic maps as a multi-resolution sum of bitmaps."""
+
+    def __init__(
+        self,
+        res: int = 1024,
+        levels: int = 1,
+        *,
+        init_albedo: float = 0.5,
+        init_roughness: float = 0.5,
+        init_metallic: float = 0.0,
+        roughness_range: tuple[float, float] = (0.05, 1.0),
+        device: str = "cpu",
+    ):
+        super().__init__()
+        self.res = int(res)
+        self.levels = max(1, int(levels))
+        init = torch.tensor([init_albedo] * 3 + [init_roughness, init_metallic])
+        pyr = []
+        for lvl in range(self.levels):
+            r = max(1, self.res >> lvl)
+            t = torch.zeros(5, r, r)
+            if lvl == self.levels - 1:  # the coarsest level holds the initial values
+                t += init[:, None, None]
+            pyr.append(torch.nn.Parameter(t.to(device)))
+        self.pyramid = torch.nn.ParameterList(pyr)
+        lo = torch.tensor([0.0, 0.0, 0.0, roughness_range[0], 0.0])
+        hi = torch.tensor([1.0, 1.0, 1.0, roughness_range[1], 1.0])
+        self.register_buffer("lo", lo[:, None, None].to(device))
+        self.register_buffer("hi", hi[:, None, None].to(device))
+
+    def packed(self) -> torch.Tensor:
+        """(5, res, res) maps, clamped to their ranges."""
+        total = self.pyramid[0]
+        for level in self.pyramid[1:]:
+            total = total + F.interpolate(
+                level[None], size=(self.res, self.res), mode="bilinear", align_corners=False
+            )[0]
+        return _ClampST.apply(total, self.lo, self.hi)
+
+    def maps(self) -> dict[str, torch.Tensor]:
+        """{'albedo': (H, W, 3), 'roughness': (H, W, 1), 'metallic': (H, W, 1)} (HWC)."""
+        p = self.packed().permute(1, 2, 0)
+        return {k: p[..., SLICES[k]].contiguous() for k in MAPS}
+
+    def maps_numpy(self) -> dict[str, np.ndarray]:
+        """The current maps as float32 numpy arrays (HWC)."""
+        with torch.no_grad():
+            return {k: v.detach().cpu().numpy().astype(np.float32) for k, v in self.maps().items()}
+
+    @torch.no_grad()
+    def set_maps(self, maps: dict[str, np.ndarray]) -> None:
+        """Make the texture equal to ``maps`` (finest level holds the detail, the rest zero)."""
+        full = torch.zeros(5, self.res, self.res)
+        for k in MAPS:
+            arr = np.asarray(maps[k], np.float32)
+            arr = arr[..., None] if arr.ndim == 2 else arr
+            m = torch.from_numpy(np.ascontiguousarray(arr)).permute(2, 0, 1)
+            if tuple(m.shape[1:]) != (self.res, self.res):
+                m = F.interpolate(m[None], size=(self.res, self.res), mode="area")[0]
+            full[SLICES[k]] = m
+        for level in self.pyramid:
+            level.zero_()
+        self.pyramid[0].copy_(full.to(self.pyramid[0].device))
+
+
+def total_variation(x: torch.Tensor) -> torch.Tensor:
+    """Mean absolute difference between neighbouring texels of an (H, W, C) map."""
+    return (x[1:] - x[:-1]).abs().mean() + (x[:, 1:] - x[:, :-1]).abs().mean()
