@@ -64,3 +64,27 @@ def write_fit_case(folder: Path, mesh: MeshData, maps: dict, envmap: np.ndarray,
     images = render_views(r, maps, cams, spp=spp, seed=seed * 7919 + 1)
     save_views(folder, images, np.stack([c.to_world for c in cams]), cams[0].fov_x_deg, fmt=fmt)
     return Path(folder)
+
+
+def relit_psnr(mesh: MeshData, gt_maps: dict, maps: dict, envmap: np.ndarray, cameras, *,
+               spp: int = 64, max_depth: int = 2) -> float:
+    """Foreground sRGB PSNR between renders of ``maps`` and ``gt_maps`` under ``envmap``.
+
+    The two are rendered with different seeds, so Monte Carlo noise counts against the
+    fit exactly as it would against a re-render of the ground truth.
+    """
+    from ..render.bridge import Renderer
+    from .fit import psnr_foreground
+
+    gt_r = Renderer(mesh, envmap, texture_res=gt_maps["albedo"].shape[:2], max_depth=max_depth)
+    gt = render_views(gt_r, gt_maps, cameras, spp=spp, seed=1000)
+    fit_r = Renderer(mesh, envmap, texture_res=maps["albedo"].shape[:2], max_depth=max_depth)
+    fit = render_views(fit_r, maps, cameras, spp=spp, seed=2000)
+    vals = []
+    for a, b in zip(fit, gt):
+        a = a.copy()
+        b = b.copy()
+        a[..., :3] *= a[..., 3:4]
+        b[..., :3] *= b[..., 3:4]
+        vals.append(psnr_foreground(a, b))
+    return float(np.mean(vals))

@@ -26,9 +26,10 @@ import numpy as np
 from ..assets import MeshData
 from ..errors import MitextureError
 
-# Upper bound on candidate texels tested per rasterisation chunk: keeps peak memory around a
-# few hundred MB however large the texture or the triangles are.
-_CHUNK_TEXELS = 1_000_000
+# Candidate texels tested per rasterisation chunk: bounds peak memory whatever the triangle
+# sizes, and keeps temporaries small enough to be recycled by the allocator (large fresh
+# allocations page-fault on every chunk; measured ~2x slower at 4M).
+_CHUNK_TEXELS = 500_000
 # Tolerance on the (area-normalised, i.e. barycentric) edge functions: a texel centre exactly
 # on an edge counts as inside, so neighbouring triangles leave no gaps between them.
 _EDGE_EPS = 1e-7
@@ -83,9 +84,11 @@ def _raster_chunks(
     p[:, 0] = uv[:, 0].astype(np.float64) * w - 0.5
     p[:, 1] = uv[:, 1].astype(np.float64) * h - 0.5
     tri = p[faces]  # (F, 3, 2)
+    finite = np.isfinite(tri).all((1, 2))
+    tri = np.where(finite[:, None, None], tri, -10.0)  # NaN uvs: parked outside, dropped below
     a, b, c = tri[:, 0], tri[:, 1], tri[:, 2]
     area2 = (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0])
-    keep = np.abs(area2) > 1e-12  # degenerate uv triangles cover nothing
+    keep = finite & (np.abs(area2) > 1e-12)  # degenerate uv triangles cover nothing
     lo = np.ceil(tri.min(1) - margin).astype(np.int64)
     hi = np.floor(tri.max(1) + margin).astype(np.int64)
     lo = np.maximum(lo, 0)
@@ -125,7 +128,7 @@ def _raster_chunks(
     # Dividing by the signed area makes the inside test e >= 0 whatever the winding in uv;
     # the conservative margin is rescaled by the same factor through |A| + |B|.
     slack = _EDGE_EPS + margin * (np.abs(coef[:, 0:3]) + np.abs(coef[:, 3:6]))
-    for c0, c1 in zip(bounds[:-1], bounds[1:]):
+    for c0, c1 in zip(bounds[:-1], bounds[1:], strict=True):
         f = fidx[c0:c1]
         n = counts[c0:c1]
         owner = np.repeat(np.arange(len(f), dtype=np.int32), n)
@@ -142,6 +145,34 @@ def _raster_chunks(
         yield fo, row, col, bary[inside]
 
 
+def _rasterize(
+    mesh: MeshData, h: int, w: int, attributes: tuple[np.ndarray, ...] = ()
+) -> tuple[np.ndarray, np.ndarray, list[np.ndarray]]:
+    """Scatter face ids, barycentrics and interpolated per-vertex ``attributes`` into flat maps.
+
+    Interpolation happens chunk by chunk right after rasterisation, so no (H*W, 3, 3) temporary
+    and no boolean-mask pass over the full maps is ever needed (those dominated the run time).
+    """
+    faces = np.asarray(mesh.faces, np.int64)
+    face = np.full(h * w, -1, np.int32)
+    bary = np.zeros((h * w, 3), np.float32)
+    out = [np.zeros((h * w, a.shape[1]), np.float32) for a in attributes]
+    attrs = [np.asarray(a, np.float32) for a in attributes]
+    for f, r, c, bw in _raster_chunks(np.asarray(mesh.uv), faces, h, w):
+        flat = r * w + c
+        # The tolerance lets weights dip to about -1e-7; clip and renormalise so they stay convex.
+        bw = np.clip(bw, 0.0, None).astype(np.float32)
+        bw /= np.maximum(bw.sum(1, keepdims=True), np.float32(1e-30))
+        face[flat] = f
+        bary[flat] = bw
+        tri = faces[f]
+        for a, o in zip(attrs, out, strict=True):
+            o[flat] = (
+                bw[:, 0:1] * a[tri[:, 0]] + bw[:, 1:2] * a[tri[:, 1]] + bw[:, 2:3] * a[tri[:, 2]]
+            )
+    return face, bary, out
+
+
 def rasterize_uv(
     mesh: MeshData, res: int | tuple[int, int]
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -151,17 +182,23 @@ def rasterize_uv(
     borders and overlaps).
     """
     h, w = resolution_hw(res)
-    faces = np.asarray(mesh.faces, np.int64)
-    face = np.full((h, w), -1, np.int32)
-    bary = np.zeros((h, w, 3), np.float32)
-    for f, r, c, bw in _raster_chunks(np.asarray(mesh.uv), faces, h, w):
-        face[r, c] = f
-        bary[r, c] = np.clip(bw, 0.0, 1.0)  # tolerance may give -1e-7; keep weights convex
-    coverage = face >= 0
-    # Renormalise after clipping so the weights still sum to one.
-    s = bary[coverage].sum(-1, keepdims=True)
-    bary[coverage] /= np.where(s > 0, s, 1.0)
-    return coverage, face, bary
+    face, bary, _ = _rasterize(mesh, h, w)
+    face = face.reshape(h, w)
+    return face >= 0, face, bary.reshape(h, w, 3)
+
+
+def nearest_covered_index(coverage: np.ndarray) -> np.ndarray:
+    """(H, W) flat index (row * W + col) of the nearest covered texel; covered texels map to
+    themselves. Euclidean distance in texels, no wrap-around at the map's borders."""
+    from scipy.ndimage import distance_transform_edt
+
+    h, w = coverage.shape
+    if coverage.all():
+        return np.arange(h * w, dtype=np.int64).reshape(h, w)
+    # The feature transform returns, for every element, the indices of the nearest zero of its
+    # input: with ~coverage as input that is the nearest covered texel.
+    idx = distance_transform_edt(~coverage, return_distances=False, return_indices=True)
+    return idx[0].astype(np.int64) * w + idx[1]
 
 
 def bake_texels(mesh: MeshData, res: int | tuple[int, int]) -> TexelBake:
@@ -171,45 +208,34 @@ def bake_texels(mesh: MeshData, res: int | tuple[int, int]) -> TexelBake:
     normals; uncovered texels copy the nearest covered texel (Euclidean distance in texels), so
     all texels hold a valid surface point. Raises MitextureError if no texel is covered.
     """
-    from scipy.ndimage import distance_transform_edt
-
-    coverage, face, bary = rasterize_uv(mesh, res)
-    if not coverage.any():
+    h, w = resolution_hw(res)
+    face, bary, (position, normal) = _rasterize(
+        mesh, h, w, (np.asarray(mesh.vertices), np.asarray(mesh.normals))
+    )
+    covered = face >= 0
+    if not covered.any():
         raise MitextureError(
-            f"no texel of the {coverage.shape[1]}x{coverage.shape[0]} map lies inside a uv "
-            "triangle (uvs missing, degenerate or outside [0, 1])"
+            f"no texel of the {w}x{h} map lies inside a uv triangle "
+            "(uvs missing, degenerate or outside [0, 1])"
         )
-    faces = np.asarray(mesh.faces, np.int64)
-    verts = np.asarray(mesh.vertices, np.float64)
-    normals = np.asarray(mesh.normals, np.float64)
-
-    fc = face[coverage]
-    wc = bary[coverage].astype(np.float64)[:, :, None]  # (N, 3, 1)
-    tri = faces[fc]  # (N, 3)
-    pos_c = (verts[tri] * wc).sum(1)
-    nrm_c = (normals[tri] * wc).sum(1)
-    # Interpolated normals can cancel (e.g. a flipped vertex normal); fall back to the face's
-    # geometric normal there so every texel has a unit normal.
-    length = np.linalg.norm(nrm_c, axis=1)
-    bad = length < 1e-8
+    length = np.linalg.norm(normal, axis=1)
+    # Interpolated normals can cancel (opposite vertex normals); use the geometric face normal
+    # there so every texel still gets a unit normal.
+    bad = covered & (length < 1e-6)
     if bad.any():
-        t = verts[tri[bad]]
+        v = np.asarray(mesh.vertices, np.float64)
+        t = v[np.asarray(mesh.faces, np.int64)[face[bad]]]
         fn = np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0])
-        fl = np.linalg.norm(fn, axis=1)
-        fn = np.where(fl[:, None] > 0, fn, np.array([0.0, 0.0, 1.0]))
-        nrm_c[bad] = fn
-        length[bad] = np.linalg.norm(fn, axis=1)
-    nrm_c /= length[:, None]
-
-    h, w = coverage.shape
-    position = np.zeros((h, w, 3), np.float32)
-    normal = np.zeros((h, w, 3), np.float32)
-    position[coverage] = pos_c
-    normal[coverage] = nrm_c
-    if not coverage.all():
-        # Indices of the nearest zero of the input, i.e. of the nearest covered texel.
-        idx = distance_transform_edt(~coverage, return_distances=False, return_indices=True)
-        ii, jj = idx[0][~coverage], idx[1][~coverage]
-        position[~coverage] = position[ii, jj]
-        normal[~coverage] = normal[ii, jj]
-    return TexelBake(position, normal, coverage, face, bary)
+        fl = np.linalg.norm(fn, axis=1, keepdims=True)
+        normal[bad] = np.where(fl > 0, fn / np.where(fl > 0, fl, 1.0), [0.0, 0.0, 1.0])
+        length[bad] = 1.0
+    normal /= np.where(length > 0, length, 1.0)[:, None]
+    coverage = covered.reshape(h, w)
+    nearest = nearest_covered_index(coverage).ravel()
+    return TexelBake(
+        position=position[nearest].reshape(h, w, 3),
+        normal=normal[nearest].reshape(h, w, 3),
+        coverage=coverage,
+        face=face.reshape(h, w),
+        barycentric=bary.reshape(h, w, 3),
+    )

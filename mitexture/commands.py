@@ -1,0 +1,109 @@
+"""Command handlers behind ``mitexture.cli`` (imported only once a command runs)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from .errors import MitextureError
+
+
+def _print_config_help(cls) -> int:
+    from .config import field_docs
+
+    for key, default, doc in field_docs(cls):
+        print(f"{key} = {default!r}\n    {doc}")
+    return 0
+
+
+def _positive_flag(name: str, value) -> None:
+    if value is not None and value <= 0:
+        raise MitextureError(f"{name} must be > 0, got {value}")
+
+
+def fit_config_from_args(args):
+    """FitConfig from --config, the dedicated flags and --set overrides (in that order)."""
+    from .config import FitConfig, load_config
+
+    flags = {
+        "--steps": ("optim.steps", args.steps),
+        "--res": ("render.res", args.res),
+        "--spp": ("render.spp", args.spp),
+        "--texture-res": ("texture.res", args.texture_res),
+        "--max-depth": ("render.max_depth", args.max_depth),
+        "--batch": ("optim.batch", args.batch),
+    }
+    overrides = []
+    for name, (key, value) in flags.items():
+        _positive_flag(name, value)
+        if value is not None:
+            overrides.append(f"{key}={value}")
+    if args.seed is not None:
+        overrides.append(f"seed={args.seed}")
+    return load_config(FitConfig, args.config, overrides + list(args.set))
+
+
+def cmd_fit(args) -> int:
+    from .config import FitConfig
+
+    if args.help_config:
+        return _print_config_help(FitConfig)
+    cfg = fit_config_from_args(args)
+    from .pipeline.fit import run_fit
+
+    metrics = run_fit(args.views, args.mesh, args.envmap, args.out, cfg, resume=args.resume,
+                      overwrite=args.overwrite, progress=not args.quiet)
+    t = metrics["timings"]
+    print(f"wrote {args.out}: train PSNR {metrics['train_psnr_db']:.2f} dB, "
+          f"{t['total_s']:.0f} s ({t['ms_per_step']:.0f} ms/step)")
+    return 0
+
+
+def cmd_relight(args) -> int:
+    from .pipeline.relight import relight
+
+    _positive_flag("--res", args.res)
+    _positive_flag("--spp", args.spp)
+    _positive_flag("--views", args.views)
+    _positive_flag("--turntable", args.turntable)
+    out = relight(args.result, args.envmap, out=args.out, n_views=args.views,
+                  turntable=args.turntable, res=args.res, spp=args.spp, scale=args.scale,
+                  rotation_deg=args.rotation)
+    print(f"wrote {out}")
+    return 0
+
+
+def cmd_export(args) -> int:
+    from .pipeline.relight import export_result
+
+    _positive_flag("--texture-res", args.texture_res)
+    written = export_result(args.result, fmt=args.format, texture_res=args.texture_res)
+    for p in written:
+        print(p)
+    return 0
+
+
+# the demo's sample is small (128 px views, 512 textures): a fit of about a minute
+DEMO_FIT = {"texture": {"res": 512, "levels": 4}, "optim": {"steps": 400, "batch": 1}}
+
+
+def cmd_demo(args) -> int:
+    from .config import FitConfig, load_config
+    from .demo import write_sample
+    from .pipeline.fit import run_fit
+    from .pipeline.relight import relight
+    from .pipeline.result import prepare_out
+
+    out = Path(args.out)
+    prepare_out(out, resume=False, overwrite=args.overwrite)
+    _positive_flag("--steps", args.steps)
+    print("generating the sample (procedural mesh, PBR texture, HDR sky, calibrated views)...")
+    sample = write_sample(out / "inputs")
+    overrides = [f"optim.steps={args.steps}"] if args.steps else []
+    cfg = load_config(FitConfig, None, overrides, base=DEMO_FIT)
+    res = out / "result"
+    metrics = run_fit(sample["views"], sample["mesh"], sample["envmap"], res, cfg,
+                      progress=not args.quiet)
+    relit = relight(res, [sample["envmap"]], rotation_deg=120.0, res=256, spp=32)
+    print(f"demo done: {res} (train PSNR {metrics['train_psnr_db']:.2f} dB); "
+          f"relit under a rotated sky: {relit}")
+    return 0

@@ -1,0 +1,88 @@
+"""Shared fixtures: a tiny uv-sphere built in numpy and small envmaps.
+
+The sphere's parameterisation is chosen so that the tests can reason about where every texel
+lands:
+
+* v = theta / pi, theta the polar angle from +Y: v = 0 (texture row 0, the top of the image
+  array) is the north pole, so texels with v < 0.5 lie on the upper (y > 0) hemisphere.
+* u = 0.5 faces +Z (the default camera side), u increases towards +X; the seam (u = 0 / 1) is
+  at the back (-Z), invisible from a camera on +Z.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from mitexture.assets import MeshData
+
+
+def uv_sphere(n_lat: int = 24, n_lon: int = 48, radius: float = 1.0) -> MeshData:
+    """A unit uv-sphere with a split seam, outward winding, exact normals."""
+    theta = np.linspace(0.0, np.pi, n_lat + 1)
+    u = np.linspace(0.0, 1.0, n_lon + 1)
+    phi = 2 * np.pi * u + np.pi  # u = 0.5 -> phi = 2 pi -> +Z
+    th, ph = np.meshgrid(theta, phi, indexing="ij")
+    uu, _ = np.meshgrid(u, theta, indexing="xy")
+    normals = np.stack([np.sin(th) * np.sin(ph), np.cos(th), np.sin(th) * np.cos(ph)], -1)
+    uv = np.stack([uu, th / np.pi], -1)
+    idx = np.arange((n_lat + 1) * (n_lon + 1)).reshape(n_lat + 1, n_lon + 1)
+    a, b = idx[:-1, :-1], idx[1:, :-1]
+    c, d = idx[1:, 1:], idx[:-1, 1:]
+    faces = np.concatenate(
+        [np.stack([a, b, c], -1).reshape(-1, 3), np.stack([a, c, d], -1).reshape(-1, 3)]
+    )
+    verts = (normals * radius).reshape(-1, 3)
+    tri = verts[faces]
+    cross = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    area = np.linalg.norm(cross, axis=1)
+    faces = faces[area > 1e-10]  # the pole rows hold one degenerate triangle per quad
+    tri = verts[faces]
+    cross = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    inward = (cross * tri.mean(1)).sum(1) < 0
+    faces[inward] = faces[inward][:, ::-1]
+    return MeshData(
+        vertices=verts.astype(np.float32),
+        faces=faces.astype(np.int32),
+        uv=uv.reshape(-1, 2).astype(np.float32),
+        normals=normals.reshape(-1, 3).astype(np.float32),
+        source="",
+        key="test-uv-sphere",
+    )
+
+
+def gradient_envmap(h: int = 16, w: int = 32) -> np.ndarray:
+    """A smooth, clearly non-constant envmap: bright warm sky, dim blue ground, an azimuth ramp."""
+    y = np.linspace(1.0, 0.0, h, dtype=np.float32)[:, None, None]
+    x = np.linspace(0.0, 1.0, w, dtype=np.float32)[None, :, None]
+    env = 0.2 + 1.5 * y * np.array([1.0, 0.8, 0.6], np.float32) + 0.6 * x * np.array(
+        [0.2, 0.5, 1.0], np.float32
+    )
+    return np.ascontiguousarray(env.astype(np.float32))
+
+
+@pytest.fixture(scope="session")
+def sphere() -> MeshData:
+    """Unit uv-sphere at the origin (see the module docstring for its uv layout)."""
+    return uv_sphere()
+
+
+@pytest.fixture(scope="session")
+def white_env() -> np.ndarray:
+    """A constant envmap of radiance 1."""
+    return np.ones((8, 16, 3), np.float32)
+
+
+@pytest.fixture(scope="session")
+def grad_env() -> np.ndarray:
+    """A small non-constant envmap (16 x 32)."""
+    return gradient_envmap()
+
+
+def constant_maps(t: int, albedo=0.5, roughness=0.5, metallic=0.0) -> dict[str, np.ndarray]:
+    """Uniform (t, t, C) float32 maps."""
+    return {
+        "albedo": np.full((t, t, 3), albedo, np.float32),
+        "roughness": np.full((t, t, 1), roughness, np.float32),
+        "metallic": np.full((t, t, 1), metallic, np.float32),
+    }
