@@ -41,10 +41,25 @@ __all__ = [
 # first and last segments are horizontal so the poles get exact +-Y normals.
 _OUTLINE = np.array(
     [
-        (0.00, -0.50), (0.16, -0.50), (0.19, -0.48), (0.18, -0.43), (0.16, -0.40),
-        (0.24, -0.33), (0.33, -0.20), (0.37, -0.05), (0.34, 0.10), (0.24, 0.22),
-        (0.15, 0.29), (0.12, 0.36), (0.13, 0.42), (0.19, 0.48), (0.21, 0.50),
-        (0.18, 0.505), (0.13, 0.47), (0.08, 0.45), (0.00, 0.45),
+        (0.00, -0.50),
+        (0.16, -0.50),
+        (0.19, -0.48),
+        (0.18, -0.43),
+        (0.16, -0.40),
+        (0.24, -0.33),
+        (0.33, -0.20),
+        (0.37, -0.05),
+        (0.34, 0.10),
+        (0.24, 0.22),
+        (0.15, 0.29),
+        (0.12, 0.36),
+        (0.13, 0.42),
+        (0.19, 0.48),
+        (0.21, 0.50),
+        (0.18, 0.505),
+        (0.13, 0.47),
+        (0.08, 0.45),
+        (0.00, 0.45),
     ]
 )
 _N_AROUND = 80  # columns of quads around the axis
@@ -198,10 +213,12 @@ def procedural_maps(res: int = 512) -> dict[str, np.ndarray]:
     radius = np.interp(s, s_p, r_p)
     # band boundaries given as heights on the outer wall (bottom pole -> lip top is monotonic)
     k_lip = int(np.argmax(y_p))
+
     def s_at(height: float) -> float:
-        return float(np.interp(height, y_p[:k_lip + 1], s_p[:k_lip + 1]))
+        return float(np.interp(height, y_p[: k_lip + 1], s_p[: k_lip + 1]))
 
     w = 1.0 / res  # half-width of every band edge: one texel
+
     def above(height: float):  # soft step 0 -> 1 at the given height (outer wall)
         return _smoothstep(s_at(height) - w, s_at(height) + w, s)
 
@@ -262,8 +279,13 @@ def _as_map(x: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
     return np.ascontiguousarray(np.broadcast_to(np.clip(x, 0.0, 1.0), shape), np.float32)
 
 
-SUN_DIRECTION = np.array([np.sin(np.radians(40)) * np.cos(np.radians(40)), np.sin(np.radians(40)),
-                          np.cos(np.radians(40)) * np.cos(np.radians(40))])
+SUN_DIRECTION = np.array(
+    [
+        np.sin(np.radians(40)) * np.cos(np.radians(40)),
+        np.sin(np.radians(40)),
+        np.cos(np.radians(40)) * np.cos(np.radians(40)),
+    ]
+)
 """World direction towards the sun: 40 degrees up, 40 degrees from +Z towards +X."""
 
 
@@ -273,13 +295,18 @@ def _equirect_dirs(h: int, w: int, sub: int = 1) -> np.ndarray:
     phi = 2 * np.pi * (np.arange(w * sub) + 0.5) / (w * sub)
     st = np.sin(theta)[:, None]
     return np.stack(
-        [st * np.sin(phi)[None, :], np.broadcast_to(np.cos(theta)[:, None], (h * sub, w * sub)),
-         -st * np.cos(phi)[None, :]], -1
+        [
+            st * np.sin(phi)[None, :],
+            np.broadcast_to(np.cos(theta)[:, None], (h * sub, w * sub)),
+            -st * np.cos(phi)[None, :],
+        ],
+        -1,
     )
 
 
-def procedural_sky(width: int = 256, *, sun_radiance: float = 150.0,
-                   sun_radius_deg: float = 2.5) -> np.ndarray:
+def procedural_sky(
+    width: int = 256, *, sun_radiance: float = 150.0, sun_radius_deg: float = 2.5
+) -> np.ndarray:
     """(width // 2, width, 3) float32 linear HDR equirect sky in Mitsuba's mapping.
 
     Blue gradient from a deep zenith to a pale horizon, brown-grey ground below, and a sun
@@ -298,7 +325,9 @@ def procedural_sky(width: int = 256, *, sun_radiance: float = 150.0,
     env = horizon * sky + (1 - horizon) * ground
 
     angle = np.arccos(np.clip(d @ SUN_DIRECTION, -1, 1))[..., None]
-    env = env + np.array([1.0, 0.8, 0.55]) * (1.5 * np.exp(-angle / 0.06) + 0.25 * np.exp(-angle / 0.4))
+    env = env + np.array([1.0, 0.8, 0.55]) * (
+        1.5 * np.exp(-angle / 0.06) + 0.25 * np.exp(-angle / 0.4)
+    )
     # sun disc, 4x4 supersampled so its edge is anti-aliased at any resolution
     sub = 4
     ds = _equirect_dirs(h, width, sub)
@@ -325,12 +354,20 @@ def contact_sheet(images: np.ndarray, cols: int | None = None, pad: int = 2) -> 
     sheet = np.full((rows * (h + pad) + pad, cols * (w + pad) + pad, 3), 200, np.uint8)
     for i, tile in enumerate(tiles):
         y0, x0 = pad + (i // cols) * (h + pad), pad + (i % cols) * (w + pad)
-        sheet[y0:y0 + h, x0:x0 + w] = tile
+        sheet[y0 : y0 + h, x0 : x0 + w] = tile
     return sheet
 
 
-def write_sample(folder: Path, *, n_views: int = 12, res: int = 128, texture_res: int = 512,
-                 seed: int = 0, spp: int = 128, sky_width: int = 256) -> dict[str, Any]:
+def write_sample(
+    folder: Path,
+    *,
+    n_views: int = 12,
+    res: int = 128,
+    texture_res: int = 512,
+    seed: int = 0,
+    spp: int = 128,
+    sky_width: int = 256,
+) -> dict[str, Any]:
     """Write the demo's inputs into ``folder`` and return where they are.
 
     Files: ``mesh.obj`` (uvs OBJ-style, normals), ``envmap.exr`` (linear float32),
@@ -366,8 +403,9 @@ def write_sample(folder: Path, *, n_views: int = 12, res: int = 128, texture_res
         save_exr(gt_dir / f"{name}.exr", arr)
         ground_truth[name] = gt_dir / f"{name}.exr"
 
-    views_dir = write_fit_case(folder / "views", mesh, maps, sky, n_views=n_views, res=res,
-                               spp=spp, seed=seed, fmt="png")
+    views_dir = write_fit_case(
+        folder / "views", mesh, maps, sky, n_views=n_views, res=res, spp=spp, seed=seed, fmt="png"
+    )
     sheet_path = folder / "views_sheet.png"
     Image.fromarray(contact_sheet(load_views(views_dir).images)).save(sheet_path)
     return {

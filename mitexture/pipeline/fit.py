@@ -138,7 +138,7 @@ def fit_textures(renderer, cameras, targets, cfg: FitConfig, *, texture=None, op
             t2 = time.perf_counter()
             timings.render += t1 - t0
             timings.backward += t2 - t1
-            total += float(loss) / oc.batch
+            total += float(loss.detach()) / oc.batch
         t3 = time.perf_counter()
         if not math.isfinite(total):
             raise MitextureError(f"fit diverged at step {step}: loss is {total}")
@@ -282,13 +282,12 @@ def finalize_result(out: Path, renderer, mesh, maps: dict, cfg, metrics: dict, *
     """Write textures, exports, standard renders, config and (last) metrics.json."""
     from ..export import export_all
     from ..render.camera import standard_views
-    from ..texture.bake import bake_texels
+    from ..texture.dilate import chart_mask
     from .render_io import save_render_png
 
     t0 = time.perf_counter()
-    bake = bake_texels(mesh, cfg.texture.res)
     export_all(out, mesh, maps, envmap_path=str(Path(envmap_path).resolve()),
-               envmap_scale=cfg.envmap.scale, dilate_coverage=bake.coverage)
+               envmap_scale=cfg.envmap.scale, dilate_coverage=chart_mask(mesh, cfg.texture.res))
     (out / "renders").mkdir(exist_ok=True)
     for name, cam in standard_views(mesh.center, mesh.radius, res=512).items():
         img = renderer.render(maps, cam, spp=64, seed=1).numpy()

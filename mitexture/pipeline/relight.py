@@ -128,7 +128,7 @@ def export_result(result: str | Path, *, fmt: str = "all", texture_res: int | No
     import yaml
 
     from ..export import export_all
-    from ..texture.bake import bake_texels
+    from ..texture.dilate import chart_mask
 
     result = Path(result)
     mesh = R.load_mesh_npz(result / R.CKPT / "mesh.npz")
@@ -145,4 +145,4 @@ def export_result(result: str | Path, *, fmt: str = "all", texture_res: int | No
     formats = ("glb", "obj", "mitsuba") if fmt == "all" else (fmt,)
     return export_all(result, mesh, maps, envmap_path=run.get("envmap"),
                       envmap_scale=float(cfg.get("envmap", {}).get("scale", 1.0)),
-                      formats=formats, dilate_coverage=bake_texels(mesh, res).coverage)
+                      formats=formats, dilate_coverage=chart_mask(mesh, res))

@@ -1,0 +1,230 @@
+"""Cost of one texture-optimisation step: our torch fit step vs a bare Mitsuba loop.
+
+(a) ours: BitmapTexture.maps() -> Renderer.render (dr.wrap) -> L1 loss in torch -> backward
+    -> torch Adam step, for BitmapTexture levels=1 and levels=5;
+(b) bare: the Mitsuba tutorial loop on the same mesh, principled bitmap textures, envmap,
+    prb integrator, max_depth 2: mi.ad.Adam over the three texture tensors,
+    mi.render(scene, params, spp, seed) -> dr.mean(dr.abs(img - ref)) -> dr.backward ->
+    opt.step() -> params.update(opt).
+
+Both run in the same process, warm-up steps excluded, with dr.sync_thread() before each timer
+read (Dr.Jit launches kernels asynchronously). Prints ms/step per configuration, the ratio
+ours/bare, and the peak RSS.
+
+    .venv/bin/python benchmarks/render.py            # 256/512 px x 4/16 spp x 1024/2048 tex
+    .venv/bin/python benchmarks/render.py --quick    # 256 px, 4 spp, 1024 tex, fewer steps
+    .venv/bin/python benchmarks/render.py --profile  # + where our step's time goes
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import resource
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+DATA = Path("/work/shared/data")
+SPOT = DATA / "meshes/spot/spot.obj"
+HDRI = DATA / "hdri/mud_road_puresky_1k.hdr"
+LR = 0.01
+
+
+def load_spot():
+    """Spot as MeshData: trimesh (process=False keeps the uv seams split), v flipped to
+    Mitsuba's top-left rule, centred and scaled to a bounding radius ~1."""
+    import trimesh
+
+    from mitexture.assets import MeshData
+
+    m = trimesh.load(SPOT, process=False, force="mesh")
+    v = np.asarray(m.vertices, np.float32)
+    v = (v - (v.min(0) + v.max(0)) / 2) / np.linalg.norm(v.max(0) - v.min(0)) * 2
+    uv = np.asarray(m.visual.uv, np.float32).copy()
+    uv[:, 1] = 1.0 - uv[:, 1]
+    return MeshData(v, np.asarray(m.faces, np.int32), uv, np.asarray(m.vertex_normals, np.float32),
+                    source=str(SPOT))
+
+
+def peak_rss_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # KB on Linux
+
+
+class Ours:
+    """Our fit step on a shared Renderer."""
+
+    def __init__(self, renderer, camera, ref, tex_res, levels, spp):
+        import torch
+
+        from mitexture.texture.bitmap import BitmapTexture
+
+        self.torch, self.r, self.cam, self.ref, self.spp = torch, renderer, camera, ref, spp
+        self.tex = BitmapTexture(res=tex_res, levels=levels)
+        self.opt = torch.optim.Adam(self.tex.parameters(), lr=LR)
+        self.phases = {k: 0.0 for k in ("maps", "render", "loss", "backward", "adam")}
+
+    def step(self, i: int, profile: bool = False) -> None:
+        dr = self.r.dr
+        t = [time.perf_counter()]
+
+        def mark():
+            if profile:
+                dr.sync_thread()
+                t.append(time.perf_counter())
+
+        maps = self.tex.maps()
+        mark()
+        img = self.r.render(maps, self.cam, spp=self.spp, seed=i)
+        mark()
+        loss = (img - self.ref).abs().mean()
+        mark()
+        self.opt.zero_grad(set_to_none=True)
+        loss.backward()
+        mark()
+        self.opt.step()
+        mark()
+        if profile:
+            for k, a, b in zip(self.phases, t[:-1], t[1:], strict=True):
+                self.phases[k] += b - a
+
+
+class Bare:
+    """The Mitsuba tutorial loop (its own scene, same mesh/maps/envmap/integrator)."""
+
+    def __init__(self, mi, dr, mesh, env_path, camera, ref, tex_res, spp):
+        from mitexture.render.scene import mitsuba_mesh
+
+        self.mi, self.dr, self.spp = mi, dr, spp
+
+        def bitmap(c):
+            return {"type": "bitmap", "data": mi.TensorXf(np.full((tex_res, tex_res, c), 0.5, np.float32)),
+                    "raw": True, "filter_type": "bilinear", "wrap_mode": "clamp"}
+
+        bsdf = mi.load_dict({"type": "principled", "base_color": bitmap(3),
+                             "roughness": bitmap(1), "metallic": bitmap(1)})
+        self.scene = mi.load_dict({
+            "type": "scene",
+            "integrator": {"type": "prb", "max_depth": 2, "hide_emitters": True},
+            "emitter": {"type": "envmap", "filename": str(env_path)},
+            "mesh": mitsuba_mesh(mi, mesh, bsdf),
+            "sensor": {
+                "type": "perspective", "fov": camera.fov_x_deg, "fov_axis": "x",
+                "to_world": mi.ScalarTransform4f(np.asarray(camera.to_world).tolist()),
+                "film": {"type": "hdrfilm", "width": camera.width, "height": camera.height,
+                         "pixel_format": "rgba", "rfilter": {"type": "box"}},
+                "sampler": {"type": "independent"},
+            },
+        })
+        self.params = mi.traverse(self.scene)
+        self.keys = [k for k in self.params.keys() if k.endswith(
+            ("base_color.data", "roughness.data", "metallic.data"))]
+        assert len(self.keys) == 3, self.keys
+        self.opt = mi.ad.Adam(lr=LR)
+        for k in self.keys:
+            self.opt[k] = self.params[k]
+        self.params.update(self.opt)
+        self.ref = mi.TensorXf(ref.numpy())
+
+    def step(self, i: int, profile: bool = False) -> None:
+        dr, mi = self.dr, self.mi
+        img = mi.render(self.scene, self.params, spp=self.spp, seed=i)
+        loss = dr.mean(dr.abs(img - self.ref))
+        dr.backward(loss)
+        self.opt.step()
+        self.params.update(self.opt)
+
+
+def time_steps(runner, warmup: int, steps: int, dr) -> float:
+    """ms per step over ``steps`` steps after ``warmup`` untimed ones."""
+    for i in range(warmup):
+        runner.step(i)
+    dr.sync_thread()
+    t0 = time.perf_counter()
+    for i in range(warmup, warmup + steps):
+        runner.step(i)
+    dr.sync_thread()
+    return 1000 * (time.perf_counter() - t0) / steps
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--quick", action="store_true", help="one small configuration, fewer steps")
+    ap.add_argument("--steps", type=int, default=None, help="timed steps per configuration")
+    ap.add_argument("--warmup", type=int, default=2, help="untimed steps per configuration")
+    ap.add_argument("--profile", action="store_true", help="phase breakdown of our step")
+    ap.add_argument("--threads", type=int, default=0, help="cap Dr.Jit and torch threads")
+    args = ap.parse_args(argv)
+
+    missing = [p for p in (SPOT, HDRI) if not p.exists()]
+    if missing:
+        print("skipped: shared data missing: " + ", ".join(map(str, missing)))
+        return 0
+
+    import torch
+
+    from mitexture.render.bridge import Renderer
+    from mitexture.render.camera import framing_distance, orbit_camera
+
+    steps = args.steps or (3 if args.quick else 5)
+    if args.quick:
+        grid = [(256, 4, 1024)]
+    else:
+        grid = list(itertools.product((256, 512), (4, 16), (1024, 2048)))
+
+    mesh = load_spot()
+    mi_env = None
+    renderer = None
+    rows = []
+    print(f"spot ({len(mesh.faces)} faces), {HDRI.name}, prb max_depth 2; "
+          f"{args.warmup} warm-up + {steps} timed steps; torch threads {torch.get_num_threads()}")
+    header = f"{'px':>4} {'spp':>4} {'tex':>5} | {'ours L1':>9} {'ours L5':>9} {'bare':>9} | " \
+             f"{'L1/bare':>7} {'L5/bare':>7} | {'peak RSS':>8}"
+    print(header)
+    print("-" * len(header))
+    for res, spp, tex in grid:
+        if renderer is None:
+            import mitsuba as mi
+
+            from mitexture.render import init
+
+            mi = init("llvm_ad_rgb", args.threads)
+            mi_env = np.array(mi.Bitmap(str(HDRI)), np.float32)[..., :3]
+            renderer = Renderer(mesh, mi_env, texture_res=tex)
+            dr = renderer.dr
+        cam = orbit_camera(30.0, 15.0, framing_distance(1.0, 40.0), width=res)
+        ref_maps = {"albedo": np.full((tex, tex, 3), 0.7, np.float32),
+                    "roughness": np.full((tex, tex, 1), 0.3, np.float32),
+                    "metallic": np.full((tex, tex, 1), 0.1, np.float32)}
+        ref = renderer.render(ref_maps, cam, spp=16, seed=12345).detach()
+        ms = {}
+        for levels in (1, 5):
+            runner = Ours(renderer, cam, ref, tex, levels, spp)
+            ms[f"L{levels}"] = time_steps(runner, args.warmup, steps, dr)
+            if args.profile:
+                runner.phases = dict.fromkeys(runner.phases, 0.0)
+                for i in range(steps):
+                    runner.step(1000 + i, profile=True)
+                print("   ours L%d phases (ms): " % levels + ", ".join(
+                    f"{k} {1000 * v / steps:.1f}" for k, v in runner.phases.items()))
+            del runner
+        bare = Bare(mi, dr, mesh, HDRI, cam, ref, tex, spp)
+        ms["bare"] = time_steps(bare, args.warmup, steps, dr)
+        del bare
+        row = (res, spp, tex, ms["L1"], ms["L5"], ms["bare"])
+        rows.append(row)
+        print(f"{res:>4} {spp:>4} {tex:>5} | {ms['L1']:>9.1f} {ms['L5']:>9.1f} {ms['bare']:>9.1f} | "
+              f"{ms['L1'] / ms['bare']:>7.2f} {ms['L5'] / ms['bare']:>7.2f} | {peak_rss_mb():>6.0f}MB",
+              flush=True)
+    worst = max(max(r[3], r[4]) / r[5] for r in rows)
+    print(f"worst ratio ours/bare: {worst:.2f} (goal <= 1.3); peak RSS {peak_rss_mb():.0f} MB")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
