@@ -215,6 +215,11 @@ def _coerce(value: Any, tp: Any, key: str) -> Any:
             raise MitextureError(f"config key {key!r} must be an integer, got {value!r}")
         return value
     if tp is float:
+        if isinstance(value, str):  # YAML 1.1 reads '1e-2' (no dot) as a string
+            try:
+                return float(value)
+            except ValueError:
+                pass
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise MitextureError(f"config key {key!r} must be a number, got {value!r}")
         return float(value)

@@ -1,0 +1,195 @@
+"""The command line as a user meets it: help, bad input, a small fit end to end, resume,
+export and relight."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from mitexture.cli import main
+
+FAST = ["--steps", "6", "--texture-res", "32", "--spp", "1", "--quiet", "--set", "texture.levels=2"]
+
+
+@pytest.fixture(scope="module")
+def sample(tmp_path_factory):
+    """A tiny demo sample: 3 views of 32 px of the procedural vase, with its mesh and sky."""
+    from mitexture.demo import write_sample
+
+    return write_sample(tmp_path_factory.mktemp("sample"), n_views=3, res=32, texture_res=32,
+                        spp=8, sky_width=32)
+
+
+def fit_args(sample, out, *extra):
+    return ["fit", "--views", str(sample["views"]), "--mesh", str(sample["mesh"]),
+            "--envmap", str(sample["envmap"]), "--out", str(out), *FAST, *extra]
+
+
+def run_cli(args, capsys):
+    code = main([str(a) for a in args])
+    captured = capsys.readouterr()
+    return code, captured.err
+
+
+def test_help_is_fast():
+    t0 = time.perf_counter()
+    r = subprocess.run([sys.executable, "-m", "mitexture", "--help"], capture_output=True,
+                       text=True)
+    dt = time.perf_counter() - t0
+    assert r.returncode == 0 and "fit" in r.stdout and "relight" in r.stdout
+    assert dt < 3.0, f"--help took {dt:.2f} s"
+    # importing the package must not pull in the heavy libraries
+    r = subprocess.run([sys.executable, "-c", "import sys, mitexture, mitexture.cli; "
+                        "print(sorted(m for m in ('torch', 'mitsuba', 'drjit', 'trimesh') "
+                        "if m in sys.modules))"], capture_output=True, text=True)
+    assert r.stdout.strip() == "[]"
+
+
+def _break(sample, tmp_path, what):
+    """Copy the sample and damage one input; returns (views, mesh, envmap) paths."""
+    views = tmp_path / "views"
+    shutil.copytree(sample["views"], views)
+    mesh, env = Path(sample["mesh"]), Path(sample["envmap"])
+    tj = views / "transforms.json"
+    if what == "missing_mesh":
+        mesh = tmp_path / "nope.obj"
+    elif what == "mesh_without_faces":
+        mesh = tmp_path / "points.obj"
+        mesh.write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\n")
+    elif what == "nan_vertices":
+        mesh = tmp_path / "nan.obj"
+        mesh.write_text("v nan 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n")
+    elif what == "envmap_not_image":
+        env = tmp_path / "env.hdr"
+        env.write_text("this is not an image\n")
+    elif what == "missing_envmap":
+        env = tmp_path / "none.exr"
+    elif what == "truncated_json":
+        tj.write_text(tj.read_text()[: len(tj.read_text()) // 2])
+    elif what == "frame_without_matrix":
+        meta = json.loads(tj.read_text())
+        del meta["frames"][1]["transform_matrix"]
+        tj.write_text(json.dumps(meta))
+    elif what == "corrupt_image":
+        img = sorted(views.glob("*.png"))[0]
+        img.write_bytes(img.read_bytes()[:100])
+    elif what == "different_sizes":
+        from PIL import Image
+
+        img = sorted(views.glob("*.png"))[0]
+        Image.new("RGBA", (20, 20)).save(img)
+    elif what == "missing_views":
+        shutil.rmtree(views)
+    return views, mesh, env
+
+
+BAD = {
+    "missing_mesh": "nope.obj",
+    "mesh_without_faces": "face",
+    "nan_vertices": "NaN",
+    "envmap_not_image": "env.hdr",
+    "missing_envmap": "none.exr",
+    "truncated_json": "transforms.json",
+    "frame_without_matrix": "transform_matrix",
+    "corrupt_image": ".png",
+    "different_sizes": "size",
+    "missing_views": "views",
+}
+
+
+@pytest.mark.parametrize("what", sorted(BAD))
+def test_bad_input_one_line_no_result(sample, tmp_path, capsys, what):
+    views, mesh, env = _break(sample, tmp_path, what)
+    out = tmp_path / "out"
+    code, err = run_cli(["fit", "--views", views, "--mesh", mesh, "--envmap", env, "--out", out,
+                         *FAST], capsys)
+    assert code != 0
+    lines = [ln for ln in err.strip().splitlines() if ln.strip()]
+    assert len(lines) == 1 and lines[0].startswith("mitexture: error:"), err
+    assert "Traceback" not in err
+    assert BAD[what].lower() in lines[0].lower(), lines[0]
+    assert not out.exists(), "a failed run must not leave a result folder"
+
+
+@pytest.mark.parametrize("flag", [["--steps", "0"], ["--res", "-3"], ["--texture-res", "0"],
+                                  ["--set", "optim.nosuch=1"], ["--spp", "0"]])
+def test_bad_numbers_and_keys(sample, tmp_path, capsys, flag):
+    out = tmp_path / "out"
+    code, err = run_cli(fit_args(sample, out, *flag), capsys)
+    assert code != 0 and err.startswith("mitexture: error:") and len(err.strip().splitlines()) == 1
+    assert not out.exists()
+
+
+def test_fit_end_to_end_then_refuse_overwrite_resume_export_relight(sample, tmp_path, capsys):
+    out = tmp_path / "res"
+    code, err = run_cli(fit_args(sample, out), capsys)
+    assert code == 0, err
+    for rel in ["config.yaml", "metrics.json", "model.glb", "model.obj", "model.mtl",
+                "scene.xml", "textures/albedo.png", "textures/roughness.png",
+                "textures/metallic.png", "textures/albedo.exr", "renders/left_front.png",
+                "renders/right_back.png", "checkpoints/state.pt"]:
+        assert (out / rel).is_file(), rel
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["timings"]["steps"] == 6 and np.isfinite(m["final_loss"])
+
+    # an existing result is not overwritten by accident
+    code, err = run_cli(fit_args(sample, out), capsys)
+    assert code != 0 and "--overwrite" in err
+
+    # export regenerates from the checkpoint, at another resolution
+    (out / "model.glb").unlink()
+    code, err = run_cli(["export", out, "--format", "glb", "--texture-res", "16"], capsys)
+    assert code == 0, err
+    import trimesh
+
+    glb = trimesh.load(out / "model.glb")
+    geom = next(iter(glb.geometry.values())) if hasattr(glb, "geometry") else glb
+    assert geom.visual.material.baseColorTexture.size == (16, 16)
+
+    # relight under the same sky rotated, with a contact sheet
+    code, err = run_cli(["relight", out, "--envmap", sample["envmap"], "--res", "24", "--spp",
+                         "2", "--out", tmp_path / "relit", "--turntable", "3"], capsys)
+    assert code == 0, err
+    assert (tmp_path / "relit" / "contact_sheet.png").is_file()
+    assert (tmp_path / "relit" / "turntable.gif").is_file()
+
+
+def test_resume_continues_a_killed_run(sample, tmp_path, capsys):
+    """A run killed after its first checkpoint resumes and finishes with the full step count."""
+    import torch
+
+    out = tmp_path / "killed"
+    args = fit_args(sample, out, "--set", "optim.checkpoint_every=3", "--steps", "9")
+    from mitexture.pipeline import fit as fitmod
+
+    real = fitmod.fit_textures
+
+    def dies_after_first_checkpoint(*a, on_checkpoint=None, **kw):
+        def cb(step, tex, opt):
+            on_checkpoint(step, tex, opt)
+            if step == 3:
+                raise KeyboardInterrupt
+
+        return real(*a, on_checkpoint=cb, **kw)
+
+    fitmod.fit_textures = dies_after_first_checkpoint
+    try:
+        code, err = run_cli(args, capsys)
+    finally:
+        fitmod.fit_textures = real
+    assert code == 130 and "--resume" in err
+    assert not (out / "metrics.json").exists(), "a killed run must not look complete"
+    state = torch.load(out / "checkpoints" / "state.pt", weights_only=False)
+    assert state["step"] == 3
+    code, err = run_cli(["fit", "--views", sample["views"], "--mesh", sample["mesh"], "--envmap",
+                         sample["envmap"], "--out", out, "--resume", "--quiet"], capsys)
+    assert code == 0, err
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["timings"]["steps"] == 9  # 3 before the kill + 6 after, none repeated
