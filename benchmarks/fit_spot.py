@@ -89,8 +89,8 @@ def main(argv=None) -> int:
         "fit, train envmap, unseen views": relit_psnr(mesh0, gt, maps, train_env, cams),
         "ground truth re-rendered (ceiling)": relit_psnr(mesh0, gt, gt, test_env, cams),
     }
-    import torch.nn.functional as F
     import torch
+    import torch.nn.functional as F
 
     r = cfg.texture.res
     boxed = {k: F.interpolate(torch.from_numpy(v).permute(2, 0, 1)[None], size=(r, r),

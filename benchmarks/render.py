@@ -7,9 +7,10 @@
     mi.render(scene, params, spp, seed) -> dr.mean(dr.abs(img - ref)) -> dr.backward ->
     opt.step() -> params.update(opt).
 
-Both run in the same process, warm-up steps excluded, with dr.sync_thread() before each timer
-read (Dr.Jit launches kernels asynchronously). Prints ms/step per configuration, the ratio
-ours/bare, and the peak RSS.
+All three run in the same process, stepped round-robin (the machine may be shared), warm-up
+steps excluded, dr.sync_thread() before each timer read (Dr.Jit launches kernels
+asynchronously); the median step time is reported. Prints ms/step per configuration, the
+ratio ours/bare, and the peak RSS.
 
     .venv/bin/python benchmarks/render.py            # 256/512 px x 4/16 spp x 1024/2048 tex
     .venv/bin/python benchmarks/render.py --quick    # 256 px, 4 spp, 1024 tex, fewer steps
@@ -48,8 +49,13 @@ def load_spot():
     v = (v - (v.min(0) + v.max(0)) / 2) / np.linalg.norm(v.max(0) - v.min(0)) * 2
     uv = np.asarray(m.visual.uv, np.float32).copy()
     uv[:, 1] = 1.0 - uv[:, 1]
-    return MeshData(v, np.asarray(m.faces, np.int32), uv, np.asarray(m.vertex_normals, np.float32),
-                    source=str(SPOT))
+    return MeshData(
+        v,
+        np.asarray(m.faces, np.int32),
+        uv,
+        np.asarray(m.vertex_normals, np.float32),
+        source=str(SPOT),
+    )
 
 
 def peak_rss_mb() -> float:
@@ -59,14 +65,17 @@ def peak_rss_mb() -> float:
 class Ours:
     """Our fit step on a shared Renderer."""
 
-    def __init__(self, renderer, camera, ref, tex_res, levels, spp):
+    def __init__(self, renderer, camera, ref, tex_res, levels, spp, fused_adam=False):
         import torch
 
         from mitexture.texture.bitmap import BitmapTexture
 
         self.torch, self.r, self.cam, self.ref, self.spp = torch, renderer, camera, ref, spp
         self.tex = BitmapTexture(res=tex_res, levels=levels)
-        self.opt = torch.optim.Adam(self.tex.parameters(), lr=LR)
+        # as pipeline/fit.py builds it (torch's default, unfused, unless --fused-adam)
+        self.opt = torch.optim.Adam(
+            self.tex.parameters(), lr=LR, betas=(0.9, 0.99), fused=fused_adam or None
+        )
         self.phases = {k: 0.0 for k in ("maps", "render", "loss", "backward", "adam")}
 
     def step(self, i: int, profile: bool = False) -> None:
@@ -103,27 +112,50 @@ class Bare:
         self.mi, self.dr, self.spp = mi, dr, spp
 
         def bitmap(c):
-            return {"type": "bitmap", "data": mi.TensorXf(np.full((tex_res, tex_res, c), 0.5, np.float32)),
-                    "raw": True, "filter_type": "bilinear", "wrap_mode": "clamp"}
+            return {
+                "type": "bitmap",
+                "data": mi.TensorXf(np.full((tex_res, tex_res, c), 0.5, np.float32)),
+                "raw": True,
+                "filter_type": "bilinear",
+                "wrap_mode": "clamp",
+            }
 
-        bsdf = mi.load_dict({"type": "principled", "base_color": bitmap(3),
-                             "roughness": bitmap(1), "metallic": bitmap(1)})
-        self.scene = mi.load_dict({
-            "type": "scene",
-            "integrator": {"type": "prb", "max_depth": 2, "hide_emitters": True},
-            "emitter": {"type": "envmap", "filename": str(env_path)},
-            "mesh": mitsuba_mesh(mi, mesh, bsdf),
-            "sensor": {
-                "type": "perspective", "fov": camera.fov_x_deg, "fov_axis": "x",
-                "to_world": mi.ScalarTransform4f(np.asarray(camera.to_world).tolist()),
-                "film": {"type": "hdrfilm", "width": camera.width, "height": camera.height,
-                         "pixel_format": "rgba", "rfilter": {"type": "box"}},
-                "sampler": {"type": "independent"},
-            },
-        })
+        bsdf = mi.load_dict(
+            {
+                "type": "principled",
+                "base_color": bitmap(3),
+                "roughness": bitmap(1),
+                "metallic": bitmap(1),
+            }
+        )
+        self.scene = mi.load_dict(
+            {
+                "type": "scene",
+                "integrator": {"type": "prb", "max_depth": 2, "hide_emitters": True},
+                "emitter": {"type": "envmap", "filename": str(env_path)},
+                "mesh": mitsuba_mesh(mi, mesh, bsdf),
+                "sensor": {
+                    "type": "perspective",
+                    "fov": camera.fov_x_deg,
+                    "fov_axis": "x",
+                    "to_world": mi.ScalarTransform4f(np.asarray(camera.to_world).tolist()),
+                    "film": {
+                        "type": "hdrfilm",
+                        "width": camera.width,
+                        "height": camera.height,
+                        "pixel_format": "rgba",
+                        "rfilter": {"type": "box"},
+                    },
+                    "sampler": {"type": "independent"},
+                },
+            }
+        )
         self.params = mi.traverse(self.scene)
-        self.keys = [k for k in self.params.keys() if k.endswith(
-            ("base_color.data", "roughness.data", "metallic.data"))]
+        self.keys = [
+            k
+            for k in self.params.keys()
+            if k.endswith(("base_color.data", "roughness.data", "metallic.data"))
+        ]
         assert len(self.keys) == 3, self.keys
         self.opt = mi.ad.Adam(lr=LR)
         for k in self.keys:
@@ -140,16 +172,20 @@ class Bare:
         self.params.update(self.opt)
 
 
-def time_steps(runner, warmup: int, steps: int, dr) -> float:
-    """ms per step over ``steps`` steps after ``warmup`` untimed ones."""
-    for i in range(warmup):
-        runner.step(i)
-    dr.sync_thread()
-    t0 = time.perf_counter()
-    for i in range(warmup, warmup + steps):
-        runner.step(i)
-    dr.sync_thread()
-    return 1000 * (time.perf_counter() - t0) / steps
+def time_interleaved(runners: dict, warmup: int, steps: int, dr) -> dict[str, float]:
+    """Median ms per step of each runner, stepping them round-robin (one step each per round)
+    so that load from other processes hits every variant alike; each step ends with
+    dr.sync_thread() so no kernel is still running when the timer is read."""
+    times = {k: [] for k in runners}
+    for i in range(warmup + steps):
+        for name, runner in runners.items():
+            dr.sync_thread()
+            t0 = time.perf_counter()
+            runner.step(i)
+            dr.sync_thread()
+            if i >= warmup:
+                times[name].append(1000 * (time.perf_counter() - t0))
+    return {k: float(np.median(v)) for k, v in times.items()}
 
 
 def main(argv=None) -> int:
@@ -158,6 +194,7 @@ def main(argv=None) -> int:
     ap.add_argument("--steps", type=int, default=None, help="timed steps per configuration")
     ap.add_argument("--warmup", type=int, default=2, help="untimed steps per configuration")
     ap.add_argument("--profile", action="store_true", help="phase breakdown of our step")
+    ap.add_argument("--fused-adam", action="store_true", help="torch.optim.Adam(fused=True)")
     ap.add_argument("--threads", type=int, default=0, help="cap Dr.Jit and torch threads")
     args = ap.parse_args(argv)
 
@@ -177,50 +214,55 @@ def main(argv=None) -> int:
     else:
         grid = list(itertools.product((256, 512), (4, 16), (1024, 2048)))
 
+    from mitexture.render import init
+
+    mi = init("llvm_ad_rgb", args.threads)
     mesh = load_spot()
-    mi_env = None
-    renderer = None
+    env = np.array(mi.Bitmap(str(HDRI)), np.float32)[..., :3]
+    renderer = Renderer(mesh, env, texture_res=grid[0][2])
+    dr = renderer.dr
     rows = []
-    print(f"spot ({len(mesh.faces)} faces), {HDRI.name}, prb max_depth 2; "
-          f"{args.warmup} warm-up + {steps} timed steps; torch threads {torch.get_num_threads()}")
-    header = f"{'px':>4} {'spp':>4} {'tex':>5} | {'ours L1':>9} {'ours L5':>9} {'bare':>9} | " \
-             f"{'L1/bare':>7} {'L5/bare':>7} | {'peak RSS':>8}"
+    print(
+        f"spot ({len(mesh.faces)} faces), {HDRI.name}, prb max_depth 2; "
+        f"{args.warmup} warm-up + {steps} timed steps; torch threads {torch.get_num_threads()}"
+        f"{'; fused torch Adam' if args.fused_adam else ''}"
+    )
+    header = (
+        f"{'px':>4} {'spp':>4} {'tex':>5} | {'ours L1':>9} {'ours L5':>9} {'bare':>9} | "
+        f"{'L1/bare':>7} {'L5/bare':>7} | {'peak RSS':>8}"
+    )
     print(header)
     print("-" * len(header))
     for res, spp, tex in grid:
-        if renderer is None:
-            import mitsuba as mi
-
-            from mitexture.render import init
-
-            mi = init("llvm_ad_rgb", args.threads)
-            mi_env = np.array(mi.Bitmap(str(HDRI)), np.float32)[..., :3]
-            renderer = Renderer(mesh, mi_env, texture_res=tex)
-            dr = renderer.dr
         cam = orbit_camera(30.0, 15.0, framing_distance(1.0, 40.0), width=res)
-        ref_maps = {"albedo": np.full((tex, tex, 3), 0.7, np.float32),
-                    "roughness": np.full((tex, tex, 1), 0.3, np.float32),
-                    "metallic": np.full((tex, tex, 1), 0.1, np.float32)}
+        ref_maps = {
+            "albedo": np.full((tex, tex, 3), 0.7, np.float32),
+            "roughness": np.full((tex, tex, 1), 0.3, np.float32),
+            "metallic": np.full((tex, tex, 1), 0.1, np.float32),
+        }
         ref = renderer.render(ref_maps, cam, spp=16, seed=12345).detach()
-        ms = {}
-        for levels in (1, 5):
-            runner = Ours(renderer, cam, ref, tex, levels, spp)
-            ms[f"L{levels}"] = time_steps(runner, args.warmup, steps, dr)
-            if args.profile:
-                runner.phases = dict.fromkeys(runner.phases, 0.0)
+        runners = {
+            f"L{lv}": Ours(renderer, cam, ref, tex, lv, spp, args.fused_adam) for lv in (1, 5)
+        }
+        runners["bare"] = Bare(mi, dr, mesh, HDRI, cam, ref, tex, spp)
+        ms = time_interleaved(runners, args.warmup, steps, dr)
+        if args.profile:
+            for lv in (1, 5):
+                ours = runners[f"L{lv}"]
                 for i in range(steps):
-                    runner.step(1000 + i, profile=True)
-                print("   ours L%d phases (ms): " % levels + ", ".join(
-                    f"{k} {1000 * v / steps:.1f}" for k, v in runner.phases.items()))
-            del runner
-        bare = Bare(mi, dr, mesh, HDRI, cam, ref, tex, spp)
-        ms["bare"] = time_steps(bare, args.warmup, steps, dr)
-        del bare
+                    ours.step(1000 + i, profile=True)
+                print(
+                    f"   ours L{lv} phases (ms/step): "
+                    + ", ".join(f"{k} {1000 * v / steps:.1f}" for k, v in ours.phases.items())
+                )
+        del runners
         row = (res, spp, tex, ms["L1"], ms["L5"], ms["bare"])
         rows.append(row)
-        print(f"{res:>4} {spp:>4} {tex:>5} | {ms['L1']:>9.1f} {ms['L5']:>9.1f} {ms['bare']:>9.1f} | "
-              f"{ms['L1'] / ms['bare']:>7.2f} {ms['L5'] / ms['bare']:>7.2f} | {peak_rss_mb():>6.0f}MB",
-              flush=True)
+        print(
+            f"{res:>4} {spp:>4} {tex:>5} | {ms['L1']:>9.1f} {ms['L5']:>9.1f} {ms['bare']:>9.1f} | "
+            f"{ms['L1'] / ms['bare']:>7.2f} {ms['L5'] / ms['bare']:>7.2f} | {peak_rss_mb():>6.0f}MB",
+            flush=True,
+        )
     worst = max(max(r[3], r[4]) / r[5] for r in rows)
     print(f"worst ratio ours/bare: {worst:.2f} (goal <= 1.3); peak RSS {peak_rss_mb():.0f} MB")
     return 0

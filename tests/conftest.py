@@ -55,8 +55,10 @@ def gradient_envmap(h: int = 16, w: int = 32) -> np.ndarray:
     """A smooth, clearly non-constant envmap: bright warm sky, dim blue ground, an azimuth ramp."""
     y = np.linspace(1.0, 0.0, h, dtype=np.float32)[:, None, None]
     x = np.linspace(0.0, 1.0, w, dtype=np.float32)[None, :, None]
-    env = 0.2 + 1.5 * y * np.array([1.0, 0.8, 0.6], np.float32) + 0.6 * x * np.array(
-        [0.2, 0.5, 1.0], np.float32
+    env = (
+        0.2
+        + 1.5 * y * np.array([1.0, 0.8, 0.6], np.float32)
+        + 0.6 * x * np.array([0.2, 0.5, 1.0], np.float32)
     )
     return np.ascontiguousarray(env.astype(np.float32))
 

@@ -137,7 +137,9 @@ def test_pyramid_gradient_matches_finite_difference(setup, level):
             param.sub_(step * d)
         return out
 
-    w = aligned_weights(render(r, cam, maps_at(0.2), 512, 99), render(r, cam, maps_at(-0.2), 512, 99), 1)
+    w = aligned_weights(
+        render(r, cam, maps_at(0.2), 512, 99), render(r, cam, maps_at(-0.2), 512, 99), 1
+    )
     tex.zero_grad()
     (r.render(tex.maps(), cam, spp=SPP, seed=SEED) * w).sum().backward()
     ad = float((param.grad * d).sum())
@@ -145,6 +147,8 @@ def test_pyramid_gradient_matches_finite_difference(setup, level):
     h = 0.03
     fd = (loss_value(r, cam, maps_at(h), w) - loss_value(r, cam, maps_at(-h), w)) / (2 * h)
     rel = abs(ad - fd) / abs(fd)
-    print(f"pyramid level {level}: autodiff {ad:.4f} finite difference {fd:.4f} rel. error {rel:.4f}")
+    print(
+        f"pyramid level {level}: autodiff {ad:.4f} finite difference {fd:.4f} rel. error {rel:.4f}"
+    )
     assert abs(fd) > 10.0
     assert rel < 0.08

@@ -138,7 +138,9 @@ def test_set_envmap_padding_matches_mitsuba(sphere):
     env = rng.uniform(0.1, 3.0, (12, 20, 3)).astype(np.float32)
     r.set_envmap(env)
     ours = np.array(r.params["emitter.data"])
-    ref_scene = mi.load_dict({"type": "scene", "emitter": {"type": "envmap", "bitmap": mi.Bitmap(env)}})
+    ref_scene = mi.load_dict(
+        {"type": "scene", "emitter": {"type": "envmap", "bitmap": mi.Bitmap(env)}}
+    )
     theirs = np.array(mi.traverse(ref_scene)["emitter.data"])
     assert ours.shape == theirs.shape == (12, 22, 3)
     np.testing.assert_array_equal(ours, theirs)
@@ -251,8 +253,14 @@ def test_maps_as_numpy_or_plain_tensors(sphere, grad_env):
 
 @pytest.mark.parametrize(
     "name, shape",
-    [("albedo", (8, 8, 1)), ("albedo", (8, 8)), ("albedo", (8, 8, 4)), ("roughness", (8, 8, 3)),
-     ("metallic", (2, 8, 8, 1)), ("metallic", (8,))],
+    [
+        ("albedo", (8, 8, 1)),
+        ("albedo", (8, 8)),
+        ("albedo", (8, 8, 4)),
+        ("roughness", (8, 8, 3)),
+        ("metallic", (2, 8, 8, 1)),
+        ("metallic", (8,)),
+    ],
 )
 def test_wrong_map_shapes_raise(sphere, grad_env, name, shape):
     r = _shared_small_renderer(sphere, grad_env)
@@ -277,3 +285,24 @@ def _shared_small_renderer(sphere, env) -> Renderer:
     if "r" not in _small:
         _small["r"] = Renderer(sphere, env, texture_res=8)
     return _small["r"]
+
+
+def test_envmap_scale_change_reuses_the_compiled_kernels(sphere, grad_env):
+    """A new scale must not be baked into the kernels as a literal (each new value would
+    recompile them, ~1 s per render step)."""
+    import drjit as dr
+
+    r = Renderer(sphere, grad_env, texture_res=8)
+    cam = orbit_camera(10.0, 10.0, DIST, width=16)
+    maps = constant_maps(8)
+    r.render(maps, cam, spp=4, seed=0)
+    r.set_envmap(scale=float(np.random.default_rng().uniform(1.5, 2.5)))  # a never-seen value
+    dr.kernel_history()  # clear
+    dr.set_flag(dr.JitFlag.KernelHistory, True)
+    try:
+        r.render(maps, cam, spp=4, seed=0)
+        history = dr.kernel_history()
+    finally:
+        dr.set_flag(dr.JitFlag.KernelHistory, False)
+    jit = [k for k in history if k.get("type") == dr.KernelType.JIT]
+    assert jit and all(k.get("cache_hit") for k in jit), [k.get("cache_hit") for k in jit]

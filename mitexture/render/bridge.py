@@ -59,6 +59,10 @@ class Renderer:
             if len(hits) != 1:
                 raise RuntimeError(f"expected one texture parameter for {k}, found {hits}")
             self._keys[k] = hits[0]
+        # opaque from the start: a literal scale is baked into the kernels, so every new value
+        # given to set_envmap would recompile them (~1 s each)
+        self.params["emitter.scale"] = dr.opaque(mi.Float, float(envmap_scale))
+        self.params.update()
         self._camera: Camera | None = None
         self._aov_integrator = None
         self._render_fn = self._make_render_fn()
@@ -74,7 +78,7 @@ class Renderer:
                 raise MitextureError(f"envmap must be (H, W, 3), got {env.shape}")
             p["emitter.data"] = mi.TensorXf(pad_envmap(env))
         if scale is not None:
-            p["emitter.scale"] = float(scale)
+            p["emitter.scale"] = self.dr.opaque(mi.Float, float(scale))
         if rotation_deg is not None:
             p["emitter.to_world"] = mi.AffineTransform4f(rotation_y(rotation_deg))
         p.update()

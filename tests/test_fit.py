@@ -1,0 +1,94 @@
+"""The photometric fit on known-answer cases: it must recover the maps it was shown."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from mitexture.config import FitConfig, load_config
+
+DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+
+
+def _fit(views_dir, mesh_path, env_path, out, overrides):
+    from mitexture.pipeline.fit import run_fit
+
+    cfg = load_config(FitConfig, None, overrides)
+    return run_fit(views_dir, mesh_path, env_path, out, cfg, progress=False), cfg
+
+
+@pytest.fixture(scope="module")
+def spot_small(tmp_path_factory):
+    """Spot with its albedo (box-filtered to 128), striped roughness, metallic 0: 12 views."""
+    mesh_path = DATA / "meshes" / "spot" / "spot.obj"
+    if not mesh_path.is_file():
+        pytest.skip("shared data (spot) not available")
+    import torch
+    import torch.nn.functional as F
+
+    from mitexture.assets.envmap import load_envmap, normalize_envmap, save_envmap_exr
+    from mitexture.assets.images import load_image
+    from mitexture.assets.mesh import load_mesh
+    from mitexture.pipeline.synthetic import striped_roughness, write_fit_case
+
+    work = tmp_path_factory.mktemp("spot")
+    mesh = load_mesh(mesh_path)
+    alb = load_image(DATA / "meshes" / "spot" / "spot_texture.png")[..., :3]
+    alb = F.interpolate(torch.from_numpy(alb).permute(2, 0, 1)[None], size=(128, 128),
+                        mode="area")[0].permute(1, 2, 0).numpy()
+    gt = {"albedo": alb, "roughness": striped_roughness(128),
+          "metallic": np.zeros((128, 128, 1), np.float32)}
+    envs = {}
+    for tag, name in (("train", "mud_road_puresky_1k.hdr"), ("test", "studio_small_03_1k.hdr")):
+        envs[tag] = work / f"{tag}.exr"
+        save_envmap_exr(envs[tag], normalize_envmap(load_envmap(DATA / "hdri" / name))[::4, ::4])
+    write_fit_case(work / "views", mesh, gt, load_envmap(envs["train"]), n_views=12, res=96,
+                   spp=32, fmt="exr")
+    return {"work": work, "mesh": mesh, "mesh_path": mesh_path, "gt": gt, "envs": envs}
+
+
+def test_spot_fit_recovers_maps_and_relights(spot_small):
+    from mitexture.assets.envmap import load_envmap
+    from mitexture.pipeline.relight import load_result
+    from mitexture.pipeline.synthetic import relit_psnr
+    from mitexture.render.camera import standard_views
+    from mitexture.texture.bake import bake_texels
+
+    s = spot_small
+    metrics, cfg = _fit(s["work"] / "views", s["mesh_path"], s["envs"]["train"],
+                        s["work"] / "out", ["optim.steps=150", "texture.res=128",
+                                            "texture.levels=4", "render.spp=2"])
+    _, maps, _ = load_result(s["work"] / "out")
+    cams = list(standard_views(s["mesh"].center, s["mesh"].radius, res=64).values())
+    test_env = load_envmap(s["envs"]["test"])
+    grey = {"albedo": np.full((8, 8, 3), 0.5, np.float32),
+            "roughness": np.full((8, 8, 1), 0.5, np.float32),
+            "metallic": np.zeros((8, 8, 1), np.float32)}
+    fit_db = relit_psnr(s["mesh"], s["gt"], maps, test_env, cams, spp=32)
+    grey_db = relit_psnr(s["mesh"], s["gt"], grey, test_env, cams, spp=32)
+    # measured: fit ~25 dB, grey start ~15 dB (12 views of 96 px, 150 steps, 2 spp)
+    assert fit_db > grey_db + 6, (fit_db, grey_db)
+    # the albedo where the mesh has texels is close to the truth
+    cov = bake_texels(s["mesh"], 128).coverage
+    err = np.abs(maps["albedo"] - s["gt"]["albedo"])[cov].mean()
+    assert err < 0.06, err
+    assert metrics["train_psnr_db"] > 24
+
+
+def test_fit_separates_roughness_stripes(spot_small):
+    """Roughness is identifiable: glossy and matte stripes come out ordered the right way."""
+    from mitexture.pipeline.relight import load_result
+    from mitexture.texture.bake import bake_texels
+
+    s = spot_small
+    out = s["work"] / "out"
+    if not (out / "metrics.json").is_file():
+        pytest.skip("needs the fit of the previous test")
+    _, maps, _ = load_result(out)
+    cov = bake_texels(s["mesh"], 128).coverage
+    gt_r = s["gt"]["roughness"][..., 0]
+    fit_r = maps["roughness"][..., 0]
+    lo, hi = fit_r[cov & (gt_r < 0.5)].mean(), fit_r[cov & (gt_r > 0.5)].mean()
+    assert hi - lo > 0.1, (lo, hi)
