@@ -10,9 +10,16 @@ import sys
 
 def _common_run_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", help="YAML preset (see configs/)")
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                   help="override a config key, e.g. --set optim.lr=0.01 (repeatable)")
-    p.add_argument("--resume", action="store_true", help="continue a killed run from its checkpoint")
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a config key, e.g. --set optim.lr=0.01 (repeatable)",
+    )
+    p.add_argument(
+        "--resume", action="store_true", help="continue a killed run from its checkpoint"
+    )
     p.add_argument("--overwrite", action="store_true", help="replace an existing result in --out")
     p.add_argument("--seed", type=int, help="random seed")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -23,7 +30,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="mitexture",
         description="Image-guided, relightable PBR textures (albedo, roughness, metallic) "
-                    "for meshes, on Mitsuba 3.",
+        "for meshes, on Mitsuba 3.",
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
 
@@ -44,8 +51,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("result", help="result folder")
     p.add_argument("--envmap", action="append", required=True, help="envmap (repeatable)")
     g = p.add_mutually_exclusive_group()
-    g.add_argument("--views", type=int, default=None, help="number of views (default: the 4 standard ones)")
-    g.add_argument("--turntable", type=int, default=None, metavar="N", help="also write an N-frame turntable")
+    g.add_argument(
+        "--views", type=int, default=None, help="number of views (default: the 4 standard ones)"
+    )
+    g.add_argument(
+        "--turntable", type=int, default=None, metavar="N", help="also write an N-frame turntable"
+    )
     p.add_argument("--out", help="output folder (default RESULT/relight)")
     p.add_argument("--res", type=int, default=512, help="image size")
     p.add_argument("--spp", type=int, default=64, help="samples per pixel")
@@ -81,15 +92,20 @@ def main(argv: list[str] | None = None) -> int:
         print(f"mitexture: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print("mitexture: interrupted (a run with checkpoints continues with --resume)",
-              file=sys.stderr)
+        print(
+            "mitexture: interrupted (a run with checkpoints continues with --resume)",
+            file=sys.stderr,
+        )
         return 130
     except Exception as exc:  # an unexpected failure: one line unless debugging
         if os.environ.get("MITEXTURE_DEBUG"):
             raise
         msg = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        print(f"mitexture: internal error: {type(exc).__name__}: {msg} "
-              "(set MITEXTURE_DEBUG=1 for a traceback)", file=sys.stderr)
+        print(
+            f"mitexture: internal error: {type(exc).__name__}: {msg} "
+            "(set MITEXTURE_DEBUG=1 for a traceback)",
+            file=sys.stderr,
+        )
         return 1
 
 

@@ -50,11 +50,21 @@ def cmd_fit(args) -> int:
     cfg = fit_config_from_args(args)
     from .pipeline.fit import run_fit
 
-    metrics = run_fit(args.views, args.mesh, args.envmap, args.out, cfg, resume=args.resume,
-                      overwrite=args.overwrite, progress=not args.quiet)
+    metrics = run_fit(
+        args.views,
+        args.mesh,
+        args.envmap,
+        args.out,
+        cfg,
+        resume=args.resume,
+        overwrite=args.overwrite,
+        progress=not args.quiet,
+    )
     t = metrics["timings"]
-    print(f"wrote {args.out}: train PSNR {metrics['train_psnr_db']:.2f} dB, "
-          f"{t['total_s']:.0f} s ({t['ms_per_step']:.0f} ms/step)")
+    print(
+        f"wrote {args.out}: train PSNR {metrics['train_psnr_db']:.2f} dB, "
+        f"{t['total_s']:.0f} s ({t['ms_per_step']:.0f} ms/step)"
+    )
     return 0
 
 
@@ -65,9 +75,17 @@ def cmd_relight(args) -> int:
     _positive_flag("--spp", args.spp)
     _positive_flag("--views", args.views)
     _positive_flag("--turntable", args.turntable)
-    out = relight(args.result, args.envmap, out=args.out, n_views=args.views,
-                  turntable=args.turntable, res=args.res, spp=args.spp, scale=args.scale,
-                  rotation_deg=args.rotation)
+    out = relight(
+        args.result,
+        args.envmap,
+        out=args.out,
+        n_views=args.views,
+        turntable=args.turntable,
+        res=args.res,
+        spp=args.spp,
+        scale=args.scale,
+        rotation_deg=args.rotation,
+    )
     print(f"wrote {out}")
     return 0
 
@@ -101,9 +119,12 @@ def cmd_demo(args) -> int:
     overrides = [f"optim.steps={args.steps}"] if args.steps else []
     cfg = load_config(FitConfig, None, overrides, base=DEMO_FIT)
     res = out / "result"
-    metrics = run_fit(sample["views"], sample["mesh"], sample["envmap"], res, cfg,
-                      progress=not args.quiet)
+    metrics = run_fit(
+        sample["views"], sample["mesh"], sample["envmap"], res, cfg, progress=not args.quiet
+    )
     relit = relight(res, [sample["envmap"]], rotation_deg=120.0, res=256, spp=32)
-    print(f"demo done: {res} (train PSNR {metrics['train_psnr_db']:.2f} dB); "
-          f"relit under a rotated sky: {relit}")
+    print(
+        f"demo done: {res} (train PSNR {metrics['train_psnr_db']:.2f} dB); "
+        f"relit under a rotated sky: {relit}"
+    )
     return 0

@@ -28,7 +28,7 @@ class RenderConfig:
     """How renders are made during optimisation."""
 
     res: int = 256
-    """Render resolution in pixels (square images; fit uses the views' own size)."""
+    """Render width in pixels; fit resamples its views to it (aspect ratio kept)."""
     spp: int = 4
     """Samples per pixel of each optimisation render."""
     max_depth: int = 2
@@ -45,7 +45,9 @@ class RenderConfig:
         if self.max_depth < 2:
             raise MitextureError("render.max_depth must be >= 2 (2 = direct lighting)")
         if self.rfilter not in ("box", "gaussian", "tent"):
-            raise MitextureError(f"render.rfilter must be box, gaussian or tent, not {self.rfilter!r}")
+            raise MitextureError(
+                f"render.rfilter must be box, gaussian or tent, not {self.rfilter!r}"
+            )
 
 
 @dataclass
@@ -107,8 +109,9 @@ class OptimConfig:
     """Adam learning rate (on every level of the texture pyramid)."""
     lr_final: float = 0.003
     """Learning rate reached at the last step (cosine decay)."""
-    loss: str = "l1"
-    """Photometric loss on sRGB-encoded, coverage-premultiplied colours: l1 or l2."""
+    loss: str = "srgb_mse"
+    """Photometric loss on coverage-premultiplied colours: srgb_mse (squared error weighted by
+    the sRGB slope at the photo; unbiased under render noise), or l1 / l2 on sRGB values."""
     tv_roughness: float = 0.01
     """Total-variation smoothness weight on roughness."""
     tv_metallic: float = 0.01
@@ -120,8 +123,8 @@ class OptimConfig:
         _positive(self, "steps", "batch", "checkpoint_every")
         if not (self.lr > 0 and self.lr_final > 0):
             raise MitextureError("optim.lr and optim.lr_final must be > 0")
-        if self.loss not in ("l1", "l2"):
-            raise MitextureError(f"optim.loss must be l1 or l2, not {self.loss!r}")
+        if self.loss not in ("srgb_mse", "l1", "l2"):
+            raise MitextureError(f"optim.loss must be srgb_mse, l1 or l2, not {self.loss!r}")
         if self.tv_roughness < 0 or self.tv_metallic < 0:
             raise MitextureError("optim.tv_* weights must be >= 0")
 
@@ -151,8 +154,12 @@ def _positive(obj, *names: str) -> None:
             raise MitextureError(f"{section}.{n} must be > 0, got {getattr(obj, n)}")
 
 
-_SECTION = {RenderConfig: "render", TextureConfig: "texture", EnvmapConfig: "envmap",
-            OptimConfig: "optim"}
+_SECTION = {
+    RenderConfig: "render",
+    TextureConfig: "texture",
+    EnvmapConfig: "envmap",
+    OptimConfig: "optim",
+}
 
 
 # --------------------------------------------------------------------------- (de)serialisation
@@ -284,7 +291,9 @@ def load_config(
         try:
             loaded = yaml.safe_load(p.read_text()) or {}
         except yaml.YAMLError as exc:
-            raise MitextureError(f"config file {p} is not valid YAML: {str(exc).splitlines()[0]}") from None
+            raise MitextureError(
+                f"config file {p} is not valid YAML: {str(exc).splitlines()[0]}"
+            ) from None
         if not isinstance(loaded, dict):
             raise MitextureError(f"config file {p} must hold a mapping")
         from_dict(cls, loaded)  # reject unknown keys with their full names
@@ -334,7 +343,7 @@ def _attribute_docstrings(cls: type) -> dict[str, str]:
         return {}
     body = tree.body[0].body
     docs = {}
-    for node, nxt in zip(body, body[1:]):
+    for node, nxt in zip(body, body[1:], strict=False):
         if (
             isinstance(node, ast.AnnAssign)
             and isinstance(node.target, ast.Name)

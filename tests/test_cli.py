@@ -23,13 +23,25 @@ def sample(tmp_path_factory):
     """A tiny demo sample: 3 views of 32 px of the procedural vase, with its mesh and sky."""
     from mitexture.demo import write_sample
 
-    return write_sample(tmp_path_factory.mktemp("sample"), n_views=3, res=32, texture_res=32,
-                        spp=8, sky_width=32)
+    return write_sample(
+        tmp_path_factory.mktemp("sample"), n_views=3, res=32, texture_res=32, spp=8, sky_width=32
+    )
 
 
 def fit_args(sample, out, *extra):
-    return ["fit", "--views", str(sample["views"]), "--mesh", str(sample["mesh"]),
-            "--envmap", str(sample["envmap"]), "--out", str(out), *FAST, *extra]
+    return [
+        "fit",
+        "--views",
+        str(sample["views"]),
+        "--mesh",
+        str(sample["mesh"]),
+        "--envmap",
+        str(sample["envmap"]),
+        "--out",
+        str(out),
+        *FAST,
+        *extra,
+    ]
 
 
 def run_cli(args, capsys):
@@ -40,15 +52,24 @@ def run_cli(args, capsys):
 
 def test_help_is_fast():
     t0 = time.perf_counter()
-    r = subprocess.run([sys.executable, "-m", "mitexture", "--help"], capture_output=True,
-                       text=True)
+    r = subprocess.run(
+        [sys.executable, "-m", "mitexture", "--help"], capture_output=True, text=True
+    )
     dt = time.perf_counter() - t0
     assert r.returncode == 0 and "fit" in r.stdout and "relight" in r.stdout
     assert dt < 3.0, f"--help took {dt:.2f} s"
     # importing the package must not pull in the heavy libraries
-    r = subprocess.run([sys.executable, "-c", "import sys, mitexture, mitexture.cli; "
-                        "print(sorted(m for m in ('torch', 'mitsuba', 'drjit', 'trimesh') "
-                        "if m in sys.modules))"], capture_output=True, text=True)
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-c",
+            "import sys, mitexture, mitexture.cli; "
+            "print(sorted(m for m in ('torch', 'mitsuba', 'drjit', 'trimesh') "
+            "if m in sys.modules))",
+        ],
+        capture_output=True,
+        text=True,
+    )
     assert r.stdout.strip() == "[]"
 
 
@@ -108,8 +129,9 @@ BAD = {
 def test_bad_input_one_line_no_result(sample, tmp_path, capsys, what):
     views, mesh, env = _break(sample, tmp_path, what)
     out = tmp_path / "out"
-    code, err = run_cli(["fit", "--views", views, "--mesh", mesh, "--envmap", env, "--out", out,
-                         *FAST], capsys)
+    code, err = run_cli(
+        ["fit", "--views", views, "--mesh", mesh, "--envmap", env, "--out", out, *FAST], capsys
+    )
     assert code != 0
     lines = [ln for ln in err.strip().splitlines() if ln.strip()]
     assert len(lines) == 1 and lines[0].startswith("mitexture: error:"), err
@@ -118,8 +140,16 @@ def test_bad_input_one_line_no_result(sample, tmp_path, capsys, what):
     assert not out.exists(), "a failed run must not leave a result folder"
 
 
-@pytest.mark.parametrize("flag", [["--steps", "0"], ["--res", "-3"], ["--texture-res", "0"],
-                                  ["--set", "optim.nosuch=1"], ["--spp", "0"]])
+@pytest.mark.parametrize(
+    "flag",
+    [
+        ["--steps", "0"],
+        ["--res", "-3"],
+        ["--texture-res", "0"],
+        ["--set", "optim.nosuch=1"],
+        ["--spp", "0"],
+    ],
+)
 def test_bad_numbers_and_keys(sample, tmp_path, capsys, flag):
     out = tmp_path / "out"
     code, err = run_cli(fit_args(sample, out, *flag), capsys)
@@ -131,10 +161,21 @@ def test_fit_end_to_end_then_refuse_overwrite_resume_export_relight(sample, tmp_
     out = tmp_path / "res"
     code, err = run_cli(fit_args(sample, out), capsys)
     assert code == 0, err
-    for rel in ["config.yaml", "metrics.json", "model.glb", "model.obj", "model.mtl",
-                "scene.xml", "textures/albedo.png", "textures/roughness.png",
-                "textures/metallic.png", "textures/albedo.exr", "renders/left_front.png",
-                "renders/right_back.png", "checkpoints/state.pt"]:
+    for rel in [
+        "config.yaml",
+        "metrics.json",
+        "model.glb",
+        "model.obj",
+        "model.mtl",
+        "scene.xml",
+        "textures/albedo.png",
+        "textures/roughness.png",
+        "textures/metallic.png",
+        "textures/albedo.exr",
+        "renders/left_front.png",
+        "renders/right_back.png",
+        "checkpoints/state.pt",
+    ]:
         assert (out / rel).is_file(), rel
     m = json.loads((out / "metrics.json").read_text())
     assert m["timings"]["steps"] == 6 and np.isfinite(m["final_loss"])
@@ -154,8 +195,23 @@ def test_fit_end_to_end_then_refuse_overwrite_resume_export_relight(sample, tmp_
     assert geom.visual.material.baseColorTexture.size == (16, 16)
 
     # relight under the same sky rotated, with a contact sheet
-    code, err = run_cli(["relight", out, "--envmap", sample["envmap"], "--res", "24", "--spp",
-                         "2", "--out", tmp_path / "relit", "--turntable", "3"], capsys)
+    code, err = run_cli(
+        [
+            "relight",
+            out,
+            "--envmap",
+            sample["envmap"],
+            "--res",
+            "24",
+            "--spp",
+            "2",
+            "--out",
+            tmp_path / "relit",
+            "--turntable",
+            "3",
+        ],
+        capsys,
+    )
     assert code == 0, err
     assert (tmp_path / "relit" / "contact_sheet.png").is_file()
     assert (tmp_path / "relit" / "turntable.gif").is_file()
@@ -188,8 +244,22 @@ def test_resume_continues_a_killed_run(sample, tmp_path, capsys):
     assert not (out / "metrics.json").exists(), "a killed run must not look complete"
     state = torch.load(out / "checkpoints" / "state.pt", weights_only=False)
     assert state["step"] == 3
-    code, err = run_cli(["fit", "--views", sample["views"], "--mesh", sample["mesh"], "--envmap",
-                         sample["envmap"], "--out", out, "--resume", "--quiet"], capsys)
+    code, err = run_cli(
+        [
+            "fit",
+            "--views",
+            sample["views"],
+            "--mesh",
+            sample["mesh"],
+            "--envmap",
+            sample["envmap"],
+            "--out",
+            out,
+            "--resume",
+            "--quiet",
+        ],
+        capsys,
+    )
     assert code == 0, err
     m = json.loads((out / "metrics.json").read_text())
     assert m["timings"]["steps"] == 9  # 3 before the kill + 6 after, none repeated

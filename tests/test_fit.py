@@ -36,16 +36,23 @@ def spot_small(tmp_path_factory):
     work = tmp_path_factory.mktemp("spot")
     mesh = load_mesh(mesh_path)
     alb = load_image(DATA / "meshes" / "spot" / "spot_texture.png")[..., :3]
-    alb = F.interpolate(torch.from_numpy(alb).permute(2, 0, 1)[None], size=(128, 128),
-                        mode="area")[0].permute(1, 2, 0).numpy()
-    gt = {"albedo": alb, "roughness": striped_roughness(128),
-          "metallic": np.zeros((128, 128, 1), np.float32)}
+    alb = (
+        F.interpolate(torch.from_numpy(alb).permute(2, 0, 1)[None], size=(128, 128), mode="area")[0]
+        .permute(1, 2, 0)
+        .numpy()
+    )
+    gt = {
+        "albedo": alb,
+        "roughness": striped_roughness(128),
+        "metallic": np.zeros((128, 128, 1), np.float32),
+    }
     envs = {}
     for tag, name in (("train", "mud_road_puresky_1k.hdr"), ("test", "studio_small_03_1k.hdr")):
         envs[tag] = work / f"{tag}.exr"
         save_envmap_exr(envs[tag], normalize_envmap(load_envmap(DATA / "hdri" / name))[::4, ::4])
-    write_fit_case(work / "views", mesh, gt, load_envmap(envs["train"]), n_views=12, res=96,
-                   spp=32, fmt="exr")
+    write_fit_case(
+        work / "views", mesh, gt, load_envmap(envs["train"]), n_views=12, res=96, spp=32, fmt="exr"
+    )
     return {"work": work, "mesh": mesh, "mesh_path": mesh_path, "gt": gt, "envs": envs}
 
 
@@ -57,15 +64,21 @@ def test_spot_fit_recovers_maps_and_relights(spot_small):
     from mitexture.texture.bake import bake_texels
 
     s = spot_small
-    metrics, cfg = _fit(s["work"] / "views", s["mesh_path"], s["envs"]["train"],
-                        s["work"] / "out", ["optim.steps=150", "texture.res=128",
-                                            "texture.levels=4", "render.spp=2"])
+    metrics, cfg = _fit(
+        s["work"] / "views",
+        s["mesh_path"],
+        s["envs"]["train"],
+        s["work"] / "out",
+        ["optim.steps=150", "texture.res=128", "texture.levels=4", "render.spp=2"],
+    )
     _, maps, _ = load_result(s["work"] / "out")
     cams = list(standard_views(s["mesh"].center, s["mesh"].radius, res=64).values())
     test_env = load_envmap(s["envs"]["test"])
-    grey = {"albedo": np.full((8, 8, 3), 0.5, np.float32),
-            "roughness": np.full((8, 8, 1), 0.5, np.float32),
-            "metallic": np.zeros((8, 8, 1), np.float32)}
+    grey = {
+        "albedo": np.full((8, 8, 3), 0.5, np.float32),
+        "roughness": np.full((8, 8, 1), 0.5, np.float32),
+        "metallic": np.zeros((8, 8, 1), np.float32),
+    }
     fit_db = relit_psnr(s["mesh"], s["gt"], maps, test_env, cams, spp=32)
     grey_db = relit_psnr(s["mesh"], s["gt"], grey, test_env, cams, spp=32)
     # measured: fit ~25 dB, grey start ~15 dB (12 views of 96 px, 150 steps, 2 spp)

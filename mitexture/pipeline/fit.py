@@ -42,18 +42,38 @@ class Timings:
         }
 
 
-def photometric_loss(render, target, kind: str = "l1"):
-    """Loss between premultiplied linear RGB images, in sRGB space, over the union mask.
+def srgb_slope(x, floor: float = 0.02):
+    """d sRGB(x) / dx at ``max(x, floor)``: how much a linear error shows once encoded."""
+    import torch
+
+    x = torch.clamp(x, min=floor)
+    return torch.where(x <= 0.0031308, torch.full_like(x, 12.92),
+                       (1.055 / 2.4) * torch.pow(x, 1.0 / 2.4 - 1.0))
+
+
+def photometric_loss(render, target, kind: str = "srgb_mse"):
+    """Loss between premultiplied linear RGB images over the union of their masks.
 
     ``render``/``target``: (H, W, 4) linear, RGB premultiplied by A.
+
+    * ``srgb_mse`` (default): squared linear error weighted by the sRGB slope at the target,
+      i.e. the sRGB-space MSE to first order. Unlike a loss on sRGB-encoded renders, or an L1,
+      its gradient is unbiased under Monte Carlo noise (the render enters linearly and
+      Mitsuba decorrelates the primal and adjoint samples), so a few spp per step converge
+      to the right maps instead of brighter, rougher ones.
+    * ``l1``, ``l2``: on sRGB-encoded values (biased by render noise; for comparison).
     """
     import torch
 
     from ..assets.images import linear_to_srgb_torch
 
     mask = ((render[..., 3:4].detach() > 0) | (target[..., 3:4] > 0)).float()
-    diff = linear_to_srgb_torch(render[..., :3]) - linear_to_srgb_torch(target[..., :3])
-    err = diff.abs() if kind == "l1" else diff.square()
+    if kind == "srgb_mse":
+        w = srgb_slope(target[..., :3])
+        err = (w * (render[..., :3] - target[..., :3])).square()
+    else:
+        diff = linear_to_srgb_torch(render[..., :3]) - linear_to_srgb_torch(target[..., :3])
+        err = diff.abs() if kind == "l1" else diff.square()
     return (err * mask).sum() / torch.clamp(mask.sum() * 3, min=1.0)
 
 
@@ -74,6 +94,26 @@ def premultiplied_targets(images: np.ndarray):
     return t
 
 
+def resample_targets(targets, width: int):
+    """Resize (N, H, W, 4) premultiplied images to ``width`` pixels wide (aspect kept).
+
+    Area averaging when shrinking is exact for premultiplied colour and coverage, so the
+    targets stay comparable to box-filtered renders.
+    """
+    import torch.nn.functional as F
+
+    n, h, w, _ = targets.shape
+    if w == width:
+        return targets
+    height = max(1, round(h * width / w))
+    x = targets.permute(0, 3, 1, 2)
+    if width < w:
+        x = F.interpolate(x, size=(height, width), mode="area")
+    else:
+        x = F.interpolate(x, size=(height, width), mode="bilinear", align_corners=False)
+    return x.permute(0, 2, 3, 1).contiguous()
+
+
 def make_texture(cfg: FitConfig, device: str = "cpu"):
     """The texture parameterisation named by ``cfg.texture``."""
     from ..texture.bitmap import BitmapTexture
@@ -90,15 +130,34 @@ def make_texture(cfg: FitConfig, device: str = "cpu"):
     )
 
 
-def fit_textures(renderer, cameras, targets, cfg: FitConfig, *, texture=None, optimizer=None,
-                 start_step: int = 0, on_checkpoint=None, progress: bool = True,
-                 timings: Timings | None = None):
+def make_optimizer(texture, lr: float):
+    """Adam over the texture parameters; the fused kernel is ~5x faster on big maps."""
+    import torch
+
+    try:
+        return torch.optim.Adam(texture.parameters(), lr=lr, betas=(0.9, 0.99), fused=True)
+    except (RuntimeError, TypeError):  # devices/builds without a fused Adam
+        return torch.optim.Adam(texture.parameters(), lr=lr, betas=(0.9, 0.99))
+
+
+def fit_textures(
+    renderer,
+    cameras,
+    targets,
+    cfg: FitConfig,
+    *,
+    texture=None,
+    optimizer=None,
+    start_step: int = 0,
+    on_checkpoint=None,
+    progress: bool = True,
+    timings: Timings | None = None,
+):
     """Run the photometric optimisation; returns (texture, optimizer, last loss, timings).
 
     ``on_checkpoint(step, texture, optimizer)`` is called every ``optim.checkpoint_every``
     steps and at the end.
     """
-    import torch
     from tqdm import tqdm
 
     from ..texture.bitmap import total_variation
@@ -106,16 +165,24 @@ def fit_textures(renderer, cameras, targets, cfg: FitConfig, *, texture=None, op
     oc = cfg.optim
     texture = texture if texture is not None else make_texture(cfg, renderer.device)
     if optimizer is None:
-        optimizer = torch.optim.Adam(texture.parameters(), lr=oc.lr, betas=(0.9, 0.99), eps=1e-8)
+        optimizer = make_optimizer(texture, oc.lr)
     timings = timings or Timings()
     n = len(cameras)
     # the view order is a function of (seed, step) so a resumed run continues identically
     order_rng = np.random.default_rng(cfg.seed)
-    order = np.concatenate([order_rng.permutation(n) for _ in range(
-        math.ceil(oc.steps * oc.batch / n) + 1)])
+    order = np.concatenate(
+        [order_rng.permutation(n) for _ in range(math.ceil(oc.steps * oc.batch / n) + 1)]
+    )
     loss_val = float("nan")
-    bar = tqdm(range(start_step, oc.steps), initial=start_step, total=oc.steps,
-               disable=not progress, desc="fit", unit="step", dynamic_ncols=True)
+    bar = tqdm(
+        range(start_step, oc.steps),
+        initial=start_step,
+        total=oc.steps,
+        disable=not progress,
+        desc="fit",
+        unit="step",
+        dynamic_ncols=True,
+    )
     ema = None
     for step in bar:
         for g in optimizer.param_groups:
@@ -126,8 +193,12 @@ def fit_textures(renderer, cameras, targets, cfg: FitConfig, *, texture=None, op
             i = int(order[step * oc.batch + b])
             t0 = time.perf_counter()
             maps = texture.maps()
-            img = renderer.render(maps, cameras[i], spp=cfg.render.spp,
-                                  seed=(cfg.seed * 1_000_003 + step * oc.batch + b))
+            img = renderer.render(
+                maps,
+                cameras[i],
+                spp=cfg.render.spp,
+                seed=(cfg.seed * 1_000_003 + step * oc.batch + b),
+            )
             loss = photometric_loss(img, targets[i], oc.loss)
             if oc.tv_roughness > 0:
                 loss = loss + oc.tv_roughness * total_variation(maps["roughness"])
@@ -207,20 +278,31 @@ def run_fit(
         ckpt_dir.mkdir(parents=True, exist_ok=True)
         save_config(cfg, ckpt_dir / "config.yaml")
         R.save_mesh(ckpt_dir / "mesh.npz", mesh)
-        R.atomic_write_json(ckpt_dir / "run.json", {
-            "command": "fit", "views": str(Path(views_dir).resolve()),
-            "mesh": str(Path(mesh_path).resolve()), "envmap": str(Path(envmap_path).resolve()),
-        })
-        renderer = Renderer(
-            mesh, envmap, texture_res=cfg.texture.res, envmap_scale=cfg.envmap.scale,
-            envmap_rotation_deg=cfg.envmap.rotation_deg, max_depth=cfg.render.max_depth,
-            variant=cfg.render.variant, threads=cfg.render.threads, rfilter=cfg.render.rfilter,
+        R.atomic_write_json(
+            ckpt_dir / "run.json",
+            {
+                "command": "fit",
+                "views": str(Path(views_dir).resolve()),
+                "mesh": str(Path(mesh_path).resolve()),
+                "envmap": str(Path(envmap_path).resolve()),
+            },
         )
-        h, w = views.images.shape[1:3]
+        renderer = Renderer(
+            mesh,
+            envmap,
+            texture_res=cfg.texture.res,
+            envmap_scale=cfg.envmap.scale,
+            envmap_rotation_deg=cfg.envmap.rotation_deg,
+            max_depth=cfg.render.max_depth,
+            variant=cfg.render.variant,
+            threads=cfg.render.threads,
+            rfilter=cfg.render.rfilter,
+        )
+        targets = resample_targets(premultiplied_targets(views.images), cfg.render.res)
+        h, w = targets.shape[1:3]
         cameras = [Camera(m, views.fov_x_deg, w, h) for m in views.to_world]
-        targets = premultiplied_targets(views.images)
         texture = make_texture(cfg, renderer.device)
-        optimizer = torch.optim.Adam(texture.parameters(), lr=cfg.optim.lr, betas=(0.9, 0.99))
+        optimizer = make_optimizer(texture, cfg.optim.lr)
         start, timings = 0, Timings()
         if resume:
             state = torch.load(ckpt_dir / "state.pt", weights_only=False)
@@ -230,16 +312,32 @@ def run_fit(
             timings = Timings(**state.get("timings", {}))
 
         def checkpoint(step, tex, opt):
-            R.save_torch(ckpt_dir / "state.pt", {
-                "step": step, "texture": tex.state_dict(), "optimizer": opt.state_dict(),
-                "timings": {k: getattr(timings, k) for k in ("render", "backward", "optimizer", "steps")},
-                "config": to_dict(cfg),
-            })
+            R.save_torch(
+                ckpt_dir / "state.pt",
+                {
+                    "step": step,
+                    "texture": tex.state_dict(),
+                    "optimizer": opt.state_dict(),
+                    "timings": {
+                        k: getattr(timings, k) for k in ("render", "backward", "optimizer", "steps")
+                    },
+                    "config": to_dict(cfg),
+                },
+            )
 
         t_opt = time.perf_counter()
         texture, optimizer, loss, timings = fit_textures(
-            renderer, cameras, targets, cfg, texture=texture, optimizer=optimizer,
-            start_step=start, on_checkpoint=checkpoint, progress=progress, timings=timings)
+            renderer,
+            cameras,
+            targets,
+            cfg,
+            texture=texture,
+            optimizer=optimizer,
+            start_step=start,
+            on_checkpoint=checkpoint,
+            progress=progress,
+            timings=timings,
+        )
         t_opt = time.perf_counter() - t_opt
 
         maps = texture.maps_numpy()
@@ -255,8 +353,9 @@ def run_fit(
             "train_psnr_db": float(np.mean(train_psnr)),
             "timings": {"load_s": t_load, "optimize_s": t_opt, **timings.as_dict()},
         }
-        finalize_result(out, renderer, mesh, maps, cfg, metrics, envmap_path=envmap_path,
-                        t_start=t_start)
+        finalize_result(
+            out, renderer, mesh, maps, cfg, metrics, envmap_path=envmap_path, t_start=t_start
+        )
         return metrics
     except BaseException:
         # keep resumable state; remove a folder that holds nothing of value
@@ -277,8 +376,9 @@ def psnr_foreground(render: np.ndarray, target: np.ndarray) -> float:
     return psnr(a, b, mask)
 
 
-def finalize_result(out: Path, renderer, mesh, maps: dict, cfg, metrics: dict, *,
-                    envmap_path, t_start: float) -> None:
+def finalize_result(
+    out: Path, renderer, mesh, maps: dict, cfg, metrics: dict, *, envmap_path, t_start: float
+) -> None:
     """Write textures, exports, standard renders, config and (last) metrics.json."""
     from ..export import export_all
     from ..render.camera import standard_views
@@ -286,8 +386,14 @@ def finalize_result(out: Path, renderer, mesh, maps: dict, cfg, metrics: dict, *
     from .render_io import save_render_png
 
     t0 = time.perf_counter()
-    export_all(out, mesh, maps, envmap_path=str(Path(envmap_path).resolve()),
-               envmap_scale=cfg.envmap.scale, dilate_coverage=chart_mask(mesh, cfg.texture.res))
+    export_all(
+        out,
+        mesh,
+        maps,
+        envmap_path=str(Path(envmap_path).resolve()),
+        envmap_scale=cfg.envmap.scale,
+        dilate_coverage=chart_mask(mesh, cfg.texture.res),
+    )
     (out / "renders").mkdir(exist_ok=True)
     for name, cam in standard_views(mesh.center, mesh.radius, res=512).items():
         img = renderer.render(maps, cam, spp=64, seed=1).numpy()

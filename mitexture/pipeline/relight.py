@@ -54,10 +54,15 @@ def maps_from_checkpoint(result: Path, texture_res: int | None = None) -> dict:
         if texture_res and texture_res != packed.shape[-1]:
             mode = "area" if texture_res < packed.shape[-1] else "bilinear"
             kw = {} if mode == "area" else {"align_corners": False}
-            packed = F.interpolate(packed[None], size=(texture_res, texture_res), mode=mode, **kw)[0]
+            packed = F.interpolate(packed[None], size=(texture_res, texture_res), mode=mode, **kw)[
+                0
+            ]
         p = packed.permute(1, 2, 0).numpy().astype(np.float32)
-    return {"albedo": p[..., :3].copy(), "roughness": p[..., 3:4].copy(),
-            "metallic": p[..., 4:5].copy()}
+    return {
+        "albedo": p[..., :3].copy(),
+        "roughness": p[..., 3:4].copy(),
+        "metallic": p[..., 4:5].copy(),
+    }
 
 
 def relight(
@@ -90,8 +95,12 @@ def relight(
     r = Renderer(mesh, envs[0][1], texture_res=maps["albedo"].shape[:2], max_depth=max_depth)
     if n_views:
         dist = framing_distance(mesh.radius, 40.0)
-        views = {f"view_{i:02d}": orbit_camera(360.0 * i / n_views - 45.0, 15.0, dist,
-                                              mesh.center, 40.0, res) for i in range(n_views)}
+        views = {
+            f"view_{i:02d}": orbit_camera(
+                360.0 * i / n_views - 45.0, 15.0, dist, mesh.center, 40.0, res
+            )
+            for i in range(n_views)
+        }
     else:
         views = standard_views(mesh.center, mesh.radius, res=res)
     rows = []
@@ -118,8 +127,13 @@ def relight(
             cam = orbit_camera(360.0 * i / turntable, 15.0, dist, mesh.center, 40.0, res)
             img = to_display(r.render(maps, cam, spp=max(4, spp // 4), seed=i).numpy())
             frames.append(Image.fromarray((np.clip(img, 0, 1) * 255 + 0.5).astype(np.uint8)))
-        frames[0].save(out / "turntable.gif", save_all=True, append_images=frames[1:],
-                       duration=max(20, 4000 // turntable), loop=0)
+        frames[0].save(
+            out / "turntable.gif",
+            save_all=True,
+            append_images=frames[1:],
+            duration=max(20, 4000 // turntable),
+            loop=0,
+        )
     return out
 
 
@@ -143,6 +157,12 @@ def export_result(result: str | Path, *, fmt: str = "all", texture_res: int | No
     if (result / "config.yaml").is_file():
         cfg = yaml.safe_load((result / "config.yaml").read_text()) or {}
     formats = ("glb", "obj", "mitsuba") if fmt == "all" else (fmt,)
-    return export_all(result, mesh, maps, envmap_path=run.get("envmap"),
-                      envmap_scale=float(cfg.get("envmap", {}).get("scale", 1.0)),
-                      formats=formats, dilate_coverage=chart_mask(mesh, res))
+    return export_all(
+        result,
+        mesh,
+        maps,
+        envmap_path=run.get("envmap"),
+        envmap_scale=float(cfg.get("envmap", {}).get("scale", 1.0)),
+        formats=formats,
+        dilate_coverage=chart_mask(mesh, res),
+    )

@@ -41,5 +41,5 @@ def contact_sheet(rows: list[list[np.ndarray]], pad: int = 4) -> np.ndarray:
     for i, r in enumerate(rows):
         for j, im in enumerate(r):
             y, x = pad + i * (h + pad), pad + j * (w + pad)
-            sheet[y:y + h, x:x + w] = im[..., :3]
+            sheet[y : y + h, x : x + w] = im[..., :3]
     return sheet

@@ -89,8 +89,15 @@ def save_mesh(path: Path, mesh: MeshData) -> None:
     import io
 
     buf = io.BytesIO()
-    np.savez(buf, vertices=mesh.vertices, faces=mesh.faces, uv=mesh.uv, normals=mesh.normals,
-             source=np.array(mesh.source), key=np.array(mesh.key))
+    np.savez(
+        buf,
+        vertices=mesh.vertices,
+        faces=mesh.faces,
+        uv=mesh.uv,
+        normals=mesh.normals,
+        source=np.array(mesh.source),
+        key=np.array(mesh.key),
+    )
     atomic_write_bytes(path, buf.getvalue())
 
 
@@ -99,5 +106,6 @@ def load_mesh_npz(path: Path) -> MeshData:
     if not Path(path).is_file():
         raise MitextureError(f"result has no mesh state: {path} missing")
     d = np.load(path)
-    return MeshData(d["vertices"], d["faces"], d["uv"], d["normals"], str(d["source"]),
-                    str(d["key"]))
+    return MeshData(
+        d["vertices"], d["faces"], d["uv"], d["normals"], str(d["source"]), str(d["key"])
+    )

@@ -13,8 +13,17 @@ import numpy as np
 from ..assets import MeshData
 
 
-def fibonacci_views(n: int, center, radius: float, *, res: int = 256, fov_deg: float = 40.0,
-                    elevation_range=(-20.0, 60.0), seed: int = 0, margin: float = 1.1):
+def fibonacci_views(
+    n: int,
+    center,
+    radius: float,
+    *,
+    res: int = 256,
+    fov_deg: float = 40.0,
+    elevation_range=(-20.0, 60.0),
+    seed: int = 0,
+    margin: float = 1.1,
+):
     """``n`` cameras spread evenly in azimuth (golden angle) and elevation around the mesh."""
     from ..render.camera import framing_distance, orbit_camera
 
@@ -51,9 +60,19 @@ def render_views(renderer, maps: dict, cameras, *, spp: int = 64, seed: int = 12
     return np.stack(out).astype(np.float32)
 
 
-def write_fit_case(folder: Path, mesh: MeshData, maps: dict, envmap: np.ndarray, *,
-                   n_views: int = 24, res: int = 256, spp: int = 64, seed: int = 0,
-                   max_depth: int = 2, fmt: str = "exr") -> Path:
+def write_fit_case(
+    folder: Path,
+    mesh: MeshData,
+    maps: dict,
+    envmap: np.ndarray,
+    *,
+    n_views: int = 24,
+    res: int = 256,
+    spp: int = 64,
+    seed: int = 0,
+    max_depth: int = 2,
+    fmt: str = "exr",
+) -> Path:
     """Render ``n_views`` calibrated views of ``mesh`` with ``maps`` into ``folder``."""
     from ..assets.views import save_views
     from ..render.bridge import Renderer
@@ -66,8 +85,16 @@ def write_fit_case(folder: Path, mesh: MeshData, maps: dict, envmap: np.ndarray,
     return Path(folder)
 
 
-def relit_psnr(mesh: MeshData, gt_maps: dict, maps: dict, envmap: np.ndarray, cameras, *,
-               spp: int = 64, max_depth: int = 2) -> float:
+def relit_psnr(
+    mesh: MeshData,
+    gt_maps: dict,
+    maps: dict,
+    envmap: np.ndarray,
+    cameras,
+    *,
+    spp: int = 64,
+    max_depth: int = 2,
+) -> float:
     """Foreground sRGB PSNR between renders of ``maps`` and ``gt_maps`` under ``envmap``.
 
     The two are rendered with different seeds, so Monte Carlo noise counts against the
@@ -81,7 +108,7 @@ def relit_psnr(mesh: MeshData, gt_maps: dict, maps: dict, envmap: np.ndarray, ca
     fit_r = Renderer(mesh, envmap, texture_res=maps["albedo"].shape[:2], max_depth=max_depth)
     fit = render_views(fit_r, maps, cameras, spp=spp, seed=2000)
     vals = []
-    for a, b in zip(fit, gt):
+    for a, b in zip(fit, gt, strict=False):
         a = a.copy()
         b = b.copy()
         a[..., :3] *= a[..., 3:4]

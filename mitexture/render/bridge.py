@@ -68,8 +68,12 @@ class Renderer:
         self._render_fn = self._make_render_fn()
 
     # -- scene state --------------------------------------------------------------------------
-    def set_envmap(self, envmap: np.ndarray | None = None, scale: float | None = None,
-                   rotation_deg: float | None = None) -> None:
+    def set_envmap(
+        self,
+        envmap: np.ndarray | None = None,
+        scale: float | None = None,
+        rotation_deg: float | None = None,
+    ) -> None:
         """Swap the envmap image, its scale or its rotation about +Y, without a rebuild."""
         mi, p = self.mi, self.params
         if envmap is not None:
@@ -155,8 +159,13 @@ class Renderer:
             )
         self.set_camera(camera)
         with dr.suspend_grad():
-            img = mi.render(self.scene, self.params, integrator=self._aov_integrator,
-                            spp=int(spp), seed=int(seed))
+            img = mi.render(
+                self.scene,
+                self.params,
+                integrator=self._aov_integrator,
+                spp=int(spp),
+                seed=int(seed),
+            )
         a = np.array(img, dtype=np.float32)
         mask = np.clip(a[..., 3], 0.0, 1.0)
         safe = np.maximum(mask, 1e-6)[..., None]

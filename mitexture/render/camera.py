@@ -70,7 +70,12 @@ def framing_distance(radius: float, fov_deg: float, margin: float = 1.1) -> floa
     return margin * radius / np.sin(np.radians(fov_deg) / 2)
 
 
-STANDARD_VIEWS = {"left_front": -45.0, "right_front": 45.0, "left_back": -135.0, "right_back": 135.0}
+STANDARD_VIEWS = {
+    "left_front": -45.0,
+    "right_front": 45.0,
+    "left_back": -135.0,
+    "right_back": 135.0,
+}
 """Azimuths (degrees) of the 4 evaluation views of the paper; 'left' is the viewer's left
 when facing the object's front (+Z)."""
 

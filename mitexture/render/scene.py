@@ -92,7 +92,9 @@ def build_scene(
         "type": "perspective",
         "fov": float(fov_x_deg),
         "fov_axis": "x",
-        "to_world": mi.ScalarTransform4f().look_at(origin=[0, 0, 3], target=[0, 0, 0], up=[0, 1, 0]),
+        "to_world": mi.ScalarTransform4f().look_at(
+            origin=[0, 0, 3], target=[0, 0, 0], up=[0, 1, 0]
+        ),
         "film": {
             "type": "hdrfilm",
             "width": int(width),

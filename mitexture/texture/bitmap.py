@@ -69,8 +69,12 @@ class BitmapTexture(torch.nn.Module):
         """
         total = self.pyramid[-1]
         for level in reversed(self.pyramid[:-1]):
-            total = F.interpolate(total[None], size=tuple(level.shape[-2:]), mode="bilinear",
-                                  align_corners=False)[0] + level
+            total = (
+                F.interpolate(
+                    total[None], size=tuple(level.shape[-2:]), mode="bilinear", align_corners=False
+                )[0]
+                + level
+            )
         return _ClampST.apply(total, self.lo, self.hi)
 
     def maps(self) -> dict[str, torch.Tensor]:

@@ -1,0 +1,16 @@
+# mitexture fit: the defaults, spelled out. Any key can be changed with --set key=value.
+seed: 0
+render:
+  res: 256          # views are resampled to this size
+  spp: 4
+  max_depth: 2      # direct lighting
+  variant: llvm_ad_rgb
+texture:
+  res: 1024
+  levels: 5         # multi-resolution bitmap pyramid
+optim:
+  steps: 1000
+  batch: 1
+  lr: 0.03
+  lr_final: 0.003
+  loss: srgb_mse
