@@ -62,6 +62,9 @@ class TextureConfig:
     """Multi-resolution levels of the bitmap parameterisation: the map is the sum of
     upsampled levels at res, res/2, ...; coarse levels fill texels that few pixels see
     (1 = a plain bitmap)."""
+    material_skip: int = 2
+    """Finest pyramid levels that hold albedo only: roughness and metallic vary at
+    res / 2**material_skip at most (a prior; they are far less observable than albedo)."""
     init_albedo: float = 0.5
     """Initial linear albedo (grey)."""
     init_roughness: float = 0.5
@@ -75,6 +78,8 @@ class TextureConfig:
 
     def validate(self) -> None:
         _positive(self, "res", "levels")
+        if self.material_skip < 0:
+            raise MitextureError("texture.material_skip must be >= 0")
         if self.kind not in ("bitmap",):
             raise MitextureError(f"texture.kind must be 'bitmap', not {self.kind!r}")
         if not 0.0 <= self.roughness_min < self.roughness_max <= 1.0:

@@ -126,6 +126,7 @@ def make_texture(cfg: FitConfig, device: str = "cpu"):
         init_roughness=tc.init_roughness,
         init_metallic=tc.init_metallic,
         roughness_range=(tc.roughness_min, tc.roughness_max),
+        material_skip=tc.material_skip,
         device=device,
     )
 

@@ -42,16 +42,20 @@ class BitmapTexture(torch.nn.Module):
         init_roughness: float = 0.5,
         init_metallic: float = 0.0,
         roughness_range: tuple[float, float] = (0.05, 1.0),
+        material_skip: int = 0,
         device: str = "cpu",
     ):
         super().__init__()
         self.res = int(res)
         self.levels = max(1, int(levels))
+        # the finest `material_skip` levels carry albedo only: roughness and metallic vary at
+        # res / 2**material_skip at most, a prior against fitting Monte Carlo noise into them
+        self.material_skip = min(max(0, int(material_skip)), self.levels - 1)
         init = torch.tensor([init_albedo] * 3 + [init_roughness, init_metallic])
         pyr = []
         for lvl in range(self.levels):
             r = max(1, self.res >> lvl)
-            t = torch.zeros(5, r, r)
+            t = torch.zeros(3 if lvl < self.material_skip else 5, r, r)
             if lvl == self.levels - 1:  # the coarsest level holds the initial values
                 t += init[:, None, None]
             pyr.append(torch.nn.Parameter(t.to(device)))
@@ -69,6 +73,8 @@ class BitmapTexture(torch.nn.Module):
         """
         total = self.pyramid[-1]
         for level in reversed(self.pyramid[:-1]):
+            if level.shape[0] == 3:  # albedo-only level
+                level = F.pad(level, (0, 0, 0, 0, 0, 2))
             total = (
                 F.interpolate(
                     total[None], size=tuple(level.shape[-2:]), mode="bilinear", align_corners=False
@@ -103,7 +109,13 @@ class BitmapTexture(torch.nn.Module):
             full[SLICES[k]] = m
         for level in self.pyramid:
             level.zero_()
-        self.pyramid[0].copy_(full.to(self.pyramid[0].device))
+        self.pyramid[0][:3].copy_(full[:3].to(self.pyramid[0].device))
+        # roughness/metallic go to the finest level that holds them
+        target = self.pyramid[self.material_skip]
+        mat = full[3:]
+        if tuple(target.shape[-2:]) != tuple(mat.shape[-2:]):
+            mat = F.interpolate(mat[None], size=tuple(target.shape[-2:]), mode="area")[0]
+        target[3:].copy_(mat.to(target.device))
 
 
 def total_variation(x: torch.Tensor) -> torch.Tensor:
