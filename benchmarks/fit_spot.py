@@ -77,6 +77,14 @@ def main(argv=None) -> int:
     ap.add_argument("--work", type=Path)
     ap.add_argument("--views", type=int, default=24)
     ap.add_argument("--res", type=int, default=256)
+    ap.add_argument(
+        "--train-env",
+        default="mud_road_puresky_1k.hdr",
+        help="envmap of the training views (in shared/data/hdri)",
+    )
+    ap.add_argument(
+        "--test-env", default="studio_small_03_1k.hdr", help="envmap of the relighting evaluation"
+    )
     args = ap.parse_args(argv)
 
     from mitexture.assets.envmap import load_envmap
@@ -90,7 +98,9 @@ def main(argv=None) -> int:
     work = args.work or Path(tempfile.mkdtemp(prefix="fit_spot_"))
     work.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    mesh_path, envs, gt = spot_case(work, n_views=args.views, res=args.res)
+    mesh_path, envs, gt = spot_case(
+        work, n_views=args.views, res=args.res, train_env=args.train_env, test_env=args.test_env
+    )
     t_case = time.perf_counter() - t0
     overrides = ([f"optim.steps={args.steps}"] if args.steps else []) + args.set
     cfg = load_config(FitConfig, None, overrides)

@@ -9,8 +9,9 @@ texture:
   res: 1024
   levels: 5         # multi-resolution bitmap pyramid
 optim:
-  steps: 1000
+  steps: 800
   batch: 1
   lr: 0.03
   lr_final: 0.003
   loss: srgb_mse
+  ema: 0.98

@@ -106,7 +106,7 @@ class EnvmapConfig:
 class OptimConfig:
     """Adam on the texture maps, with a cosine-decayed learning rate."""
 
-    steps: int = 1000
+    steps: int = 800
     """Optimisation steps."""
     batch: int = 1
     """Views rendered per step."""
@@ -121,6 +121,12 @@ class OptimConfig:
     """Total-variation smoothness weight on roughness."""
     tv_metallic: float = 0.01
     """Total-variation smoothness weight on metallic."""
+    ema: float = 0.98
+    """Decay of the moving average of the texture parameters that becomes the result
+    (0 = the last iterate); averages out Monte Carlo gradient noise."""
+    metallic_prior: float = 0.0
+    """Weight of mean(metallic): where photos cannot tell a dark metal from a dark
+    dielectric, prefer the dielectric (metallic 0)."""
     checkpoint_every: int = 100
     """Steps between checkpoints (resume points)."""
 
@@ -130,8 +136,10 @@ class OptimConfig:
             raise MitextureError("optim.lr and optim.lr_final must be > 0")
         if self.loss not in ("srgb_mse", "l1", "l2"):
             raise MitextureError(f"optim.loss must be srgb_mse, l1 or l2, not {self.loss!r}")
-        if self.tv_roughness < 0 or self.tv_metallic < 0:
-            raise MitextureError("optim.tv_* weights must be >= 0")
+        if not 0.0 <= self.ema < 1.0:
+            raise MitextureError("optim.ema must be in [0, 1)")
+        if self.tv_roughness < 0 or self.tv_metallic < 0 or self.metallic_prior < 0:
+            raise MitextureError("optim.tv_* and optim.metallic_prior weights must be >= 0")
 
 
 @dataclass

@@ -228,8 +228,8 @@ def test_resume_continues_a_killed_run(sample, tmp_path, capsys):
     real = fitmod.fit_textures
 
     def dies_after_first_checkpoint(*a, on_checkpoint=None, **kw):
-        def cb(step, tex, opt):
-            on_checkpoint(step, tex, opt)
+        def cb(step, tex, opt, ema):
+            on_checkpoint(step, tex, opt, ema)
             if step == 3:
                 raise KeyboardInterrupt
 

@@ -18,8 +18,13 @@ def libdir(tmp_path, monkeypatch):
 
 
 def test_picks_newest_suitable(libdir, monkeypatch):
-    for name in ["libLLVM-14.so.1", "libLLVM-15.so", "libLLVM.so.19.1", "libLLVM-19.so",
-                 "libLLVM-20.so.1"]:
+    for name in [
+        "libLLVM-14.so.1",
+        "libLLVM-15.so",
+        "libLLVM.so.19.1",
+        "libLLVM-19.so",
+        "libLLVM-20.so.1",
+    ]:
         (libdir / name).touch()
     path, versions = _llvm.find_libllvm()
     assert path.endswith("libLLVM-20.so.1") and versions == [14, 15, 19, 20]

@@ -37,11 +37,31 @@ def test_material_skip_keeps_roughness_and_metallic_coarse():
 
 def test_set_maps_round_trip():
     rng = np.random.default_rng(0)
-    maps = {"albedo": rng.uniform(0, 1, (16, 16, 3)).astype(np.float32),
-            "roughness": rng.uniform(0.2, 0.8, (16, 16, 1)).astype(np.float32),
-            "metallic": rng.uniform(0, 1, (16, 16, 1)).astype(np.float32)}
+    maps = {
+        "albedo": rng.uniform(0, 1, (16, 16, 3)).astype(np.float32),
+        "roughness": rng.uniform(0.2, 0.8, (16, 16, 1)).astype(np.float32),
+        "metallic": rng.uniform(0, 1, (16, 16, 1)).astype(np.float32),
+    }
     tex = BitmapTexture(16, 3)
     tex.set_maps(maps)
     out = tex.maps_numpy()
     for k in maps:
         np.testing.assert_allclose(out[k], maps[k], atol=1e-6)
+
+
+def test_parameter_average_removes_jitter():
+    """Polyak averaging of noisy iterates lands nearer the optimum than the last iterate."""
+    from mitexture.pipeline.fit import ParamEMA
+
+    torch.manual_seed(0)
+    tex = BitmapTexture(8, 1)
+    ema = ParamEMA(tex, 0.98)
+    target = tex.pyramid[0].detach().clone()
+    for _ in range(400):
+        with torch.no_grad():
+            tex.pyramid[0].copy_(target + 0.1 * torch.randn_like(target))
+        ema.update(tex)
+    last_err = (tex.pyramid[0] - target).abs().mean()
+    ema.copy_to(tex)
+    avg_err = (tex.pyramid[0] - target).abs().mean()
+    assert avg_err < last_err / 3, (float(avg_err), float(last_err))

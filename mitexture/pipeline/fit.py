@@ -47,8 +47,9 @@ def srgb_slope(x, floor: float = 0.02):
     import torch
 
     x = torch.clamp(x, min=floor)
-    return torch.where(x <= 0.0031308, torch.full_like(x, 12.92),
-                       (1.055 / 2.4) * torch.pow(x, 1.0 / 2.4 - 1.0))
+    return torch.where(
+        x <= 0.0031308, torch.full_like(x, 12.92), (1.055 / 2.4) * torch.pow(x, 1.0 / 2.4 - 1.0)
+    )
 
 
 def photometric_loss(render, target, kind: str = "srgb_mse"):
@@ -141,6 +142,42 @@ def make_optimizer(texture, lr: float):
         return torch.optim.Adam(texture.parameters(), lr=lr, betas=(0.9, 0.99))
 
 
+class ParamEMA:
+    """Exponential moving average of a module's parameters (Polyak averaging).
+
+    Monte Carlo gradients keep the texels jittering around their optimum even at a small
+    learning rate; the average over the last ~1/(1-decay) steps removes most of that jitter.
+    The decay ramps up as (1+t)/(10+t) so the early, far-off iterates fade out quickly.
+    """
+
+    def __init__(self, module, decay: float):
+        import torch
+
+        self.decay = float(decay)
+        self.steps = 0
+        self.shadow = [p.detach().clone() for p in module.parameters()]
+        self._torch = torch
+
+    def update(self, module) -> None:
+        self.steps += 1
+        d = min(self.decay, (1 + self.steps) / (10 + self.steps))
+        with self._torch.no_grad():
+            for s, p in zip(self.shadow, module.parameters(), strict=True):
+                s.lerp_(p.detach(), 1.0 - d)
+
+    def copy_to(self, module) -> None:
+        with self._torch.no_grad():
+            for s, p in zip(self.shadow, module.parameters(), strict=True):
+                p.copy_(s)
+
+    def state_dict(self) -> dict:
+        return {"decay": self.decay, "steps": self.steps, "shadow": self.shadow}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.decay, self.steps = state["decay"], state["steps"]
+        self.shadow = [t.clone() for t in state["shadow"]]
+
+
 def fit_textures(
     renderer,
     cameras,
@@ -151,13 +188,15 @@ def fit_textures(
     optimizer=None,
     start_step: int = 0,
     on_checkpoint=None,
+    ema: ParamEMA | None = None,
     progress: bool = True,
     timings: Timings | None = None,
 ):
     """Run the photometric optimisation; returns (texture, optimizer, last loss, timings).
 
-    ``on_checkpoint(step, texture, optimizer)`` is called every ``optim.checkpoint_every``
-    steps and at the end.
+    ``on_checkpoint(step, texture, optimizer, ema)`` is called every
+    ``optim.checkpoint_every`` steps and at the end. With ``optim.ema`` > 0 the returned
+    texture holds the averaged parameters (``ema`` keeps averaging if the run resumes).
     """
     from tqdm import tqdm
 
@@ -184,7 +223,7 @@ def fit_textures(
         unit="step",
         dynamic_ncols=True,
     )
-    ema = None
+    loss_ema = None
     for step in bar:
         for g in optimizer.param_groups:
             g["lr"] = lr_at(step, oc.steps, oc.lr, oc.lr_final)
@@ -205,6 +244,8 @@ def fit_textures(
                 loss = loss + oc.tv_roughness * total_variation(maps["roughness"])
             if oc.tv_metallic > 0:
                 loss = loss + oc.tv_metallic * total_variation(maps["metallic"])
+            if oc.metallic_prior > 0:
+                loss = loss + oc.metallic_prior * maps["metallic"].mean()
             t1 = time.perf_counter()
             (loss / oc.batch).backward()
             t2 = time.perf_counter()
@@ -215,15 +256,19 @@ def fit_textures(
         if not math.isfinite(total):
             raise MitextureError(f"fit diverged at step {step}: loss is {total}")
         optimizer.step()
+        if ema is not None:
+            ema.update(texture)
         timings.optimizer += time.perf_counter() - t3
         timings.steps += 1
         loss_val = total
-        ema = total if ema is None else 0.95 * ema + 0.05 * total
-        bar.set_postfix(loss=f"{ema:.4f}")
+        loss_ema = total if loss_ema is None else 0.95 * loss_ema + 0.05 * total
+        bar.set_postfix(loss=f"{loss_ema:.4f}")
         done = step + 1
         if on_checkpoint and (done % oc.checkpoint_every == 0 or done == oc.steps):
-            on_checkpoint(done, texture, optimizer)
+            on_checkpoint(done, texture, optimizer, ema)
     bar.close()
+    if ema is not None:
+        ema.copy_to(texture)
     return texture, optimizer, loss_val, timings
 
 
@@ -305,19 +350,23 @@ def run_fit(
         texture = make_texture(cfg, renderer.device)
         optimizer = make_optimizer(texture, cfg.optim.lr)
         start, timings = 0, Timings()
+        ema = ParamEMA(texture, cfg.optim.ema) if cfg.optim.ema > 0 else None
         if resume:
             state = torch.load(ckpt_dir / "state.pt", weights_only=False)
             texture.load_state_dict(state["texture"])
             optimizer.load_state_dict(state["optimizer"])
+            if ema is not None and state.get("ema"):
+                ema.load_state_dict(state["ema"])
             start = int(state["step"])
             timings = Timings(**state.get("timings", {}))
 
-        def checkpoint(step, tex, opt):
+        def checkpoint(step, tex, opt, ema_):
             R.save_torch(
                 ckpt_dir / "state.pt",
                 {
                     "step": step,
                     "texture": tex.state_dict(),
+                    "ema": ema_.state_dict() if ema_ is not None else None,
                     "optimizer": opt.state_dict(),
                     "timings": {
                         k: getattr(timings, k) for k in ("render", "backward", "optimizer", "steps")
@@ -334,6 +383,7 @@ def run_fit(
             cfg,
             texture=texture,
             optimizer=optimizer,
+            ema=ema,
             start_step=start,
             on_checkpoint=checkpoint,
             progress=progress,

@@ -50,6 +50,9 @@ def maps_from_checkpoint(result: Path, texture_res: int | None = None) -> dict:
     tex = make_texture(cfg)
     tex.load_state_dict(state["texture"])
     with torch.no_grad():
+        if state.get("ema"):  # the averaged parameters are the result
+            for p, avg in zip(tex.parameters(), state["ema"]["shadow"], strict=True):
+                p.copy_(avg)
         packed = tex.packed()
         if texture_res and texture_res != packed.shape[-1]:
             mode = "area" if texture_res < packed.shape[-1] else "bilinear"
