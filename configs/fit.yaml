@@ -9,9 +9,12 @@ texture:
   res: 1024
   levels: 5         # multi-resolution bitmap pyramid
 optim:
-  steps: 800
+  steps: 600
   batch: 1
   lr: 0.03
   lr_final: 0.003
   loss: srgb_mse
   ema: 0.98
+  tv_roughness: 0.03
+  tv_metallic: 0.03
+  metallic_prior: 0.02

@@ -106,7 +106,7 @@ class EnvmapConfig:
 class OptimConfig:
     """Adam on the texture maps, with a cosine-decayed learning rate."""
 
-    steps: int = 800
+    steps: int = 600
     """Optimisation steps."""
     batch: int = 1
     """Views rendered per step."""
@@ -117,14 +117,14 @@ class OptimConfig:
     loss: str = "srgb_mse"
     """Photometric loss on coverage-premultiplied colours: srgb_mse (squared error weighted by
     the sRGB slope at the photo; unbiased under render noise), or l1 / l2 on sRGB values."""
-    tv_roughness: float = 0.01
+    tv_roughness: float = 0.03
     """Total-variation smoothness weight on roughness."""
-    tv_metallic: float = 0.01
+    tv_metallic: float = 0.03
     """Total-variation smoothness weight on metallic."""
     ema: float = 0.98
     """Decay of the moving average of the texture parameters that becomes the result
     (0 = the last iterate); averages out Monte Carlo gradient noise."""
-    metallic_prior: float = 0.0
+    metallic_prior: float = 0.02
     """Weight of mean(metallic): where photos cannot tell a dark metal from a dark
     dielectric, prefer the dielectric (metallic 0)."""
     checkpoint_every: int = 100

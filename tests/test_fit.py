@@ -81,7 +81,7 @@ def test_spot_fit_recovers_maps_and_relights(spot_small):
     }
     fit_db = relit_psnr(s["mesh"], s["gt"], maps, test_env, cams, spp=32)
     grey_db = relit_psnr(s["mesh"], s["gt"], grey, test_env, cams, spp=32)
-    # measured: fit 21.5 dB, grey 14.6 dB; albedo MAE 0.081 vs 0.353 for grey
+    # measured: fit 21.5 dB, grey 14.6 dB; albedo MAE 0.086 vs 0.353 for grey
     print(f"relit: fit {fit_db:.2f} dB, grey {grey_db:.2f} dB")
     assert fit_db > grey_db + 5, (fit_db, grey_db)
     # the albedo where the mesh has texels is close to the truth
@@ -95,18 +95,36 @@ def test_spot_fit_recovers_maps_and_relights(spot_small):
 
 
 def test_fit_separates_roughness_stripes(spot_small):
-    """Roughness is identifiable: glossy and matte stripes come out ordered the right way."""
+    """Roughness is identifiable under a light with highlights: glossy and matte stripes come
+    out ordered the right way (under the soft training sky they hardly differ in the photos)."""
+    from mitexture.assets.envmap import load_envmap
     from mitexture.pipeline.relight import load_result
+    from mitexture.pipeline.synthetic import write_fit_case
     from mitexture.texture.bake import bake_texels
 
     s = spot_small
-    out = s["work"] / "out"
-    if not (out / "metrics.json").is_file():
-        pytest.skip("needs the fit of the previous test")
-    _, maps, _ = load_result(out)
+    studio = s["work"] / "views_studio"
+    write_fit_case(
+        studio,
+        s["mesh"],
+        s["gt"],
+        load_envmap(s["envs"]["test"]),
+        n_views=12,
+        res=96,
+        spp=32,
+        fmt="exr",
+    )
+    _fit(
+        studio,
+        s["mesh_path"],
+        s["envs"]["test"],
+        s["work"] / "out_studio",
+        ["optim.steps=150", "texture.res=128", "texture.levels=4", "render.spp=2"],
+    )
+    _, maps, _ = load_result(s["work"] / "out_studio")
     cov = bake_texels(s["mesh"], 128).coverage
     gt_r = s["gt"]["roughness"][..., 0]
     fit_r = maps["roughness"][..., 0]
     lo, hi = fit_r[cov & (gt_r < 0.5)].mean(), fit_r[cov & (gt_r > 0.5)].mean()
     print(f"roughness glossy {lo:.3f} matte {hi:.3f}")
-    assert hi - lo > 0.03, (lo, hi)  # measured 0.43 vs 0.49 (a soft sky hides roughness)
+    assert hi - lo > 0.05, (lo, hi)  # measured 0.479 vs 0.590
