@@ -112,7 +112,9 @@ def cmd_demo(args) -> int:
     from .pipeline.result import prepare_out
 
     out = Path(args.out)
-    prepare_out(out, resume=False, overwrite=args.overwrite)
+    previous_demo = out.is_dir() and {p.name for p in out.iterdir()} <= {"inputs", "result"}
+    # running the demo again replaces its own earlier output; anything else needs --overwrite
+    prepare_out(out, resume=False, overwrite=args.overwrite or previous_demo)
     _positive_flag("--steps", args.steps)
     print("generating the sample (procedural mesh, PBR texture, HDR sky, calibrated views)...")
     sample = write_sample(out / "inputs")

@@ -180,6 +180,16 @@ def test_fit_end_to_end_then_refuse_overwrite_resume_export_relight(sample, tmp_
     m = json.loads((out / "metrics.json").read_text())
     assert m["timings"]["steps"] == 6 and np.isfinite(m["final_loss"])
 
+    # the result folder is self-contained: moved elsewhere, its Mitsuba scene still loads
+    from mitexture.render import init
+
+    moved = tmp_path / "moved"
+    shutil.copytree(out, moved)
+    mi = init()
+    scene = mi.load_file(str(moved / "scene.xml"))
+    img = np.array(mi.render(scene, spp=1))
+    assert np.isfinite(img).all() and img[..., :3].max() > 0
+
     # an existing result is not overwritten by accident
     code, err = run_cli(fit_args(sample, out), capsys)
     assert code != 0 and "--overwrite" in err

@@ -161,12 +161,18 @@ def write_scene_xml(
 
     ``mesh_file`` and the ``textures`` paths ({'albedo'|'roughness'|'metallic': path}, linear EXR
     recommended) are written as given -- relative paths resolve against the XML's folder when
-    loaded with ``mi.load_file``. ``envmap_path`` is written as an absolute path (it usually
-    lives outside the result folder). ``to_world`` (4x4, Mitsuba camera frame) and ``fov``
+    loaded with ``mi.load_file``. ``envmap_path`` is written relative when it lies inside the
+    XML's folder (a self-contained, relocatable result), absolute otherwise. ``to_world`` (4x4, Mitsuba camera frame) and ``fov``
     (degrees, horizontal) add a perspective sensor; without it the scene has no sensor and
     callers pass their own. ``max_depth`` 2 = direct light only, 3 = one bounce.
     """
-    env = None if envmap_path is None else str(Path(envmap_path).resolve())
+    env = None
+    if envmap_path is not None:
+        env_abs = Path(envmap_path).resolve()
+        try:
+            env = env_abs.relative_to(Path(path).resolve().parent).as_posix()
+        except ValueError:
+            env = str(env_abs)
     text = scene_xml_text(
         mesh_file,
         textures,

@@ -431,17 +431,22 @@ def finalize_result(
     out: Path, renderer, mesh, maps: dict, cfg, metrics: dict, *, envmap_path, t_start: float
 ) -> None:
     """Write textures, exports, standard renders, config and (last) metrics.json."""
+    import shutil
+
     from ..export import export_all
     from ..render.camera import standard_views
     from ..texture.dilate import chart_mask
     from .render_io import save_render_png
 
     t0 = time.perf_counter()
+    # the result carries its own envmap so scene.xml and relighting need nothing outside it
+    env_copy = out / ("envmap" + Path(envmap_path).suffix.lower())
+    shutil.copyfile(envmap_path, env_copy)
     export_all(
         out,
         mesh,
         maps,
-        envmap_path=str(Path(envmap_path).resolve()),
+        envmap_path=str(env_copy),
         envmap_scale=cfg.envmap.scale,
         dilate_coverage=chart_mask(mesh, cfg.texture.res),
     )

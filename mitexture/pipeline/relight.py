@@ -160,11 +160,12 @@ def export_result(result: str | Path, *, fmt: str = "all", texture_res: int | No
     if (result / "config.yaml").is_file():
         cfg = yaml.safe_load((result / "config.yaml").read_text()) or {}
     formats = ("glb", "obj", "mitsuba") if fmt == "all" else (fmt,)
+    own_env = sorted(result.glob("envmap.*"))
     return export_all(
         result,
         mesh,
         maps,
-        envmap_path=run.get("envmap"),
+        envmap_path=str(own_env[0]) if own_env else run.get("envmap"),
         envmap_scale=float(cfg.get("envmap", {}).get("scale", 1.0)),
         formats=formats,
         dilate_coverage=chart_mask(mesh, res),
