@@ -136,11 +136,8 @@ class Renderer:
             raise MitextureError(
                 f"{name} map must be (H, W, {CHANNELS[name]}), got {tuple(t.shape)}"
             )
-        t = t.to(device=self.device, dtype=torch.float32).contiguous()
-        if not t.requires_grad:
-            # dr.wrap needs grad-enabled inputs to be consistent; a frozen map costs nothing
-            t = t.detach().requires_grad_(False)
-        return t
+        # float32 and contiguous: dr.wrap then shares the memory instead of copying
+        return t.to(device=self.device, dtype=torch.float32).contiguous()
 
     def render_aov(self, camera: Camera, *, spp: int = 4, seed: int = 0) -> dict[str, np.ndarray]:
         """Geometry buffers: ``mask`` (H, W) coverage, ``depth`` (H, W, 0 outside),
