@@ -17,4 +17,4 @@ optim:
   ema: 0.98
   tv_roughness: 0.03
   tv_metallic: 0.03
-  metallic_prior: 0.02
+  metallic_prior: 0.005

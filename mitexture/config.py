@@ -124,7 +124,7 @@ class OptimConfig:
     ema: float = 0.98
     """Decay of the moving average of the texture parameters that becomes the result
     (0 = the last iterate); averages out Monte Carlo gradient noise."""
-    metallic_prior: float = 0.02
+    metallic_prior: float = 0.005
     """Weight of mean(metallic): where photos cannot tell a dark metal from a dark
     dielectric, prefer the dielectric (metallic 0)."""
     checkpoint_every: int = 100
