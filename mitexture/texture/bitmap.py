@@ -23,7 +23,7 @@ SLICES = {"albedo": slice(0, 3), "roughness": slice(3, 4), "metallic": slice(4, 
 class _ClampST(torch.autograd.Function):
     @staticmethod
     def forward(ctx, x, lo, hi):
-        return torch.maximum(torch.minimum(x, hi), lo)
+        return torch.clamp(x, lo, hi)  # one pass over the maps, not two
 
     @staticmethod
     def backward(ctx, g):
