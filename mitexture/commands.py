@@ -124,7 +124,9 @@ def cmd_demo(args) -> int:
     metrics = run_fit(
         sample["views"], sample["mesh"], sample["envmap"], res, cfg, progress=not args.quiet
     )
-    relit = relight(res, [sample["envmap"]], rotation_deg=120.0, res=256, spp=32)
+    relit = relight(
+        res, [sample["envmap"]], rotation_deg=120.0, res=256, spp=32, progress=not args.quiet
+    )
     print(
         f"demo done: {res} (train PSNR {metrics['train_psnr_db']:.2f} dB); "
         f"relit under a rotated sky: {relit}"

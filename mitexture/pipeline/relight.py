@@ -79,6 +79,7 @@ def relight(
     spp: int = 64,
     scale: float = 1.0,
     rotation_deg: float = 0.0,
+    progress: bool = True,
 ) -> Path:
     """Render ``result`` under each envmap; write PNGs, a contact sheet and a turntable GIF."""
     from PIL import Image
@@ -109,7 +110,13 @@ def relight(
     rows = []
     from tqdm import tqdm
 
-    bar = tqdm(total=len(envs) * len(views), desc="relight", unit="img", dynamic_ncols=True)
+    bar = tqdm(
+        total=len(envs) * len(views),
+        desc="relight",
+        unit="img",
+        dynamic_ncols=True,
+        disable=not progress,
+    )
     for path, env in envs:
         r.set_envmap(env, scale=scale, rotation_deg=rotation_deg)
         row = []
@@ -126,7 +133,13 @@ def relight(
         r.set_envmap(envs[0][1], scale=scale, rotation_deg=rotation_deg)
         dist = framing_distance(mesh.radius, 40.0)
         frames = []
-        for i in tqdm(range(turntable), desc="turntable", unit="frame", dynamic_ncols=True):
+        for i in tqdm(
+            range(turntable),
+            desc="turntable",
+            unit="frame",
+            dynamic_ncols=True,
+            disable=not progress,
+        ):
             cam = orbit_camera(360.0 * i / turntable, 15.0, dist, mesh.center, 40.0, res)
             img = to_display(r.render(maps, cam, spp=max(4, spp // 4), seed=i).numpy())
             frames.append(Image.fromarray((np.clip(img, 0, 1) * 255 + 0.5).astype(np.uint8)))
