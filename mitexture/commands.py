@@ -47,6 +47,9 @@ def cmd_fit(args) -> int:
 
     if args.help_config:
         return _print_config_help(FitConfig)
+    missing = [f"--{n}" for n in ("views", "mesh", "envmap", "out") if not getattr(args, n)]
+    if missing:  # checked here, not by argparse, so that --help-config needs no inputs
+        raise MitextureError(f"fit needs {', '.join(missing)}")
     cfg = fit_config_from_args(args)
     from .pipeline.fit import run_fit
 

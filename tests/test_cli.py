@@ -273,3 +273,13 @@ def test_resume_continues_a_killed_run(sample, tmp_path, capsys):
     assert code == 0, err
     m = json.loads((out / "metrics.json").read_text())
     assert m["timings"]["steps"] == 9  # 3 before the kill + 6 after, none repeated
+
+
+def test_help_config_needs_no_inputs_and_missing_inputs_are_named(capsys):
+    assert main(["fit", "--help-config"]) == 0
+    out = capsys.readouterr().out
+    assert "optim.steps" in out and "texture.material_skip" in out
+    code, err = run_cli(["fit", "--out", "somewhere"], capsys)
+    assert code == 2 and err.strip() == "mitexture: error: fit needs --views, --mesh, --envmap"
+    code, err = run_cli(["export", "/no/such/result"], capsys)
+    assert code == 2 and "result folder not found" in err

@@ -161,6 +161,8 @@ def export_result(result: str | Path, *, fmt: str = "all", texture_res: int | No
     from ..texture.dilate import chart_mask
 
     result = Path(result)
+    if not result.is_dir():
+        raise MitextureError(f"result folder not found: {result}")
     mesh = R.load_mesh_npz(result / R.CKPT / "mesh.npz")
     maps = maps_from_checkpoint(result, texture_res)
     res = maps["albedo"].shape[0]
