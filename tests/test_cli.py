@@ -274,6 +274,20 @@ def test_resume_continues_a_killed_run(sample, tmp_path, capsys):
     m = json.loads((out / "metrics.json").read_text())
     assert m["timings"]["steps"] == 9  # 3 before the kill + 6 after, none repeated
 
+    # and it lands where an uninterrupted run lands (same views, samples, optimiser state)
+    whole = tmp_path / "whole"
+    code, err = run_cli(
+        fit_args(sample, whole, "--set", "optim.checkpoint_every=3", "--steps", "9"), capsys
+    )
+    assert code == 0, err
+    from mitexture.export.textures import read_textures
+
+    a, b = read_textures(out / "textures"), read_textures(whole / "textures")
+    for k in a:
+        np.testing.assert_allclose(a[k], b[k], atol=2e-3, err_msg=k)
+    # the albedo moved away from its 0.5 start, so the match is not between two no-ops
+    assert np.abs(b["albedo"] - 0.5).max() > 0.01
+
 
 def test_help_config_needs_no_inputs_and_missing_inputs_are_named(capsys):
     assert main(["fit", "--help-config"]) == 0

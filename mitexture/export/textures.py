@@ -14,22 +14,12 @@ from pathlib import Path
 
 import numpy as np
 
+from ..assets.images import linear_to_srgb, srgb_to_linear
 from ..errors import MitextureError
 
 SRGB_MAPS = frozenset({"albedo"})
 """Maps whose 8-bit files are sRGB-encoded (colours); every other map is stored linear."""
 STANDARD_MAPS = ("albedo", "roughness", "metallic")
-
-
-def _linear_to_srgb(x: np.ndarray) -> np.ndarray:
-    """IEC 61966-2-1 sRGB encoding of linear values in [0, 1]."""
-    x = np.clip(x, 0.0, 1.0)
-    return np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1 / 2.4) - 0.055)
-
-
-def _srgb_to_linear(x: np.ndarray) -> np.ndarray:
-    """Inverse of ``_linear_to_srgb``."""
-    return np.where(x <= 0.04045, x / 12.92, np.power((x + 0.055) / 1.055, 2.4))
 
 
 def as_map(value: np.ndarray, name: str = "map") -> np.ndarray:
@@ -52,7 +42,7 @@ def to_uint8(value: np.ndarray, srgb: bool) -> np.ndarray:
     a = np.nan_to_num(np.asarray(value, np.float32), nan=0.0, posinf=1.0, neginf=0.0)
     a = np.clip(a, 0.0, 1.0)
     if srgb:
-        a = _linear_to_srgb(a)
+        a = linear_to_srgb(a)
     return np.round(a * 255.0).astype(np.uint8)
 
 
@@ -132,7 +122,7 @@ def read_png(path: str | os.PathLike, srgb: bool) -> np.ndarray:
             a = np.asarray(img, np.float32)[:, :, None] / 65535.0
         else:
             a = np.asarray(img.convert("RGB"), np.float32) / 255.0
-    return (_srgb_to_linear(a) if srgb else a).astype(np.float32)
+    return (srgb_to_linear(a) if srgb else a).astype(np.float32)
 
 
 def write_textures(folder: str | os.PathLike, maps: Mapping[str, np.ndarray]) -> dict[str, Path]:

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -28,7 +28,6 @@ class Timings:
     backward: float = 0.0
     optimizer: float = 0.0
     steps: int = 0
-    extra: dict = field(default_factory=dict)
 
     def as_dict(self) -> dict:
         n = max(self.steps, 1)
@@ -38,7 +37,6 @@ class Timings:
             "backward_s": self.backward,
             "optimizer_s": self.optimizer,
             "ms_per_step": 1000 * (self.render + self.backward + self.optimizer) / n,
-            **self.extra,
         }
 
 

@@ -20,17 +20,11 @@ def to_display(rgba: np.ndarray, background: float = 1.0) -> np.ndarray:
 
 
 def save_render_png(path: Path, rgba: np.ndarray) -> None:
-    """Save a render as an 8-bit sRGB PNG over white."""
-    from PIL import Image
+    """Save a render as an 8-bit sRGB PNG over white (atomically)."""
+    from ..assets.images import save_png
 
-    from .result import atomic_write_bytes
-
-    img = (np.clip(to_display(rgba), 0, 1) * 255 + 0.5).astype(np.uint8)
-    import io
-
-    buf = io.BytesIO()
-    Image.fromarray(img).save(buf, format="PNG")
-    atomic_write_bytes(Path(path), buf.getvalue())
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    save_png(path, np.clip(to_display(rgba), 0, 1), srgb=False)  # already sRGB-encoded
 
 
 def contact_sheet(rows: list[list[np.ndarray]], pad: int = 4) -> np.ndarray:

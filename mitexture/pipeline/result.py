@@ -8,9 +8,7 @@ the mesh and run inputs). Final files are written at the end, each atomically, a
 from __future__ import annotations
 
 import json
-import os
 import shutil
-import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -47,16 +45,9 @@ def prepare_out(out: Path, *, resume: bool, overwrite: bool) -> bool:
 
 def atomic_write_bytes(path: Path, data: bytes) -> None:
     """Write ``data`` to ``path`` via a temp file + rename."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    from ..export.textures import write_bytes_atomic
+
+    write_bytes_atomic(path, data)
 
 
 def atomic_write_json(path: Path, obj) -> None:
