@@ -43,6 +43,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--res", type=int, help="render resolution (views are resampled to it)")
     p.add_argument("--spp", type=int, help="samples per pixel per optimisation render")
     p.add_argument("--texture-res", type=int, help="texture resolution")
+    p.add_argument(
+        "--texture",
+        choices=["bitmap", "hashgrid"],
+        help="texture parameterisation: bitmap pyramid (default) or hash-grid neural field",
+    )
     p.add_argument("--max-depth", type=int, help="path depth (2 = direct light)")
     p.add_argument("--batch", type=int, help="views rendered per step")
     _common_run_args(p)
@@ -66,7 +71,11 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("export", help="regenerate a result's exports from its checkpoint")
     p.add_argument("result", help="result folder")
     p.add_argument("--format", choices=["glb", "obj", "mitsuba", "all"], default="all")
-    p.add_argument("--texture-res", type=int, help="re-sample the maps to this resolution")
+    p.add_argument(
+        "--texture-res",
+        type=int,
+        help="re-sample (bitmap) or re-bake (hash-grid field) the maps at this resolution",
+    )
 
     p = sub.add_parser("demo", help="generate a sample (mesh, textures, sky, views) and fit it")
     p.add_argument("--out", default="demo_out", help="output folder (default: demo_out)")

@@ -57,7 +57,8 @@ class TextureConfig:
     res: int = 1024
     """Texture resolution in texels (square maps)."""
     kind: str = "bitmap"
-    """Parameterisation: bitmap (texels optimised directly)."""
+    """Parameterisation: bitmap (texels optimised directly) or hashgrid (a neural BRDF field,
+    hash encoding + MLP, queried at every texel's 3D point; see the hashgrid section)."""
     levels: int = 5
     """Multi-resolution levels of the bitmap parameterisation: the map is the sum of
     upsampled levels at res, res/2, ...; coarse levels fill texels that few pixels see
@@ -80,12 +81,50 @@ class TextureConfig:
         _positive(self, "res", "levels")
         if self.material_skip < 0:
             raise MitextureError("texture.material_skip must be >= 0")
-        if self.kind not in ("bitmap",):
-            raise MitextureError(f"texture.kind must be 'bitmap', not {self.kind!r}")
+        if self.kind not in TEXTURE_KINDS:
+            raise MitextureError(
+                f"texture.kind must be one of {', '.join(TEXTURE_KINDS)}, not {self.kind!r}"
+            )
         if not 0.0 <= self.roughness_min < self.roughness_max <= 1.0:
             raise MitextureError("texture.roughness_min/max must satisfy 0 <= min < max <= 1")
         if self.res >> (self.levels - 1) < 4:
             raise MitextureError("texture.levels too many for texture.res (coarsest level < 4)")
+
+
+TEXTURE_KINDS = ("bitmap", "hashgrid")
+
+
+@dataclass
+class HashGridConfig:
+    """The neural BRDF field used when texture.kind is hashgrid (instant-ngp's defaults)."""
+
+    levels: int = 16
+    """Resolution levels of the hash encoding."""
+    features: int = 2
+    """Features stored per level and grid vertex."""
+    log2_table: int = 19
+    """log2 of the hash table size per level (levels with fewer grid vertices are dense)."""
+    base_res: int = 16
+    """Grid resolution of the coarsest level, over the mesh's bounding box."""
+    per_level_scale: float = 1.447
+    """Resolution factor between successive levels (16 levels: 16 -> ~4096)."""
+    hidden: int = 64
+    """Neurons per hidden layer of the MLP."""
+    hidden_layers: int = 1
+    """Hidden layers of the MLP."""
+    lr_encoding: float = 0.01
+    """Adam learning rate of the hash table (the paper's)."""
+    lr_mlp: float = 0.001
+    """Adam learning rate of the MLP (the paper's); both follow optim's cosine decay."""
+
+    def validate(self) -> None:
+        _positive(self, "levels", "features", "base_res", "hidden", "lr_encoding", "lr_mlp")
+        if not 4 <= self.log2_table <= 24:
+            raise MitextureError("hashgrid.log2_table must be in [4, 24]")
+        if not self.per_level_scale >= 1.0:
+            raise MitextureError("hashgrid.per_level_scale must be >= 1")
+        if self.hidden_layers < 0:
+            raise MitextureError("hashgrid.hidden_layers must be >= 0")
 
 
 @dataclass
@@ -150,6 +189,7 @@ class FitConfig:
     """Random seed (view order, Monte Carlo samples)."""
     render: RenderConfig = field(default_factory=RenderConfig)
     texture: TextureConfig = field(default_factory=TextureConfig)
+    hashgrid: HashGridConfig = field(default_factory=HashGridConfig)
     envmap: EnvmapConfig = field(default_factory=EnvmapConfig)
     optim: OptimConfig = field(default_factory=OptimConfig)
 
@@ -170,6 +210,7 @@ def _positive(obj, *names: str) -> None:
 _SECTION = {
     RenderConfig: "render",
     TextureConfig: "texture",
+    HashGridConfig: "hashgrid",
     EnvmapConfig: "envmap",
     OptimConfig: "optim",
 }

@@ -24,8 +24,12 @@ from . import result as R
 class Timings:
     """Seconds spent per phase, summed over steps."""
 
+    texture: float = 0.0
+    """Producing the maps from the parameters (the field's forward pass)."""
     render: float = 0.0
+    """Rendering and the loss."""
     backward: float = 0.0
+    """Backward through the renderer and the texture."""
     optimizer: float = 0.0
     steps: int = 0
 
@@ -33,10 +37,11 @@ class Timings:
         n = max(self.steps, 1)
         return {
             "steps": self.steps,
+            "texture_s": self.texture,
             "render_s": self.render,
             "backward_s": self.backward,
             "optimizer_s": self.optimizer,
-            "ms_per_step": 1000 * (self.render + self.backward + self.optimizer) / n,
+            "ms_per_step": 1000 * (self.texture + self.render + self.backward + self.optimizer) / n,
         }
 
 
@@ -113,11 +118,34 @@ def resample_targets(targets, width: int):
     return x.permute(0, 2, 3, 1).contiguous()
 
 
-def make_texture(cfg: FitConfig, device: str = "cpu"):
-    """The texture parameterisation named by ``cfg.texture``."""
+def make_texture(cfg: FitConfig, device: str = "cpu", mesh=None):
+    """The texture parameterisation named by ``cfg.texture.kind`` (hashgrid needs ``mesh``)."""
+    tc = cfg.texture
+    if tc.kind == "hashgrid":
+        from ..texture.hashgrid import HashGridTexture
+
+        if mesh is None:
+            raise MitextureError("a hash-grid texture needs the mesh")
+        hc = cfg.hashgrid
+        return HashGridTexture(
+            mesh,
+            tc.res,
+            levels=hc.levels,
+            features=hc.features,
+            log2_table=hc.log2_table,
+            base_res=hc.base_res,
+            per_level_scale=hc.per_level_scale,
+            hidden=hc.hidden,
+            hidden_layers=hc.hidden_layers,
+            init_albedo=tc.init_albedo,
+            init_roughness=tc.init_roughness,
+            init_metallic=tc.init_metallic,
+            roughness_range=(tc.roughness_min, tc.roughness_max),
+            seed=cfg.seed,
+            device=device,
+        )
     from ..texture.bitmap import BitmapTexture
 
-    tc = cfg.texture
     return BitmapTexture(
         tc.res,
         tc.levels,
@@ -130,14 +158,24 @@ def make_texture(cfg: FitConfig, device: str = "cpu"):
     )
 
 
-def make_optimizer(texture, lr: float):
-    """Adam over the texture parameters; the fused kernel is ~5x faster on big maps."""
+def make_optimizer(texture, cfg: FitConfig):
+    """Adam over the texture parameters; the fused kernel is ~5x faster on big maps.
+
+    Every parameter group carries a ``base_lr`` (``optim.lr`` for bitmaps; the encoding's and
+    the MLP's own rates for the hash-grid field) that the schedule scales.
+    """
     import torch
 
+    if hasattr(texture, "param_groups"):
+        groups = texture.param_groups(cfg.hashgrid.lr_encoding, cfg.hashgrid.lr_mlp)
+    else:
+        groups = [
+            {"params": list(texture.parameters()), "lr": cfg.optim.lr, "base_lr": cfg.optim.lr}
+        ]
     try:
-        return torch.optim.Adam(texture.parameters(), lr=lr, betas=(0.9, 0.99), fused=True)
+        return torch.optim.Adam(groups, betas=(0.9, 0.99), fused=True)
     except (RuntimeError, TypeError):  # devices/builds without a fused Adam
-        return torch.optim.Adam(texture.parameters(), lr=lr, betas=(0.9, 0.99))
+        return torch.optim.Adam(groups, betas=(0.9, 0.99))
 
 
 class ParamEMA:
@@ -201,9 +239,10 @@ def fit_textures(
     from ..texture.bitmap import total_variation
 
     oc = cfg.optim
-    texture = texture if texture is not None else make_texture(cfg, renderer.device)
+    if texture is None:
+        texture = make_texture(cfg, renderer.device, mesh=getattr(renderer, "mesh", None))
     if optimizer is None:
-        optimizer = make_optimizer(texture, oc.lr)
+        optimizer = make_optimizer(texture, cfg)
     timings = timings or Timings()
     n = len(cameras)
     # the view order is a function of (seed, step) so a resumed run continues identically
@@ -223,14 +262,17 @@ def fit_textures(
     )
     loss_ema = None
     for step in bar:
+        # every group follows the same warm-up and cosine decay, relative to its own rate
+        scale = lr_at(step, oc.steps, 1.0, oc.lr_final / oc.lr)
         for g in optimizer.param_groups:
-            g["lr"] = lr_at(step, oc.steps, oc.lr, oc.lr_final)
+            g["lr"] = g.get("base_lr", oc.lr) * scale
         optimizer.zero_grad(set_to_none=True)
         total = 0.0
         for b in range(oc.batch):
             i = int(order[step * oc.batch + b])
             t0 = time.perf_counter()
             maps = texture.maps()
+            tm = time.perf_counter()
             img = renderer.render(
                 maps,
                 cameras[i],
@@ -247,7 +289,8 @@ def fit_textures(
             t1 = time.perf_counter()
             (loss / oc.batch).backward()
             t2 = time.perf_counter()
-            timings.render += t1 - t0
+            timings.texture += tm - t0
+            timings.render += t1 - tm
             timings.backward += t2 - t1
             total += float(loss.detach()) / oc.batch
         t3 = time.perf_counter()
@@ -345,8 +388,8 @@ def run_fit(
         targets = resample_targets(premultiplied_targets(views.images), cfg.render.res)
         h, w = targets.shape[1:3]
         cameras = [Camera(m, views.fov_x_deg, w, h) for m in views.to_world]
-        texture = make_texture(cfg, renderer.device)
-        optimizer = make_optimizer(texture, cfg.optim.lr)
+        texture = make_texture(cfg, renderer.device, mesh=mesh)
+        optimizer = make_optimizer(texture, cfg)
         start, timings = 0, Timings()
         ema = ParamEMA(texture, cfg.optim.ema) if cfg.optim.ema > 0 else None
         if resume:
@@ -367,7 +410,8 @@ def run_fit(
                     "ema": ema_.state_dict() if ema_ is not None else None,
                     "optimizer": opt.state_dict(),
                     "timings": {
-                        k: getattr(timings, k) for k in ("render", "backward", "optimizer", "steps")
+                        k: getattr(timings, k)
+                        for k in ("texture", "render", "backward", "optimizer", "steps")
                     },
                     "config": to_dict(cfg),
                 },
@@ -389,7 +433,7 @@ def run_fit(
         )
         t_opt = time.perf_counter() - t_opt
 
-        maps = texture.maps_numpy()
+        maps = texture.bake()
         # how well the maps explain the training views (a few, at higher spp)
         train_psnr = []
         with torch.no_grad():

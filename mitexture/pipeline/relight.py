@@ -32,9 +32,10 @@ def load_result(result: str | Path):
 
 
 def maps_from_checkpoint(result: Path, texture_res: int | None = None) -> dict:
-    """The maps held by ``checkpoints/state.pt`` (optionally re-sampled to ``texture_res``)."""
+    """The maps held by ``checkpoints/state.pt``, baked at ``texture_res`` (default: the
+    run's own resolution). A bitmap is resampled; a hash-grid field is queried anew at the
+    texels of the new resolution."""
     import torch
-    import torch.nn.functional as F
 
     from ..config import FitConfig, from_dict
     from .fit import make_texture
@@ -47,25 +48,18 @@ def maps_from_checkpoint(result: Path, texture_res: int | None = None) -> dict:
     except Exception as exc:
         raise MitextureError(f"checkpoint {path} is unreadable: {exc}") from None
     cfg = from_dict(FitConfig, state["config"])
-    tex = make_texture(cfg)
+    mesh = (
+        R.load_mesh_npz(Path(result) / R.CKPT / "mesh.npz")
+        if cfg.texture.kind != "bitmap"
+        else None
+    )
+    tex = make_texture(cfg, mesh=mesh)
     tex.load_state_dict(state["texture"])
     with torch.no_grad():
         if state.get("ema"):  # the averaged parameters are the result
             for p, avg in zip(tex.parameters(), state["ema"]["shadow"], strict=True):
                 p.copy_(avg)
-        packed = tex.packed()
-        if texture_res and texture_res != packed.shape[-1]:
-            mode = "area" if texture_res < packed.shape[-1] else "bilinear"
-            kw = {} if mode == "area" else {"align_corners": False}
-            packed = F.interpolate(packed[None], size=(texture_res, texture_res), mode=mode, **kw)[
-                0
-            ]
-        p = packed.permute(1, 2, 0).numpy().astype(np.float32)
-    return {
-        "albedo": p[..., :3].copy(),
-        "roughness": p[..., 3:4].copy(),
-        "metallic": p[..., 4:5].copy(),
-    }
+    return tex.bake(texture_res)
 
 
 def relight(

@@ -97,6 +97,20 @@ class BitmapTexture(torch.nn.Module):
             return {k: v.detach().cpu().numpy().astype(np.float32) for k, v in self.maps().items()}
 
     @torch.no_grad()
+    def bake(self, res: int | None = None) -> dict[str, np.ndarray]:
+        """The maps as float32 numpy arrays, resampled to ``res`` (area down, bilinear up)."""
+        packed = self.packed()
+        if res and int(res) != self.res:
+            if res < self.res:
+                packed = F.interpolate(packed[None], size=(res, res), mode="area")[0]
+            else:
+                packed = F.interpolate(
+                    packed[None], size=(res, res), mode="bilinear", align_corners=False
+                )[0]
+        p = packed.permute(1, 2, 0).cpu().numpy().astype(np.float32)
+        return {k: np.ascontiguousarray(p[..., SLICES[k]]) for k in MAPS}
+
+    @torch.no_grad()
     def set_maps(self, maps: dict[str, np.ndarray]) -> None:
         """Make the texture equal to ``maps`` (finest level holds the detail, the rest zero)."""
         full = torch.zeros(5, self.res, self.res)

@@ -1,0 +1,311 @@
+"""Neural BRDF field: multi-resolution hash encoding + a small MLP, baked into UV maps.
+
+TextureDreamer optimises the texture as a field f(x): R^3 -> (albedo, roughness, metallic) on
+surface points and bakes it into bitmaps at the end. Here the field is evaluated at the 3D
+point behind every texel the renderer can read (``texture.dilate.chart_mask``), so it yields
+ordinary maps and every renderer, export and relight path works unchanged.
+
+The points behind the texels never move during an optimisation, so the hash encoding is a
+*fixed* sparse linear map of the hash table: enc = A @ table, with 2^3 trilinear weights per
+level and point. ``HashGridTexture`` builds A (and its transpose) once, as CSR matrices, and the
+forward and backward passes are two sparse products (MKL on CPU) -- about 10x faster than
+gathering the table and scatter-adding its gradient every step (measured in
+``benchmarks/field_backends.py``).
+
+Encoding conventions (as in instant-ngp): level l has scale s_l = base * b^l - 1, a point x in
+[0, 1]^3 sits at x * s_l + 0.5 in grid units, the grid has R_l = ceil(s_l) + 1 vertices per
+axis, stored densely when R_l^3 fits the table and hashed otherwise (spatial hash with the
+primes 1, 2654435761, 805459861, xor-combined, modulo the table size).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+
+from ..assets import MeshData
+from ..errors import MitextureError
+from ..render.scene import MAPS
+from .bitmap import SLICES
+
+_PRIMES = (1, 2654435761, 805459861)
+# corner offsets of a grid cell, corner c = (c & 1, c >> 1 & 1, c >> 2 & 1)
+_CORNERS = np.array([[(c >> 0) & 1, (c >> 1) & 1, (c >> 2) & 1] for c in range(8)], np.int64)
+# points per chunk when building the sparse map (bounds the int64 temporaries)
+_CHUNK = 1 << 18
+
+
+class HashGridLayout:
+    """Level resolutions, table offsets and the point -> (table rows, weights) map."""
+
+    def __init__(
+        self,
+        levels: int = 16,
+        features: int = 2,
+        log2_table: int = 19,
+        base_res: int = 16,
+        per_level_scale: float = 1.447,
+    ):
+        self.levels, self.features = int(levels), int(features)
+        self.table_size = 1 << int(log2_table)
+        self.base_res, self.per_level_scale = int(base_res), float(per_level_scale)
+        self.scales, self.grid_res, self.dense, offsets = [], [], [], [0]
+        for lvl in range(self.levels):
+            s = self.base_res * self.per_level_scale**lvl - 1.0
+            r = math.ceil(s) + 1
+            dense = r**3 <= self.table_size
+            self.scales.append(s)
+            self.grid_res.append(r)
+            self.dense.append(dense)
+            offsets.append(offsets[-1] + (r**3 if dense else self.table_size))
+        self.offsets = offsets
+        self.n_entries = offsets[-1]
+
+    @property
+    def n_outputs(self) -> int:
+        """Width of the encoding (levels x features)."""
+        return self.levels * self.features
+
+    def corners(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Table rows (N, L, 8) int64 and trilinear weights (N, L, 8) float32 of points (N, 3)."""
+        x = np.asarray(x, np.float64)
+        n = len(x)
+        rows = np.empty((n, self.levels, 8), np.int64)
+        weights = np.empty((n, self.levels, 8), np.float32)
+        for lvl in range(self.levels):
+            pos = x * self.scales[lvl] + 0.5
+            cell = np.floor(pos)
+            frac = pos - cell
+            q = cell.astype(np.int64)[:, None, :] + _CORNERS[None]  # (N, 8, 3)
+            r = self.grid_res[lvl]
+            if self.dense[lvl]:
+                q = np.clip(q, 0, r - 1)
+                idx = q[..., 0] + r * (q[..., 1] + r * q[..., 2])
+            else:
+                idx = (q[..., 0] * _PRIMES[0]) ^ (q[..., 1] * _PRIMES[1]) ^ (q[..., 2] * _PRIMES[2])
+                idx = idx % self.table_size
+            rows[:, lvl] = idx + self.offsets[lvl]
+            w = np.where(_CORNERS[None].astype(bool), frac[:, None, :], 1.0 - frac[:, None, :])
+            weights[:, lvl] = w.prod(-1)
+        return rows, weights
+
+    def sparse_map(self, x: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
+        """CSR matrices (A, A^T): A is (N * L, n_entries), row n * L + l encodes point n at level l."""
+        n = len(x)
+        nnz = n * self.levels * 8
+        if nnz >= 2**31:
+            raise MitextureError(
+                f"hash-grid field: {n} texels x {self.levels} levels is too many for one "
+                "sparse map; lower texture.res or hashgrid.levels"
+            )
+        cols = np.empty(nnz, np.int32)
+        vals = np.empty(nnz, np.float32)
+        step = self.levels * 8
+        for s in range(0, n, _CHUNK):
+            rows, w = self.corners(x[s : s + _CHUNK])
+            cols[s * step : (s + len(rows)) * step] = rows.reshape(-1)
+            vals[s * step : (s + len(rows)) * step] = w.reshape(-1)
+        crow = torch.arange(0, nnz + 1, 8, dtype=torch.int32)
+        a = torch.sparse_csr_tensor(
+            crow, torch.from_numpy(cols), torch.from_numpy(vals), (n * self.levels, self.n_entries)
+        )
+        # transpose by a counting sort on the column index (torch's own CSR transpose is ~7x
+        # slower, and products with the CSC view it returns are ~30x slower than with CSR)
+        order = np.argsort(cols, kind="stable")
+        counts = np.bincount(cols, minlength=self.n_entries)
+        t_crow = np.zeros(self.n_entries + 1, np.int64)
+        np.cumsum(counts, out=t_crow[1:])
+        t_cols = (order // 8).astype(np.int32)
+        at = torch.sparse_csr_tensor(
+            torch.from_numpy(t_crow.astype(np.int32)),
+            torch.from_numpy(t_cols),
+            torch.from_numpy(vals[order]),
+            (self.n_entries, n * self.levels),
+        )
+        return a, at
+
+
+class _SparseEncode(torch.autograd.Function):
+    """enc = A @ table with the gradient A^T @ grad (A fixed)."""
+
+    @staticmethod
+    def forward(ctx, table, a, at):
+        ctx.at = at
+        return a @ table
+
+    @staticmethod
+    def backward(ctx, grad):
+        return ctx.at @ grad.contiguous(), None, None
+
+
+def normalize_points(points: np.ndarray, bbox_min: np.ndarray, bbox_max: np.ndarray) -> np.ndarray:
+    """Map points into [0, 1]^3 by the mesh's bounding box, isotropically (cubic cells).
+
+    The box is centred and scaled by its longest side (plus 2% margin so no point lands on
+    the grid's last vertex), so the encoding's cells are cubes in object space whatever the
+    mesh's aspect ratio.
+    """
+    lo, hi = np.asarray(bbox_min, np.float64), np.asarray(bbox_max, np.float64)
+    extent = max(float((hi - lo).max()), 1e-12) * 1.02
+    return (np.asarray(points, np.float64) - (lo + hi) / 2) / extent + 0.5
+
+
+def _logit(p: float) -> float:
+    # a sigmoid started at 0.001 barely moves; 0.02 is "off" yet still trainable
+    p = min(max(p, 0.02), 0.98)
+    return math.log(p / (1 - p))
+
+
+class HashGridTexture(torch.nn.Module):
+    """Albedo/roughness/metallic maps produced by a hash-grid field at the texels' 3D points.
+
+    Same interface as ``BitmapTexture`` (``maps``, ``packed``, ``maps_numpy``), plus
+    ``bake(res)`` to query the field at any texture resolution and ``param_groups`` for the
+    two learning rates of the paper (encoding, MLP).
+    """
+
+    def __init__(
+        self,
+        mesh: MeshData,
+        res: int = 1024,
+        *,
+        levels: int = 16,
+        features: int = 2,
+        log2_table: int = 19,
+        base_res: int = 16,
+        per_level_scale: float = 1.447,
+        hidden: int = 64,
+        hidden_layers: int = 1,
+        init_albedo: float = 0.5,
+        init_roughness: float = 0.5,
+        init_metallic: float = 0.0,
+        roughness_range: tuple[float, float] = (0.05, 1.0),
+        seed: int = 0,
+        device: str = "cpu",
+    ):
+        super().__init__()
+        self.res = int(res)
+        self.layout = HashGridLayout(levels, features, log2_table, base_res, per_level_scale)
+        v = np.asarray(mesh.vertices, np.float64)[np.unique(np.asarray(mesh.faces))]
+        self.bbox = (v.min(0), v.max(0))
+        self._mesh = mesh
+        gen = torch.Generator().manual_seed(int(seed))
+        # instant-ngp's initialisation: a table of near-zero features
+        self.table = torch.nn.Parameter(
+            (torch.rand(self.layout.n_entries, features, generator=gen) * 2 - 1) * 1e-4
+        )
+        dims = [self.layout.n_outputs] + [int(hidden)] * int(hidden_layers) + [5]
+        layers: list[torch.nn.Module] = []
+        for i in range(len(dims) - 1):
+            lin = torch.nn.Linear(dims[i], dims[i + 1])
+            bound = 1.0 / math.sqrt(dims[i])
+            with torch.no_grad():
+                lin.weight.uniform_(-bound, bound, generator=gen)
+                lin.bias.uniform_(-bound, bound, generator=gen)
+            layers += [lin, torch.nn.ReLU()]
+        self.mlp = torch.nn.Sequential(*layers[:-1])
+        lo_r, hi_r = roughness_range
+        self.register_buffer("lo", torch.tensor([0.0, 0.0, 0.0, lo_r, 0.0]))
+        self.register_buffer("hi", torch.tensor([1.0, 1.0, 1.0, hi_r, 1.0]))
+        init = [init_albedo] * 3 + [(init_roughness - lo_r) / (hi_r - lo_r), init_metallic]
+        with torch.no_grad():  # start at the initial values everywhere (features are ~0)
+            out0 = self.mlp(torch.zeros(1, self.layout.n_outputs))[0]
+            self.mlp[-1].bias += torch.tensor([_logit(p) for p in init]) - out0
+        self.register_buffer(
+            "background", torch.tensor([init_albedo] * 3 + [init_roughness, init_metallic])
+        )
+        self._sparse = None  # (texel ids, A, A^T), built on first use: ~10 s at 1024^2
+        self.to(device)
+
+    def param_groups(self, lr_encoding: float, lr_mlp: float) -> list[dict]:
+        """Optimizer groups with the paper's separate rates for the table and the MLP."""
+        return [
+            {"params": [self.table], "lr": lr_encoding, "base_lr": lr_encoding},
+            {"params": list(self.mlp.parameters()), "lr": lr_mlp, "base_lr": lr_mlp},
+        ]
+
+    def _decode(self, enc: torch.Tensor) -> torch.Tensor:
+        """(N, L*F) encoding -> (N, 5) values in range."""
+        o = torch.sigmoid(self.mlp(enc))
+        return self.lo + (self.hi - self.lo) * o
+
+    def field(self, points: np.ndarray) -> torch.Tensor:
+        """Field values (N, 5) at object-space ``points`` (N, 3), differentiable in the
+        parameters (gathers the table directly; for one-off queries such as baking)."""
+        x = normalize_points(points, *self.bbox)
+        out = []
+        for s in range(0, len(x), _CHUNK):
+            rows, w = self.layout.corners(x[s : s + _CHUNK])
+            g = self.table[torch.from_numpy(rows.reshape(-1))].view(*rows.shape, -1)
+            enc = (g * torch.from_numpy(w)[..., None]).sum(2).flatten(1)
+            out.append(self._decode(enc))
+        return torch.cat(out) if out else torch.zeros(0, 5)
+
+    def _sparse_map(self):
+        """The texels the renderer can read and the encoding's sparse map at their points."""
+        if self._sparse is None:
+            from .bake import bake_texels
+            from .dilate import chart_mask
+
+            readable = chart_mask(self._mesh, self.res).ravel()
+            bake = bake_texels(self._mesh, self.res)
+            pts = normalize_points(bake.position.reshape(-1, 3)[readable], *self.bbox)
+            texels = torch.from_numpy(np.flatnonzero(readable))
+            self._sparse = (texels, *self.layout.sparse_map(pts))
+        return self._sparse
+
+    def packed(self) -> torch.Tensor:
+        """(5, res, res) maps: the field at every readable texel, the initial values elsewhere."""
+        texels, a, at = self._sparse_map()
+        enc = _SparseEncode.apply(self.table, a, at).view(len(texels), -1)
+        vals = self._decode(enc)
+        full = self.background[:, None].expand(5, self.res * self.res)
+        full = full.index_put((torch.arange(5)[:, None], texels[None]), vals.t())
+        return full.view(5, self.res, self.res)
+
+    def maps(self) -> dict[str, torch.Tensor]:
+        """{'albedo': (H, W, 3), 'roughness': (H, W, 1), 'metallic': (H, W, 1)} (HWC)."""
+        parts = torch.split(self.packed(), [SLICES[k].stop - SLICES[k].start for k in MAPS])
+        return {k: t.permute(1, 2, 0).contiguous() for k, t in zip(MAPS, parts, strict=True)}
+
+    def maps_numpy(self) -> dict[str, np.ndarray]:
+        """The current maps as float32 numpy arrays (HWC)."""
+        with torch.no_grad():
+            return {k: v.detach().cpu().numpy().astype(np.float32) for k, v in self.maps().items()}
+
+    @torch.no_grad()
+    def bake(self, res: int | None = None) -> dict[str, np.ndarray]:
+        """Query the field at every texel's 3D point of a ``res`` map.
+
+        Every texel gets a value (texels outside the uv charts take their nearest chart
+        texel's point), so the maps need no further dilation. At the training resolution the
+        readable texels get exactly the values the renders saw.
+        """
+        from .bake import bake_texels
+
+        res = int(res or self.res)
+        tb = bake_texels(self._mesh, res)
+        vals = self.field(tb.position.reshape(-1, 3)).numpy().reshape(res, res, 5)
+        return {k: np.ascontiguousarray(vals[..., SLICES[k]], np.float32) for k in MAPS}
+
+    def set_maps(self, maps: dict[str, np.ndarray]) -> None:
+        raise MitextureError("a hash-grid texture cannot be initialised from maps")
+
+
+def field_smoothness(albedo: np.ndarray, coverage: np.ndarray) -> float:
+    """Mean absolute difference between neighbouring covered texels of an albedo map.
+
+    The total variation per texel pair, counted only where both texels lie in a uv chart (chart
+    borders and padding are not texture detail).
+    """
+    a = np.asarray(albedo, np.float64)
+    c = np.asarray(coverage, bool)
+    dv = np.abs(a[1:] - a[:-1]).mean(-1)[c[1:] & c[:-1]]
+    dh = np.abs(a[:, 1:] - a[:, :-1]).mean(-1)[c[:, 1:] & c[:, :-1]]
+    n = dv.size + dh.size
+    return float((dv.sum() + dh.sum()) / n) if n else 0.0
+
+
+__all__ = ["HashGridLayout", "HashGridTexture", "field_smoothness", "normalize_points"]
