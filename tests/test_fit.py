@@ -56,7 +56,11 @@ def spot_small(tmp_path_factory):
     return {"work": work, "mesh": mesh, "mesh_path": mesh_path, "gt": gt, "envs": envs}
 
 
-def test_spot_fit_recovers_maps_and_relights(spot_small):
+@pytest.mark.parametrize(
+    "kind, extra",
+    [("bitmap", ["texture.levels=4"]), ("hashgrid", ["texture.kind=hashgrid"])],
+)
+def test_spot_fit_recovers_maps_and_relights(spot_small, kind, extra):
     from mitexture.assets.envmap import load_envmap
     from mitexture.pipeline.relight import load_result
     from mitexture.pipeline.synthetic import relit_psnr
@@ -68,10 +72,10 @@ def test_spot_fit_recovers_maps_and_relights(spot_small):
         s["work"] / "views",
         s["mesh_path"],
         s["envs"]["train"],
-        s["work"] / "out",
-        ["optim.steps=150", "texture.res=128", "texture.levels=4", "render.spp=2"],
+        s["work"] / f"out_{kind}",
+        ["optim.steps=150", "texture.res=128", "render.spp=2", *extra],
     )
-    _, maps, _ = load_result(s["work"] / "out")
+    _, maps, _ = load_result(s["work"] / f"out_{kind}")
     cams = list(standard_views(s["mesh"].center, s["mesh"].radius, res=64).values())
     test_env = load_envmap(s["envs"]["test"])
     grey = {
@@ -81,8 +85,9 @@ def test_spot_fit_recovers_maps_and_relights(spot_small):
     }
     fit_db = relit_psnr(s["mesh"], s["gt"], maps, test_env, cams, spp=32)
     grey_db = relit_psnr(s["mesh"], s["gt"], grey, test_env, cams, spp=32)
-    # measured: fit 21.5 dB, grey 14.6 dB; albedo MAE 0.086 vs 0.353 for grey
-    print(f"relit: fit {fit_db:.2f} dB, grey {grey_db:.2f} dB")
+    # measured: bitmap 21.5 dB, hashgrid XX dB, grey 14.6 dB; albedo MAE 0.086 (bitmap),
+    # XX (hashgrid) vs 0.353 for grey
+    print(f"relit: {kind} fit {fit_db:.2f} dB, grey {grey_db:.2f} dB")
     assert fit_db > grey_db + 5, (fit_db, grey_db)
     # the albedo where the mesh has texels is close to the truth
     cov = bake_texels(s["mesh"], 128).coverage

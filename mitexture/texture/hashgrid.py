@@ -13,8 +13,8 @@ gathering the table and scatter-adding its gradient every step (measured in
 ``benchmarks/field_backends.py``).
 
 Encoding conventions (as in instant-ngp): level l has scale s_l = base * b^l - 1, a point x in
-[0, 1]^3 sits at x * s_l + 0.5 in grid units, the grid has R_l = ceil(s_l) + 1 vertices per
-axis, stored densely when R_l^3 fits the table and hashed otherwise (spatial hash with the
+[0, 1]^3 sits at x * s_l + 0.5 in grid units, the grid has R_l = ceil(s_l) + 2 vertices per
+axis (every corner of every cell such a point can fall in), stored densely when R_l^3 fits the table and hashed otherwise (spatial hash with the
 primes 1, 2654435761, 805459861, xor-combined, modulo the table size).
 """
 
@@ -54,7 +54,7 @@ class HashGridLayout:
         self.scales, self.grid_res, self.dense, offsets = [], [], [], [0]
         for lvl in range(self.levels):
             s = self.base_res * self.per_level_scale**lvl - 1.0
-            r = math.ceil(s) + 1
+            r = math.ceil(s) + 2  # corners of points at x * s + 0.5, x in [0, 1]
             dense = r**3 <= self.table_size
             self.scales.append(s)
             self.grid_res.append(r)
@@ -108,7 +108,7 @@ class HashGridLayout:
             cols[s * step : (s + len(rows)) * step] = rows.reshape(-1)
             vals[s * step : (s + len(rows)) * step] = w.reshape(-1)
         crow = torch.arange(0, nnz + 1, 8, dtype=torch.int32)
-        a = torch.sparse_csr_tensor(
+        a = _csr(
             crow, torch.from_numpy(cols), torch.from_numpy(vals), (n * self.levels, self.n_entries)
         )
         # transpose by a counting sort on the column index (torch's own CSR transpose is ~7x
@@ -118,13 +118,21 @@ class HashGridLayout:
         t_crow = np.zeros(self.n_entries + 1, np.int64)
         np.cumsum(counts, out=t_crow[1:])
         t_cols = (order // 8).astype(np.int32)
-        at = torch.sparse_csr_tensor(
+        at = _csr(
             torch.from_numpy(t_crow.astype(np.int32)),
             torch.from_numpy(t_cols),
             torch.from_numpy(vals[order]),
             (self.n_entries, n * self.levels),
         )
         return a, at
+
+
+def _csr(crow, cols, vals, size) -> torch.Tensor:
+    import warnings
+
+    with warnings.catch_warnings():  # "sparse CSR support is in beta": it is what we measured
+        warnings.simplefilter("ignore", UserWarning)
+        return torch.sparse_csr_tensor(crow, cols, vals, size)
 
 
 class _SparseEncode(torch.autograd.Function):
