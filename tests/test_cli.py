@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import yaml
 
 from mitexture.cli import main
 
@@ -227,12 +228,14 @@ def test_fit_end_to_end_then_refuse_overwrite_resume_export_relight(sample, tmp_
     assert (tmp_path / "relit" / "turntable.gif").is_file()
 
 
-def test_resume_continues_a_killed_run(sample, tmp_path, capsys):
+@pytest.mark.parametrize("kind", ["bitmap", "hashgrid"])
+def test_resume_continues_a_killed_run(sample, tmp_path, capsys, kind):
     """A run killed after its first checkpoint resumes and finishes with the full step count."""
     import torch
 
     out = tmp_path / "killed"
-    args = fit_args(sample, out, "--set", "optim.checkpoint_every=3", "--steps", "9")
+    every = ["--set", "optim.checkpoint_every=3", "--steps", "9", "--texture", kind]
+    args = fit_args(sample, out, *every)
     from mitexture.pipeline import fit as fitmod
 
     real = fitmod.fit_textures
@@ -276,17 +279,47 @@ def test_resume_continues_a_killed_run(sample, tmp_path, capsys):
 
     # and it lands where an uninterrupted run lands (same views, samples, optimiser state)
     whole = tmp_path / "whole"
-    code, err = run_cli(
-        fit_args(sample, whole, "--set", "optim.checkpoint_every=3", "--steps", "9"), capsys
-    )
+    code, err = run_cli(fit_args(sample, whole, *every), capsys)
     assert code == 0, err
     from mitexture.export.textures import read_textures
 
     a, b = read_textures(out / "textures"), read_textures(whole / "textures")
     for k in a:
         np.testing.assert_allclose(a[k], b[k], atol=2e-3, err_msg=k)
-    # the albedo moved away from its 0.5 start, so the match is not between two no-ops
-    assert np.abs(b["albedo"] - 0.5).max() > 0.01
+    # the albedo moved away from its 0.5 start, so the match is not between two no-ops (the
+    # field starts slower: its encoding's features begin near zero)
+    assert np.abs(b["albedo"] - 0.5).max() > (0.01 if kind == "bitmap" else 0.002)
+    assert yaml.safe_load((out / "config.yaml").read_text())["texture"]["kind"] == kind
+
+
+def test_hashgrid_export_rebakes_the_field_at_any_resolution(sample, tmp_path, capsys):
+    """export --texture-res queries the field at the new texels: a 4x finer bake, box-filtered
+    back to the fit's size, matches the fit's own maps on the charts."""
+    import torch
+    import torch.nn.functional as F
+
+    from mitexture.export.textures import read_textures
+    from mitexture.texture.bake import bake_texels
+
+    out = tmp_path / "field"
+    code, err = run_cli(fit_args(sample, out, "--texture", "hashgrid", "--steps", "30"), capsys)
+    assert code == 0, err
+    coarse = read_textures(out / "textures")["albedo"]
+    assert np.abs(coarse - 0.5).max() > 0.05
+    code, err = run_cli(["export", out, "--texture-res", "128"], capsys)
+    assert code == 0, err
+    fine = read_textures(out / "textures")["albedo"]
+    assert fine.shape == (128, 128, 3)
+    t = torch.from_numpy(fine).permute(2, 0, 1)[None]
+    boxed = F.interpolate(t, size=(32, 32), mode="area")[0].permute(1, 2, 0).numpy()
+    mesh = __import__("mitexture.pipeline.result", fromlist=["load_mesh_npz"]).load_mesh_npz(
+        out / "checkpoints" / "mesh.npz"
+    )
+    inner = bake_texels(mesh, 32).coverage
+    err_box = np.abs(boxed - coarse)[inner].mean()
+    moved = np.abs(coarse - 0.5)[inner].mean()
+    print(f"re-bake vs fit maps {err_box:.4f} (the fit moved the albedo by {moved:.4f})")
+    assert err_box < 0.2 * moved
 
 
 def test_help_config_needs_no_inputs_and_missing_inputs_are_named(capsys):

@@ -34,7 +34,7 @@ def test_layout_levels_dense_then_hashed():
 def test_corner_weights_are_trilinear_and_rows_in_their_level():
     lay = HashGridLayout(levels=6, log2_table=10, base_res=4, per_level_scale=2.0)
     x = np.random.default_rng(0).random((500, 3))
-    rows, w = lay.corners(x)
+    rows, w = (t.numpy() for t in lay.corners(x))
     np.testing.assert_allclose(w.sum(-1), 1.0, atol=1e-6)
     for lvl in range(lay.levels):
         r = rows[:, lvl]

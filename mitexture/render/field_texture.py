@@ -26,15 +26,22 @@ Usage::
     field = NeuralBRDFField(mesh.bbox)            # hash table + MLP weights, grads enabled
     scene = build_field_scene(mi, mesh, envmap, field)
     img = render_field(mi, scene, field, camera, spp=4, seed=0)   # differentiable (Dr.Jit)
-    dr.backward(dr.mean(dr.square(img - ref)))
+    dr.backward(dr.mean(dr.square(img - ref), axis=None))
     dr.grad(field.table), dr.grad(field.weights)
 
 From torch (zero-copy on CPU through ``dr.wrap``), see :func:`make_torch_render_fn`.
 
-Identical field evaluations of the three textures at the same ``si.p`` are shared through
-a one-entry cache keyed on the Dr.Jit variable indices of ``si.p`` (and of the mask), which
-holds references so an index cannot be recycled while cached. Dr.Jit's value numbering
-alone does *not* merge them (measured: 3 field slots cost ~3x one slot without the cache).
+Identical field evaluations at the same ``si.p`` are shared through a one-entry cache keyed
+on the Dr.Jit variable indices of ``si.p`` (it holds ``si.p``, so the indices cannot be
+recycled while cached), evaluated under ``si.is_valid()``: the principled BSDF reads its
+three textures 5-7 times per call under different nested masks. Dr.Jit's value numbering
+alone does *not* merge them (measured: 3 field slots without the cache cost ~3x one slot).
+Separate BSDF calls (``sample`` and ``eval_pdf``) are separate symbolic calls with their own
+argument variables, so the field still runs twice per path vertex (once per call).
+
+Keep one scene per process while timing: a symbolic BSDF call traces every registered BSDF
+instance, so a second live scene (e.g. a bitmap ``Renderer``) puts its BSDF into this
+scene's kernels and vice versa (compile time grows, runtime a little).
 """
 
 from __future__ import annotations
@@ -56,8 +63,6 @@ HIDDEN = 64
 N_OUT = 5
 EXTENT_MARGIN = 1.02
 
-FIELD_TEXTURE_PLUGIN = "mitexture_field"
-
 
 def field_normalization(bbox) -> tuple[np.ndarray, float]:
     """(center (3,), extent) of the isotropic bbox normalisation x = (p - c) / extent + 0.5."""
@@ -65,6 +70,33 @@ def field_normalization(bbox) -> tuple[np.ndarray, float]:
     center = (lo + hi) / 2
     extent = float((hi - lo).max()) * EXTENT_MARGIN
     return center, (extent if extent > 0 else 1.0)
+
+
+def _encoding_class(reduce_mode):
+    """``drjit.nn.HashGridEncoding``, with the table reads' ReduceMode (the mode of the
+    scatter-add their reverse-mode derivative becomes) chosen explicitly. Same values: only
+    ``_acc_features`` is restated with a ``mode=`` argument. ``None`` = stock class."""
+    import drjit as dr
+    from drjit import nn
+
+    if reduce_mode is None:
+        return nn.HashGridEncoding
+    mode = reduce_mode if isinstance(reduce_mode, dr.ReduceMode) else getattr(
+        dr.ReduceMode, str(reduce_mode).capitalize()
+    )
+
+    class HashGridEncodingRM(nn.HashGridEncoding):
+        def _acc_features(self, level_i, weight, index, values, active):
+            nf = self.n_features_per_level
+            v = dr.gather(
+                self.StorageFloatXf, self.data, index, active, shape=(nf, dr.width(index)),
+                mode=mode,
+            )
+            for k in range(nf):
+                j = level_i * nf + k
+                values[j] = dr.fma(v[k], self.StorageFloat(weight), values[j])
+
+    return HashGridEncodingRM
 
 
 class NeuralBRDFField:
@@ -88,6 +120,7 @@ class NeuralBRDFField:
         seed: int = 0,
         init_scale: float = 1e-4,
         cache: bool = True,
+        reduce_mode: str | None = "expand",
     ):
         import drjit as dr
         import mitsuba as mi
@@ -96,7 +129,8 @@ class NeuralBRDFField:
         self.mi, self.dr, self.nn = mi, dr, nn
         self.Float = mi.Float
         self.center, self.extent = field_normalization(bbox)
-        self.encoding = nn.HashGridEncoding(
+        self.reduce_mode = reduce_mode
+        self.encoding = _encoding_class(reduce_mode)(
             mi.Float,
             3,
             **ENCODING,
@@ -142,26 +176,47 @@ class NeuralBRDFField:
     def set_params(self, table=None, weights=None, *, grad: bool = True) -> None:
         """Replace the hash table and/or the packed MLP weights (any array castable to Float).
 
-        The packed buffer is written in place (the layers' matrix views point into it).
+        The arrays are used as given (not copied), so AD edges into them are kept: this is how
+        :func:`make_torch_render_fn` routes gradients to torch tensors. ``grad=False`` leaves
+        their gradient state alone.
         """
         dr, Float = self.dr, self.Float
+
+        def as_float(x):
+            if isinstance(x, Float):
+                return x
+            if dr.is_tensor_v(x):  # e.g. what dr.wrap makes of a torch tensor: keep AD
+                return x.array if isinstance(x.array, Float) else Float(x.array)
+            return Float(np.ascontiguousarray(np.asarray(x, np.float32).reshape(-1)))
+
         if table is not None:
-            table = table if isinstance(table, Float) else Float(table)
+            table = as_float(table)
             if dr.width(table) != dr.width(self.encoding.data):
                 raise ValueError(
                     f"table has {dr.width(table)} entries, expected {dr.width(self.encoding.data)}"
                 )
             self.encoding.data = table
         if weights is not None:
-            weights = weights if isinstance(weights, Float) else Float(weights)
+            weights = as_float(weights)
             if dr.width(weights) != dr.width(self.weights):
                 raise ValueError(
                     f"weights has {dr.width(weights)} entries, expected {dr.width(self.weights)}"
                 )
-            self.net["weights"] = weights
+            self._rebind_weights(weights)
         if grad:
             self.enable_grad()
         self.clear_cache()
+
+    def _rebind_weights(self, buf) -> None:
+        """Point the packed buffer and every layer's matrix views at ``buf`` (an in-place
+        copy, what ``net['weights'] = buf`` does, would cut the AD edge to ``buf``)."""
+        nn = self.nn
+        for layer in self.net.layers:
+            if isinstance(layer, nn.Linear):
+                for view in (layer.weights, layer.bias):
+                    if view is not None:
+                        view.buffer = buf
+        self.net._packed_buffer = buf
 
     def state_numpy(self) -> dict[str, np.ndarray]:
         return {"table": np.array(self.table), "weights": np.array(self.weights)}
@@ -176,10 +231,17 @@ class NeuralBRDFField:
         feats = self.encoding(x, active)
         return list(self.net(self.nn.CoopVec(list(feats))))
 
-    def eval_points(self, p, active=True) -> dict:
-        """{'albedo': (3 Floats), 'roughness': Float, 'metallic': Float} at world points ``p``."""
+    def eval_points(self, p, active=True, *, sanitize: bool = False) -> dict:
+        """{'albedo': (3 Floats), 'roughness': Float, 'metallic': Float} at world points ``p``.
+
+        ``sanitize`` maps non-finite coordinates to 0.5 and clamps to [0, 1] (a no-op on the
+        mesh, which lies in [0.01, 0.99]^3).
+        """
         dr = self.dr
-        o = self.raw(self.normalize(p), active)
+        x = self.normalize(p)
+        if sanitize:
+            x = [dr.select(dr.isfinite(v), dr.clip(v, 0.0, 1.0), 0.5) for v in x]
+        o = self.raw(x, active)
         s = [dr.rcp(1.0 + dr.exp(-v)) for v in o]
         return {
             "albedo": (s[0], s[1], s[2]),
@@ -188,19 +250,26 @@ class NeuralBRDFField:
         }
 
     def eval_si(self, si, active) -> dict:
-        """The field at a surface interaction, shared between the three textures."""
+        """The field at a surface interaction, shared between the three textures.
+
+        The principled BSDF reads its textures several times per call under different
+        (nested) masks; all reads at the same ``si.p`` share one evaluation masked by
+        ``si.is_valid()`` (a superset of every mask a BSDF is called with). Its inputs are
+        sanitised, so lanes outside the caller's mask compute finite values whose adjoint is
+        zero. With ``cache=False`` every read evaluates the field under its own mask.
+        """
         p = si.p
-        key = None
-        if self.cache_enabled:
-            key = (p.x.index, p.y.index, p.z.index, getattr(active, "index", active))
-            if self._cache_key is not None and self._cache_key[0] == key:
-                return self._cache_val
+        if not self.cache_enabled:
+            self.n_evaluations += 1
+            return self.eval_points(p, active)
+        key = (p.x.index, p.y.index, p.z.index)
+        if self._cache_key is not None and self._cache_key[0] == key:
+            return self._cache_val
         self.n_evaluations += 1
-        val = self.eval_points(p, active)
-        if self.cache_enabled:
-            # hold p and active so their indices stay reserved while the entry exists
-            self._cache_key = (key, p, active)
-            self._cache_val = val
+        val = self.eval_points(p, si.is_valid(), sanitize=True)
+        # hold p so its variable indices stay reserved while the entry exists
+        self._cache_key = (key, p)
+        self._cache_val = val
         return val
 
     def clear_cache(self) -> None:

@@ -68,62 +68,61 @@ class HashGridLayout:
         """Width of the encoding (levels x features)."""
         return self.levels * self.features
 
-    def corners(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def corners(self, x) -> tuple[torch.Tensor, torch.Tensor]:
         """Table rows (N, L, 8) int64 and trilinear weights (N, L, 8) float32 of points (N, 3)."""
-        x = np.asarray(x, np.float64)
+        x = torch.as_tensor(np.asarray(x), dtype=torch.float64)
         n = len(x)
-        rows = np.empty((n, self.levels, 8), np.int64)
-        weights = np.empty((n, self.levels, 8), np.float32)
+        corners = torch.from_numpy(_CORNERS)
+        upper = corners.bool()[None]
+        rows = torch.empty((n, self.levels, 8), dtype=torch.int64)
+        weights = torch.empty((n, self.levels, 8), dtype=torch.float32)
         for lvl in range(self.levels):
             pos = x * self.scales[lvl] + 0.5
-            cell = np.floor(pos)
-            frac = pos - cell
-            q = cell.astype(np.int64)[:, None, :] + _CORNERS[None]  # (N, 8, 3)
+            cell = torch.floor(pos)
+            frac = (pos - cell)[:, None, :]
+            q = cell.long()[:, None, :] + corners[None]  # (N, 8, 3)
             r = self.grid_res[lvl]
             if self.dense[lvl]:
-                q = np.clip(q, 0, r - 1)
+                q = q.clamp_(0, r - 1)
                 idx = q[..., 0] + r * (q[..., 1] + r * q[..., 2])
             else:
-                idx = (q[..., 0] * _PRIMES[0]) ^ (q[..., 1] * _PRIMES[1]) ^ (q[..., 2] * _PRIMES[2])
-                idx = idx % self.table_size
+                # uint32 arithmetic as in instant-ngp: products wrap modulo 2^32
+                h = (q[..., 0] * _PRIMES[0]) ^ (q[..., 1] * _PRIMES[1]) ^ (q[..., 2] * _PRIMES[2])
+                idx = (h & 0xFFFFFFFF) % self.table_size
             rows[:, lvl] = idx + self.offsets[lvl]
-            w = np.where(_CORNERS[None].astype(bool), frac[:, None, :], 1.0 - frac[:, None, :])
-            weights[:, lvl] = w.prod(-1)
+            weights[:, lvl] = torch.where(upper, frac, 1.0 - frac).prod(-1).float()
         return rows, weights
 
     def sparse_map(self, x: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
         """CSR matrices (A, A^T): A is (N * L, n_entries), row n * L + l encodes point n at level l."""
-        n = len(x)
-        nnz = n * self.levels * 8
+        n, lv = len(x), self.levels
+        nnz = n * lv * 8
         if nnz >= 2**31:
             raise MitextureError(
-                f"hash-grid field: {n} texels x {self.levels} levels is too many for one "
+                f"hash-grid field: {n} texels x {lv} levels is too many for one "
                 "sparse map; lower texture.res or hashgrid.levels"
             )
-        cols = np.empty(nnz, np.int32)
-        vals = np.empty(nnz, np.float32)
-        step = self.levels * 8
+        cols = torch.empty((n, lv, 8), dtype=torch.int32)
+        vals = torch.empty((n, lv, 8), dtype=torch.float32)
         for s in range(0, n, _CHUNK):
             rows, w = self.corners(x[s : s + _CHUNK])
-            cols[s * step : (s + len(rows)) * step] = rows.reshape(-1)
-            vals[s * step : (s + len(rows)) * step] = w.reshape(-1)
+            cols[s : s + len(rows)] = rows.int()
+            vals[s : s + len(rows)] = w
         crow = torch.arange(0, nnz + 1, 8, dtype=torch.int32)
-        a = _csr(
-            crow, torch.from_numpy(cols), torch.from_numpy(vals), (n * self.levels, self.n_entries)
-        )
-        # transpose by a counting sort on the column index (torch's own CSR transpose is ~7x
-        # slower, and products with the CSC view it returns are ~30x slower than with CSR)
-        order = np.argsort(cols, kind="stable")
-        counts = np.bincount(cols, minlength=self.n_entries)
-        t_crow = np.zeros(self.n_entries + 1, np.int64)
-        np.cumsum(counts, out=t_crow[1:])
-        t_cols = (order // 8).astype(np.int32)
-        at = _csr(
-            torch.from_numpy(t_crow.astype(np.int32)),
-            torch.from_numpy(t_cols),
-            torch.from_numpy(vals[order]),
-            (self.n_entries, n * self.levels),
-        )
+        a = _csr(crow, cols.view(-1), vals.view(-1), (n * lv, self.n_entries))
+        # A^T by sorting each level's entries on their table row (levels occupy consecutive
+        # table ranges, so the per-level orders concatenate into the global one; torch's own
+        # CSR transpose is ~7x slower, and products with the CSC view it offers ~30x slower)
+        t_cols, t_vals = [], []
+        for lvl in range(lv):
+            c = cols[:, lvl].reshape(-1)
+            order = torch.sort(c, stable=True)[1]
+            t_cols.append(((order // 8) * lv + lvl).int())  # the A row of each entry
+            t_vals.append(vals[:, lvl].reshape(-1)[order])
+        counts = torch.bincount(cols.view(-1), minlength=self.n_entries)
+        t_crow = torch.zeros(self.n_entries + 1, dtype=torch.int64)
+        torch.cumsum(counts, 0, out=t_crow[1:])
+        at = _csr(t_crow.int(), torch.cat(t_cols), torch.cat(t_vals), (self.n_entries, n * lv))
         return a, at
 
 
@@ -246,8 +245,8 @@ class HashGridTexture(torch.nn.Module):
         out = []
         for s in range(0, len(x), _CHUNK):
             rows, w = self.layout.corners(x[s : s + _CHUNK])
-            g = self.table[torch.from_numpy(rows.reshape(-1))].view(*rows.shape, -1)
-            enc = (g * torch.from_numpy(w)[..., None]).sum(2).flatten(1)
+            g = self.table[rows.reshape(-1)].view(*rows.shape, -1)
+            enc = (g * w[..., None]).sum(2).flatten(1)
             out.append(self._decode(enc))
         return torch.cat(out) if out else torch.zeros(0, 5)
 
