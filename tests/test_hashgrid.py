@@ -159,3 +159,39 @@ def test_field_smoothness_counts_only_chart_neighbours():
     assert field_smoothness(a, cov) == pytest.approx(4 / 24)
     cov[:, 2:] = False  # the edge now lies on a chart border: it does not count
     assert field_smoothness(a, cov) == 0.0
+
+
+@pytest.mark.parametrize("hidden_layers", [0, 1, 2])
+def test_chunked_mlp_matches_autograd_reference(monkeypatch, hidden_layers):
+    """The chunked MLP (recomputing activations in backward) against torch's own autograd of
+    the same layers, in float64 and with chunks smaller than the input (5 of them)."""
+    import mitexture.texture.hashgrid as hg
+
+    monkeypatch.setattr(hg, "_MLP_ROWS", 7)
+    gen = torch.Generator().manual_seed(hidden_layers)
+    dims = [6] + [5] * hidden_layers + [5]
+    params = []
+    for i in range(len(dims) - 1):
+        params += [
+            torch.randn(dims[i + 1], dims[i], generator=gen, dtype=torch.float64),
+            torch.randn(dims[i + 1], generator=gen, dtype=torch.float64),
+        ]
+    params = [p.requires_grad_() for p in params]
+    x = torch.randn(33, 6, generator=gen, dtype=torch.float64, requires_grad=True)
+    lo = torch.tensor([0.0, 0.0, 0.0, 0.05, 0.0], dtype=torch.float64)
+    hi = torch.ones(5, dtype=torch.float64)
+
+    def reference(x, *params):
+        a = x
+        for i in range(0, len(params), 2):
+            a = a @ params[i].t() + params[i + 1]
+            if i < len(params) - 2:
+                a = torch.relu(a)
+        return lo + (hi - lo) * torch.sigmoid(a)
+
+    torch.testing.assert_close(hg._ChunkedMLP.apply(x, lo, hi, *params), reference(x, *params))
+    w = torch.randn(33, 5, generator=gen, dtype=torch.float64)
+    got = torch.autograd.grad((hg._ChunkedMLP.apply(x, lo, hi, *params) * w).sum(), [x, *params])
+    want = torch.autograd.grad((reference(x, *params) * w).sum(), [x, *params])
+    for g, r in zip(got, want, strict=True):
+        torch.testing.assert_close(g, r)

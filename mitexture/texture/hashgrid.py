@@ -134,6 +134,60 @@ def _csr(crow, cols, vals, size) -> torch.Tensor:
         return torch.sparse_csr_tensor(crow, cols, vals, size)
 
 
+# rows per MLP chunk: keeps every (rows, hidden) temporary in cache; the MLP over all texels at
+# once is bound by memory traffic (the ReLU backward alone took 40% of it)
+_MLP_ROWS = 16384
+
+
+class _ChunkedMLP(torch.autograd.Function):
+    """lo + (hi - lo) * sigmoid(MLP(x)) (ReLU hidden layers), evaluated chunk by chunk.
+
+    Only the input and the parameters are kept for the backward pass, which recomputes each
+    chunk's activations: cheaper than storing (N, hidden) tensors and streaming them back.
+    """
+
+    @staticmethod
+    def forward(ctx, x, lo, hi, *params):
+        ctx.save_for_backward(x, lo, hi, *params)
+        out = torch.empty(len(x), params[-1].shape[0], dtype=x.dtype)
+        ws, bs = params[0::2], params[1::2]
+        with torch.no_grad():
+            for s in range(0, len(x), _MLP_ROWS):
+                a = x[s : s + _MLP_ROWS]
+                for i, (w, b) in enumerate(zip(ws, bs, strict=True)):
+                    a = torch.addmm(b, a, w.t())
+                    if i < len(ws) - 1:
+                        a.clamp_(min=0.0)
+                out[s : s + _MLP_ROWS] = torch.addcmul(lo, hi - lo, torch.sigmoid(a))
+        return out
+
+    @staticmethod
+    def backward(ctx, grad):
+        x, lo, hi, *params = ctx.saved_tensors
+        ws, bs = params[0::2], params[1::2]
+        gws = [torch.zeros_like(w) for w in ws]
+        gbs = [torch.zeros_like(b) for b in bs]
+        gx = torch.empty_like(x) if ctx.needs_input_grad[0] else None
+        for s in range(0, len(x), _MLP_ROWS):
+            acts = [x[s : s + _MLP_ROWS]]
+            for i, (w, b) in enumerate(zip(ws, bs, strict=True)):
+                z = torch.addmm(b, acts[-1], w.t())
+                acts.append(z.clamp_(min=0.0) if i < len(ws) - 1 else z)
+            sig = torch.sigmoid(acts[-1])
+            g = grad[s : s + _MLP_ROWS] * (hi - lo) * sig * (1.0 - sig)
+            for i in reversed(range(len(ws))):
+                gws[i].addmm_(g.t(), acts[i])
+                gbs[i].add_(g.sum(0))
+                if i > 0:
+                    g = (g @ ws[i]).mul_(acts[i] > 0)
+                elif gx is not None:
+                    gx[s : s + _MLP_ROWS] = g @ ws[0]
+        out = [gx, None, None]
+        for gw, gb in zip(gws, gbs, strict=True):
+            out += [gw, gb]
+        return tuple(out)
+
+
 class _SparseEncode(torch.autograd.Function):
     """enc = A @ table with the gradient A^T @ grad (A fixed)."""
 
@@ -235,8 +289,8 @@ class HashGridTexture(torch.nn.Module):
 
     def _decode(self, enc: torch.Tensor) -> torch.Tensor:
         """(N, L*F) encoding -> (N, 5) values in range."""
-        o = torch.sigmoid(self.mlp(enc))
-        return self.lo + (self.hi - self.lo) * o
+        params = [t for lin in self.mlp[0::2] for t in (lin.weight, lin.bias)]
+        return _ChunkedMLP.apply(enc, self.lo, self.hi, *params)
 
     def field(self, points: np.ndarray) -> torch.Tensor:
         """Field values (N, 5) at object-space ``points`` (N, 3), differentiable in the
