@@ -161,10 +161,12 @@ def test_field_smoothness_counts_only_chart_neighbours():
     assert field_smoothness(a, cov) == 0.0
 
 
+@pytest.mark.parametrize("level_major", [False, True])
 @pytest.mark.parametrize("hidden_layers", [0, 1, 2])
-def test_chunked_mlp_matches_autograd_reference(monkeypatch, hidden_layers):
+def test_chunked_mlp_matches_autograd_reference(monkeypatch, hidden_layers, level_major):
     """The chunked MLP (recomputing activations in backward) against torch's own autograd of
-    the same layers, in float64 and with chunks smaller than the input (5 of them)."""
+    the same layers, in float64 and with chunks smaller than the input (5 of them); also fed
+    the level-major (L, N, F) layout of the sparse encoding."""
     import mitexture.texture.hashgrid as hg
 
     monkeypatch.setattr(hg, "_MLP_ROWS", 7)
@@ -178,6 +180,10 @@ def test_chunked_mlp_matches_autograd_reference(monkeypatch, hidden_layers):
         ]
     params = [p.requires_grad_() for p in params]
     x = torch.randn(33, 6, generator=gen, dtype=torch.float64, requires_grad=True)
+    if level_major:  # 3 levels x 2 features: x[n, 2 l + f] = x3[l, n, f]
+        x3 = x.detach().view(33, 3, 2).permute(1, 0, 2).contiguous().requires_grad_()
+        x = x3.permute(1, 0, 2).reshape(33, 6)
+    fed = x3 if level_major else x
     lo = torch.tensor([0.0, 0.0, 0.0, 0.05, 0.0], dtype=torch.float64)
     hi = torch.ones(5, dtype=torch.float64)
 
@@ -189,9 +195,11 @@ def test_chunked_mlp_matches_autograd_reference(monkeypatch, hidden_layers):
                 a = torch.relu(a)
         return lo + (hi - lo) * torch.sigmoid(a)
 
-    torch.testing.assert_close(hg._ChunkedMLP.apply(x, lo, hi, *params), reference(x, *params))
+    torch.testing.assert_close(hg._ChunkedMLP.apply(fed, lo, hi, *params), reference(x, *params))
     w = torch.randn(33, 5, generator=gen, dtype=torch.float64)
-    got = torch.autograd.grad((hg._ChunkedMLP.apply(x, lo, hi, *params) * w).sum(), [x, *params])
-    want = torch.autograd.grad((reference(x, *params) * w).sum(), [x, *params])
+    got = torch.autograd.grad(
+        (hg._ChunkedMLP.apply(fed, lo, hi, *params) * w).sum(), [fed, *params]
+    )
+    want = torch.autograd.grad((reference(x, *params) * w).sum(), [fed, *params])
     for g, r in zip(got, want, strict=True):
         torch.testing.assert_close(g, r)

@@ -1,11 +1,13 @@
 """A neural BRDF field evaluated inside Mitsuba at the rendered surface points (``si.p``).
 
-Path (B) of the neural-texture option: instead of baking the field into bitmaps at every
+The alternative that ``benchmarks/field_backends.py`` measures against the texel path that
+mitexture ships (``mitexture.texture.hashgrid``); kept here, with its measurements, because
+it was not chosen (see benchmarks/README.md). Path (B) of the neural-texture option: instead of baking the field into bitmaps at every
 texel, three Python texture plugins (``base_color``, ``roughness``, ``metallic`` of one
 ``principled`` BSDF) evaluate one shared :class:`NeuralBRDFField` at the shading points, so
 the cost scales with pixels x spp, not with texels.
 
-The field (fixed definition, shared with the torch texel path):
+The field (the same architecture as the texel path; Dr.Jit's own hash function):
 
 * ``x = (p - bbox_center) / extent + 0.5`` with ``extent = 1.02 * max bbox side`` (isotropic,
   ``x`` in [0, 1]^3 on the mesh);
@@ -48,8 +50,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..assets import MeshData
-from .scene import mitsuba_mesh, rotation_y
+from mitexture.assets import MeshData
+from mitexture.render.scene import mitsuba_mesh, rotation_y
 
 # the field definition (see module docstring)
 ENCODING = dict(
@@ -81,15 +83,21 @@ def _encoding_class(reduce_mode):
 
     if reduce_mode is None:
         return nn.HashGridEncoding
-    mode = reduce_mode if isinstance(reduce_mode, dr.ReduceMode) else getattr(
-        dr.ReduceMode, str(reduce_mode).capitalize()
+    mode = (
+        reduce_mode
+        if isinstance(reduce_mode, dr.ReduceMode)
+        else getattr(dr.ReduceMode, str(reduce_mode).capitalize())
     )
 
     class HashGridEncodingRM(nn.HashGridEncoding):
         def _acc_features(self, level_i, weight, index, values, active):
             nf = self.n_features_per_level
             v = dr.gather(
-                self.StorageFloatXf, self.data, index, active, shape=(nf, dr.width(index)),
+                self.StorageFloatXf,
+                self.data,
+                index,
+                active,
+                shape=(nf, dr.width(index)),
                 mode=mode,
             )
             for k in range(nf):
@@ -166,8 +174,10 @@ class NeuralBRDFField:
         mi = self.mi
         flags = +mi.ParamFlags.Differentiable
         return mi.SceneParameters(
-            {"field.table": (self.table, None, None, flags),
-             "field.weights": (self.weights, None, None, flags)}
+            {
+                "field.table": (self.table, None, None, flags),
+                "field.weights": (self.weights, None, None, flags),
+            }
         )
 
     def enable_grad(self) -> None:
@@ -351,7 +361,7 @@ def build_field_scene(
     ``slots`` chooses which principled parameters read the field (the others get
     ``constants[name]`` or 0.5), used to measure the cost of 1 vs 3 field slots.
     """
-    from .scene import BSDF_PARAM
+    from mitexture.render.scene import BSDF_PARAM
 
     constants = {"albedo": 0.5, "roughness": 0.5, "metallic": 0.0, **(constants or {})}
     bsdf_props = {"type": "principled"}
@@ -360,9 +370,7 @@ def build_field_scene(
             bsdf_props[BSDF_PARAM[k]] = field_texture(mi, field, k)
         else:
             v = float(constants[k])
-            bsdf_props[BSDF_PARAM[k]] = (
-                {"type": "rgb", "value": [v, v, v]} if k == "albedo" else v
-            )
+            bsdf_props[BSDF_PARAM[k]] = {"type": "rgb", "value": [v, v, v]} if k == "albedo" else v
     bsdf = mi.load_dict(bsdf_props)
     sensor = {
         "type": "perspective",
