@@ -73,13 +73,11 @@ class HashGridLayout:
         x = torch.as_tensor(np.asarray(x), dtype=torch.float64)
         n = len(x)
         corners = torch.from_numpy(_CORNERS)
-        upper = corners.bool()[None]
         rows = torch.empty((n, self.levels, 8), dtype=torch.int64)
         weights = torch.empty((n, self.levels, 8), dtype=torch.float32)
         for lvl in range(self.levels):
             pos = x * self.scales[lvl] + 0.5
             cell = torch.floor(pos)
-            frac = (pos - cell)[:, None, :]
             q = cell.long()[:, None, :] + corners[None]  # (N, 8, 3)
             r = self.grid_res[lvl]
             if self.dense[lvl]:
@@ -90,7 +88,11 @@ class HashGridLayout:
                 h = (q[..., 0] * _PRIMES[0]) ^ (q[..., 1] * _PRIMES[1]) ^ (q[..., 2] * _PRIMES[2])
                 idx = (h & 0xFFFFFFFF) % self.table_size
             rows[:, lvl] = idx + self.offsets[lvl]
-            weights[:, lvl] = torch.where(upper, frac, 1.0 - frac).prod(-1).float()
+            f = (pos - cell).float()
+            pair = torch.stack([1.0 - f, f], -1)  # (N, 3, 2): weight of the lower/upper vertex
+            weights[:, lvl] = (
+                pair[:, 0, corners[:, 0]] * pair[:, 1, corners[:, 1]] * pair[:, 2, corners[:, 2]]
+            )
         return rows, weights
 
     def sparse_map(self, x: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
@@ -137,7 +139,7 @@ def _csr(crow, cols, vals, size) -> torch.Tensor:
 
 # rows per MLP chunk: keeps every (rows, hidden) temporary in cache; the MLP over all texels at
 # once is bound by memory traffic (the ReLU backward alone took 40% of it)
-_MLP_ROWS = 16384
+_MLP_ROWS = 8192
 
 
 def _rows(x: torch.Tensor, s: int) -> torch.Tensor:
@@ -358,14 +360,21 @@ class HashGridTexture(torch.nn.Module):
         """Query the field at every texel's 3D point of a ``res`` map.
 
         Every texel gets a value (texels outside the uv charts take their nearest chart
-        texel's point), so the maps need no further dilation. At the training resolution the
-        readable texels get exactly the values the renders saw.
+        texel's point, as in ``bake_texels``), so the maps need no further dilation. At the
+        training resolution these are exactly the values the renders saw.
         """
-        from .bake import bake_texels
+        from .bake import bake_texels, nearest_covered_index
 
         res = int(res or self.res)
-        tb = bake_texels(self._mesh, res)
-        vals = self.field(tb.position.reshape(-1, 3)).numpy().reshape(res, res, 5)
+        if res == self.res:
+            # the readable texels were evaluated already; every other texel's point is that
+            # of its nearest covered texel, whose value it takes
+            cov = bake_texels(self._mesh, res).coverage
+            vals = self.packed().reshape(5, -1)[:, torch.from_numpy(nearest_covered_index(cov))]
+            vals = vals.permute(1, 2, 0).numpy()
+        else:
+            tb = bake_texels(self._mesh, res)
+            vals = self.field(tb.position.reshape(-1, 3)).numpy().reshape(res, res, 5)
         return {k: np.ascontiguousarray(vals[..., SLICES[k]], np.float32) for k in MAPS}
 
     def set_maps(self, maps: dict[str, np.ndarray]) -> None:
