@@ -207,50 +207,17 @@ class _ChunkedMLP(torch.autograd.Function):
         return tuple(out)
 
 
-def row_blocks(m: torch.Tensor, bounds: list[int]) -> list[torch.Tensor]:
-    """Split a CSR matrix into consecutive row blocks [bounds[i], bounds[i + 1])."""
-    crow, cols, vals = m.crow_indices(), m.col_indices(), m.values()
-    out = []
-    for r0, r1 in zip(bounds[:-1], bounds[1:], strict=True):
-        lo, hi = int(crow[r0]), int(crow[r1])
-        out.append(
-            _csr(
-                (crow[r0 : r1 + 1] - lo).contiguous(),
-                cols[lo:hi],
-                vals[lo:hi],
-                (r1 - r0, m.shape[1]),
-            )
-        )
-    return out
-
-
-_POOL = None
-
-
-def _map_blocks(blocks: list[torch.Tensor], dense: torch.Tensor) -> torch.Tensor:
-    """cat([b @ dense for b in blocks]), the blocks in parallel threads (torch releases the
-    GIL in the products)."""
-    global _POOL
-    if len(blocks) == 1:
-        return blocks[0] @ dense
-    if _POOL is None:
-        from concurrent.futures import ThreadPoolExecutor
-
-        _POOL = ThreadPoolExecutor(max(2, torch.get_num_threads()), thread_name_prefix="csr")
-    return torch.cat(list(_POOL.map(lambda b: b @ dense, blocks)))
-
-
 class _SparseEncode(torch.autograd.Function):
-    """enc = A @ table with the gradient A^T @ grad (A fixed, as row blocks of A and A^T)."""
+    """enc = A @ table with the gradient A^T @ grad (A fixed)."""
 
     @staticmethod
-    def forward(ctx, table, a_blocks, at_blocks):
-        ctx.at_blocks = at_blocks
-        return _map_blocks(a_blocks, table)
+    def forward(ctx, table, a, at):
+        ctx.at = at
+        return a @ table
 
     @staticmethod
     def backward(ctx, grad):
-        return _map_blocks(ctx.at_blocks, grad.contiguous()), None, None
+        return ctx.at @ grad.contiguous(), None, None
 
 
 def normalize_points(points: np.ndarray, bbox_min: np.ndarray, bbox_max: np.ndarray) -> np.ndarray:
@@ -366,13 +333,7 @@ class HashGridTexture(torch.nn.Module):
             bake = bake_texels(self._mesh, self.res)
             pts = normalize_points(bake.position.reshape(-1, 3)[readable], *self.bbox)
             texels = torch.from_numpy(np.flatnonzero(readable))
-            a, at = self.layout.sparse_map(pts)
-            # A^T in one block of levels per thread (its rows are table entries, each level a
-            # consecutive range): 226 -> 179 ms at 1024^2 on 2 cores. A itself stays whole:
-            # torch already splits its rows over the threads (146 ms whole, 239 in blocks)
-            k = max(1, min(torch.get_num_threads(), self.layout.levels))
-            cut = [round(i * self.layout.levels / k) for i in range(k + 1)]
-            self._sparse = (texels, [a], row_blocks(at, [self.layout.offsets[c] for c in cut]))
+            self._sparse = (texels, *self.layout.sparse_map(pts))
         return self._sparse
 
     def packed(self) -> torch.Tensor:
