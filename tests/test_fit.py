@@ -85,8 +85,8 @@ def test_spot_fit_recovers_maps_and_relights(spot_small, kind, extra):
     }
     fit_db = relit_psnr(s["mesh"], s["gt"], maps, test_env, cams, spp=32)
     grey_db = relit_psnr(s["mesh"], s["gt"], grey, test_env, cams, spp=32)
-    # measured: bitmap 21.5 dB, hashgrid XX dB, grey 14.6 dB; albedo MAE 0.086 (bitmap),
-    # XX (hashgrid) vs 0.353 for grey
+    # measured: bitmap 21.5 dB, hashgrid 20.5 dB, grey 14.6 dB; albedo MAE 0.085 (bitmap),
+    # 0.091 (hashgrid) vs 0.353 for grey
     print(f"relit: {kind} fit {fit_db:.2f} dB, grey {grey_db:.2f} dB")
     assert fit_db > grey_db + 5, (fit_db, grey_db)
     # the albedo where the mesh has texels is close to the truth
