@@ -51,7 +51,6 @@ from __future__ import annotations
 import numpy as np
 
 from mitexture.assets import MeshData
-from mitexture.render.scene import mitsuba_mesh, rotation_y
 
 # the field definition (see module docstring)
 ENCODING = dict(
@@ -361,7 +360,7 @@ def build_field_scene(
     ``slots`` chooses which principled parameters read the field (the others get
     ``constants[name]`` or 0.5), used to measure the cost of 1 vs 3 field slots.
     """
-    from mitexture.render.scene import BSDF_PARAM
+    from mitexture.render.scene import BSDF_PARAM, build_scene
 
     constants = {"albedo": 0.5, "roughness": 0.5, "metallic": 0.0, **(constants or {})}
     bsdf_props = {"type": "principled"}
@@ -371,36 +370,19 @@ def build_field_scene(
         else:
             v = float(constants[k])
             bsdf_props[BSDF_PARAM[k]] = {"type": "rgb", "value": [v, v, v]} if k == "albedo" else v
-    bsdf = mi.load_dict(bsdf_props)
-    sensor = {
-        "type": "perspective",
-        "fov": float(fov_x_deg),
-        "fov_axis": "x",
-        "to_world": mi.ScalarTransform4f().look_at(
-            origin=[0, 0, 3], target=[0, 0, 0], up=[0, 1, 0]
-        ),
-        "film": {
-            "type": "hdrfilm",
-            "width": int(width),
-            "height": int(height),
-            "pixel_format": "rgba",
-            "rfilter": {"type": rfilter},
-        },
-        "sampler": {"type": "independent"},
-    }
-    return mi.load_dict(
-        {
-            "type": "scene",
-            "integrator": {"type": "prb", "max_depth": int(max_depth), "hide_emitters": True},
-            "emitter": {
-                "type": "envmap",
-                "bitmap": mi.Bitmap(np.ascontiguousarray(envmap, dtype=np.float32)),
-                "scale": float(envmap_scale),
-                "to_world": mi.ScalarTransform4f(rotation_y(envmap_rotation_deg).tolist()),
-            },
-            "mesh": mitsuba_mesh(mi, mesh, bsdf),
-            "sensor": sensor,
-        }
+    return build_scene(
+        mi,
+        mesh,
+        None,
+        envmap,
+        bsdf=mi.load_dict(bsdf_props),
+        envmap_scale=envmap_scale,
+        envmap_rotation_deg=envmap_rotation_deg,
+        max_depth=max_depth,
+        width=width,
+        height=height,
+        fov_x_deg=fov_x_deg,
+        rfilter=rfilter,
     )
 
 

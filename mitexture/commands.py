@@ -39,7 +39,7 @@ def fit_config_from_args(args):
             overrides.append(f"{key}={value}")
     if args.seed is not None:
         overrides.append(f"seed={args.seed}")
-    if getattr(args, "texture", None):
+    if args.texture:
         overrides.append(f"texture.kind={args.texture}")
     return load_config(FitConfig, args.config, overrides + list(args.set))
 

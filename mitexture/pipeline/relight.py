@@ -38,7 +38,7 @@ def maps_from_checkpoint(result: Path, texture_res: int | None = None) -> dict:
     import torch
 
     from ..config import FitConfig, from_dict
-    from .fit import make_texture
+    from .fit import ParamEMA, make_texture
 
     path = Path(result) / R.CKPT / "state.pt"
     if not path.is_file():
@@ -48,17 +48,12 @@ def maps_from_checkpoint(result: Path, texture_res: int | None = None) -> dict:
     except Exception as exc:
         raise MitextureError(f"checkpoint {path} is unreadable: {exc}") from None
     cfg = from_dict(FitConfig, state["config"])
-    mesh = (
-        R.load_mesh_npz(Path(result) / R.CKPT / "mesh.npz")
-        if cfg.texture.kind != "bitmap"
-        else None
-    )
-    tex = make_texture(cfg, mesh=mesh)
+    tex = make_texture(cfg, mesh=R.load_mesh_npz(Path(result) / R.CKPT / "mesh.npz"))
     tex.load_state_dict(state["texture"])
-    with torch.no_grad():
-        if state.get("ema"):  # the averaged parameters are the result
-            for p, avg in zip(tex.parameters(), state["ema"]["shadow"], strict=True):
-                p.copy_(avg)
+    if state.get("ema"):  # the averaged parameters are the result
+        ema = ParamEMA(tex, 0.0)
+        ema.load_state_dict(state["ema"])
+        ema.copy_to(tex)
     return tex.bake(texture_res)
 
 

@@ -67,9 +67,10 @@ def bitmap_texture(mi, data: np.ndarray) -> dict:
 def build_scene(
     mi,
     mesh: MeshData,
-    maps: dict[str, np.ndarray],
+    maps: dict[str, np.ndarray] | None,
     envmap: np.ndarray,
     *,
+    bsdf=None,
     envmap_scale: float = 1.0,
     envmap_rotation_deg: float = 0.0,
     max_depth: int = 2,
@@ -81,13 +82,16 @@ def build_scene(
     """The Mitsuba scene of a textured mesh lit by an envmap (emitters hidden from the camera).
 
     ``max_depth`` 2 = direct lighting only, 3 = one indirect bounce (``prb`` integrator).
+    The surface is a principled BSDF over the bitmaps ``maps``, or ``bsdf`` when given (an
+    already loaded BSDF, e.g. with other textures).
     """
-    bsdf = mi.load_dict(
-        {
-            "type": "principled",
-            **{BSDF_PARAM[k]: bitmap_texture(mi, maps[k]) for k in MAPS},
-        }
-    )
+    if bsdf is None:
+        bsdf = mi.load_dict(
+            {
+                "type": "principled",
+                **{BSDF_PARAM[k]: bitmap_texture(mi, maps[k]) for k in MAPS},
+            }
+        )
     sensor = {
         "type": "perspective",
         "fov": float(fov_x_deg),

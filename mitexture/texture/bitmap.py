@@ -30,7 +30,25 @@ class _ClampST(torch.autograd.Function):
         return g, None, None
 
 
-class BitmapTexture(torch.nn.Module):
+class PackedTexture(torch.nn.Module):
+    """Base of the texture parameterisations: a subclass's ``packed()`` gives the (5, H, W)
+    maps in range (albedo, roughness, metallic channels as in ``SLICES``)."""
+
+    def maps(self) -> dict[str, torch.Tensor]:
+        """{'albedo': (H, W, 3), 'roughness': (H, W, 1), 'metallic': (H, W, 1)} (HWC)."""
+        # split, not slice: the backward of three slices allocates and zero-fills three
+        # full-size gradient tensors (30 ms at 1024^2, 140 ms at 2048^2 per step); split's
+        # backward is one concatenation
+        parts = torch.split(self.packed(), [SLICES[k].stop - SLICES[k].start for k in MAPS])
+        return {k: t.permute(1, 2, 0).contiguous() for k, t in zip(MAPS, parts, strict=True)}
+
+    def maps_numpy(self) -> dict[str, np.ndarray]:
+        """The current maps as float32 numpy arrays (HWC)."""
+        with torch.no_grad():
+            return {k: v.detach().cpu().numpy().astype(np.float32) for k, v in self.maps().items()}
+
+
+class BitmapTexture(PackedTexture):
     """Albedo/roughness/metallic maps as a multi-resolution sum of bitmaps."""
 
     def __init__(
@@ -82,19 +100,6 @@ class BitmapTexture(torch.nn.Module):
                 + level
             )
         return _ClampST.apply(total, self.lo, self.hi)
-
-    def maps(self) -> dict[str, torch.Tensor]:
-        """{'albedo': (H, W, 3), 'roughness': (H, W, 1), 'metallic': (H, W, 1)} (HWC)."""
-        # split, not slice: the backward of three slices allocates and zero-fills three
-        # full-size gradient tensors (30 ms at 1024^2, 140 ms at 2048^2 per step); split's
-        # backward is one concatenation
-        parts = torch.split(self.packed(), [SLICES[k].stop - SLICES[k].start for k in MAPS])
-        return {k: t.permute(1, 2, 0).contiguous() for k, t in zip(MAPS, parts, strict=True)}
-
-    def maps_numpy(self) -> dict[str, np.ndarray]:
-        """The current maps as float32 numpy arrays (HWC)."""
-        with torch.no_grad():
-            return {k: v.detach().cpu().numpy().astype(np.float32) for k, v in self.maps().items()}
 
     @torch.no_grad()
     def bake(self, res: int | None = None) -> dict[str, np.ndarray]:

@@ -8,14 +8,15 @@ ordinary maps and every renderer, export and relight path works unchanged.
 The points behind the texels never move during an optimisation, so the hash encoding is a
 *fixed* sparse linear map of the hash table: enc = A @ table, with 2^3 trilinear weights per
 level and point. ``HashGridTexture`` builds A (and its transpose) once, as CSR matrices, and the
-forward and backward passes are two sparse products (MKL on CPU) -- about 10x faster than
-gathering the table and scatter-adding its gradient every step (measured in
-``benchmarks/field_backends.py``).
+forward and backward passes are two sparse products (MKL on CPU) -- at 1024^2 about 0.3 s
+together, against 0.75 s + 5.8 s to gather the table and scatter-add its gradient every step
+(measurements in benchmarks/README.md).
 
 Encoding conventions (as in instant-ngp): level l has scale s_l = base * b^l - 1, a point x in
 [0, 1]^3 sits at x * s_l + 0.5 in grid units, the grid has R_l = ceil(s_l) + 2 vertices per
-axis (every corner of every cell such a point can fall in), stored densely when R_l^3 fits the table and hashed otherwise (spatial hash with the
-primes 1, 2654435761, 805459861, xor-combined, modulo the table size).
+axis (every corner of every cell such a point can fall in), stored densely when R_l^3 fits
+the table and hashed otherwise (spatial hash with the primes 1, 2654435761, 805459861,
+xor-combined, modulo the table size).
 """
 
 from __future__ import annotations
@@ -28,7 +29,7 @@ import torch
 from ..assets import MeshData
 from ..errors import MitextureError
 from ..render.scene import MAPS
-from .bitmap import SLICES
+from .bitmap import SLICES, PackedTexture
 
 _PRIMES = (1, 2654435761, 805459861)
 # corner offsets of a grid cell, corner c = (c & 1, c >> 1 & 1, c >> 2 & 1)
@@ -238,12 +239,12 @@ def _logit(p: float) -> float:
     return math.log(p / (1 - p))
 
 
-class HashGridTexture(torch.nn.Module):
+class HashGridTexture(PackedTexture):
     """Albedo/roughness/metallic maps produced by a hash-grid field at the texels' 3D points.
 
-    Same interface as ``BitmapTexture`` (``maps``, ``packed``, ``maps_numpy``), plus
-    ``bake(res)`` to query the field at any texture resolution and ``param_groups`` for the
-    two learning rates of the paper (encoding, MLP).
+    The same interface as ``BitmapTexture`` (``packed``, ``maps``, ``maps_numpy``, ``bake``;
+    here ``bake(res)`` queries the field at the texels of any resolution), plus
+    ``param_groups`` for the paper's two learning rates (encoding, MLP).
     """
 
     def __init__(
@@ -345,16 +346,6 @@ class HashGridTexture(torch.nn.Module):
         full = full.index_put((torch.arange(5)[:, None], texels[None]), vals.t())
         return full.view(5, self.res, self.res)
 
-    def maps(self) -> dict[str, torch.Tensor]:
-        """{'albedo': (H, W, 3), 'roughness': (H, W, 1), 'metallic': (H, W, 1)} (HWC)."""
-        parts = torch.split(self.packed(), [SLICES[k].stop - SLICES[k].start for k in MAPS])
-        return {k: t.permute(1, 2, 0).contiguous() for k, t in zip(MAPS, parts, strict=True)}
-
-    def maps_numpy(self) -> dict[str, np.ndarray]:
-        """The current maps as float32 numpy arrays (HWC)."""
-        with torch.no_grad():
-            return {k: v.detach().cpu().numpy().astype(np.float32) for k, v in self.maps().items()}
-
     @torch.no_grad()
     def bake(self, res: int | None = None) -> dict[str, np.ndarray]:
         """Query the field at every texel's 3D point of a ``res`` map.
@@ -376,9 +367,6 @@ class HashGridTexture(torch.nn.Module):
             tb = bake_texels(self._mesh, res)
             vals = self.field(tb.position.reshape(-1, 3)).numpy().reshape(res, res, 5)
         return {k: np.ascontiguousarray(vals[..., SLICES[k]], np.float32) for k in MAPS}
-
-    def set_maps(self, maps: dict[str, np.ndarray]) -> None:
-        raise MitextureError("a hash-grid texture cannot be initialised from maps")
 
 
 def field_smoothness(albedo: np.ndarray, coverage: np.ndarray) -> float:
