@@ -26,6 +26,19 @@ def _common_run_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--help-config", action="store_true", help="list every config key and exit")
 
 
+def _model_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--masks", help="folder of foreground masks named like the photos")
+    p.add_argument("--backend", choices=["diffusers"], help="denoiser backend")
+    p.add_argument(
+        "--model", help="diffusion model: hub id or diffusers folder (default: SD 1.5)"
+    )
+    p.add_argument(
+        "--device",
+        choices=["cpu", "cuda"],
+        help="cuda: denoisers on the GPU and Mitsuba's cuda_ad_rgb variant",
+    )
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="mitexture",
@@ -51,6 +64,42 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-depth", type=int, help="path depth (2 = direct light)")
     p.add_argument("--batch", type=int, help="views rendered per step")
     _common_run_args(p)
+
+    p = sub.add_parser(
+        "transfer",
+        help="texture a mesh after 3-5 photos of an object (DreamBooth + PGSD)",
+        description="TextureDreamer: personalise a diffusion model on the photos, then distil "
+        "it into relightable texture maps of the mesh with geometry-aware score distillation.",
+    )
+    p.add_argument("--images", help="folder of photos; alpha or --masks gives the foreground")
+    p.add_argument("--mesh", help="target mesh: OBJ, PLY, glTF/GLB (required)")
+    p.add_argument("--out", help="result folder (required)")
+    p.add_argument("--envmap", help="HDR envmap lighting the renders (default: soft studio)")
+    _model_args(p)
+    p.add_argument(
+        "--controlnet", help="ControlNet hub id or folder, or none (default: normal ControlNet)"
+    )
+    p.add_argument("--steps", type=int, help="distillation steps")
+    p.add_argument("--personalize-steps", type=int, help="DreamBooth steps (0 = skip)")
+    p.add_argument("--res", type=int, help="render resolution during distillation")
+    p.add_argument("--texture-res", type=int, help="texture resolution")
+    p.add_argument(
+        "--texture", choices=["bitmap", "hashgrid"], help="texture parameterisation"
+    )
+    _common_run_args(p)
+
+    p = sub.add_parser(
+        "personalize",
+        help="DreamBooth stage alone: fine-tune the model on the photos (cached)",
+    )
+    p.add_argument("--images", help="folder of photos (required)")
+    _model_args(p)
+    p.add_argument("--steps", type=int, help="DreamBooth steps")
+    p.add_argument("--config", help="YAML preset (see configs/)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    p.add_argument("--seed", type=int, help="random seed")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--help-config", action="store_true", help="list every config key and exit")
 
     p = sub.add_parser("relight", help="render a result under new envmaps")
     p.add_argument("result", help="result folder")

@@ -73,6 +73,91 @@ def cmd_fit(args) -> int:
     return 0
 
 
+def transfer_config_from_args(args, *, personalize_only: bool = False):
+    """TransferConfig from --config, the dedicated flags and --set overrides (in that order)."""
+    from .config import TransferConfig, load_config
+
+    if personalize_only:
+        flags = {"--steps": ("personalize.steps", args.steps)}
+    else:
+        flags = {
+            "--steps": ("optim.steps", args.steps),
+            "--res": ("render.res", args.res),
+            "--texture-res": ("texture.res", args.texture_res),
+        }
+    overrides = []
+    for name, (key, value) in flags.items():
+        _positive_flag(name, value)
+        if value is not None:
+            overrides.append(f"{key}={value}")
+    if not personalize_only:
+        if args.personalize_steps is not None:
+            if args.personalize_steps < 0:
+                raise MitextureError("--personalize-steps must be >= 0")
+            overrides.append(f"personalize.steps={args.personalize_steps}")
+        if args.texture:
+            overrides.append(f"texture.kind={args.texture}")
+        if args.controlnet:
+            overrides.append(f"model.controlnet={args.controlnet}")
+    if args.seed is not None:
+        overrides.append(f"seed={args.seed}")
+    if args.backend:
+        overrides.append(f"model.backend={args.backend}")
+    if args.model:
+        overrides.append(f"model.model={args.model}")
+    if args.device == "cuda":
+        overrides += ["model.device=cuda", "render.variant=cuda_ad_rgb"]
+    return load_config(TransferConfig, args.config, overrides + list(args.set))
+
+
+def cmd_transfer(args) -> int:
+    from .config import TransferConfig
+
+    if args.help_config:
+        return _print_config_help(TransferConfig)
+    missing = [f"--{n}" for n in ("images", "mesh", "out") if not getattr(args, n)]
+    if missing:
+        raise MitextureError(f"transfer needs {', '.join(missing)}")
+    cfg = transfer_config_from_args(args)
+    from .pipeline.transfer import run_transfer
+
+    metrics = run_transfer(
+        args.images,
+        args.mesh,
+        args.envmap,
+        args.out,
+        cfg,
+        masks_dir=args.masks,
+        resume=args.resume,
+        overwrite=args.overwrite,
+        progress=not args.quiet,
+    )
+    t = metrics["timings"]
+    p = metrics["personalize"]
+    how = "cached" if p["cached"] else f"{p['steps_trained']} steps"
+    print(
+        f"wrote {args.out}: personalised model {p['cache_key']} ({how}), "
+        f"{t['steps']} distillation steps, {t['total_s']:.0f} s ({t['ms_per_step']:.0f} ms/step)"
+    )
+    return 0
+
+
+def cmd_personalize(args) -> int:
+    from .config import TransferConfig
+
+    if args.help_config:
+        return _print_config_help(TransferConfig)
+    if not args.images:
+        raise MitextureError("personalize needs --images")
+    cfg = transfer_config_from_args(args, personalize_only=True)
+    from .pipeline.transfer import run_personalize
+
+    info = run_personalize(args.images, cfg, masks_dir=args.masks, progress=not args.quiet)
+    state = "already cached" if info["cached"] else f"trained {info['steps_trained']} steps"
+    print(f"personalised model {info['cache_key']}: {state} -> {info['path']}")
+    return 0
+
+
 def cmd_relight(args) -> int:
     from .pipeline.relight import relight
 

@@ -200,6 +200,252 @@ class FitConfig:
                 v.validate()
 
 
+# --------------------------------------------------------------------------- transfer (PGSD)
+DEFAULT_MODEL = "stable-diffusion-v1-5/stable-diffusion-v1-5"
+DEFAULT_CONTROLNET = "lllyasviel/control_v11p_sd15_normalbae"
+DEPTH_CONTROLNET = "lllyasviel/control_v11f1p_sd15_depth"
+
+
+@dataclass
+class ModelConfig:
+    """The diffusion models: a hub id or a local folder in the diffusers layout."""
+
+    backend: str = "diffusers"
+    """Denoiser backend: diffusers (Stable Diffusion + ControlNet)."""
+    model: str = DEFAULT_MODEL
+    """Base latent diffusion model (hub id or folder with model_index.json)."""
+    controlnet: str = DEFAULT_CONTROLNET
+    """ControlNet fed the rendered geometry (hub id, folder, or none)."""
+    condition: str = "normal"
+    """What the ControlNet sees: normal (camera-space normal map) or depth (inverse depth)."""
+    tiny_vae: str = ""
+    """Optional TAESD (AutoencoderTiny) used instead of the VAE's encoder ("" = the VAE)."""
+    device: str = "cpu"
+    """Torch device of the denoisers: cpu or cuda."""
+    dtype: str = "float32"
+    """Denoiser precision: float32, float16 (GPU) or bfloat16."""
+    channels_last: bool = False
+    """channels_last memory format for the convolutional models (faster on GPU)."""
+    controlnet_scale: float = 1.0
+    """Strength of the ControlNet residuals."""
+
+    def validate(self) -> None:
+        if self.backend not in BACKENDS:
+            raise MitextureError(
+                f"model.backend must be one of {', '.join(BACKENDS)}, not {self.backend!r}"
+            )
+        if self.condition not in ("normal", "depth"):
+            raise MitextureError(f"model.condition must be normal or depth, not {self.condition!r}")
+        if self.device not in ("cpu", "cuda") and not self.device.startswith("cuda:"):
+            raise MitextureError(f"model.device must be cpu or cuda, not {self.device!r}")
+        if self.dtype not in ("float32", "float16", "bfloat16"):
+            raise MitextureError(
+                f"model.dtype must be float32, float16 or bfloat16, not {self.dtype!r}"
+            )
+        if self.dtype == "float16" and self.device == "cpu":
+            raise MitextureError("model.dtype float16 needs model.device cuda (use bfloat16)")
+        if not self.model:
+            raise MitextureError("model.model must name a model")
+        if self.controlnet_scale < 0:
+            raise MitextureError("model.controlnet_scale must be >= 0")
+
+    @property
+    def use_controlnet(self) -> bool:
+        return self.controlnet.strip().lower() not in ("", "none")
+
+
+BACKENDS = ("diffusers",)
+
+
+@dataclass
+class PersonalizeConfig:
+    """DreamBooth: full-UNet fine-tune on the photos (diffusers' example defaults)."""
+
+    steps: int = 400
+    """Training steps (0 = no personalisation: eps_psi is the base model)."""
+    lr: float = 5e-6
+    """AdamW learning rate (constant after warm-up)."""
+    warmup: int = 0
+    """Linear learning-rate warm-up steps."""
+    batch: int = 1
+    """Photos per step."""
+    token: str = "sks"
+    """The rare identifier token [V]."""
+    class_word: str = "object"
+    """The class noun after the token."""
+    prompt: str = "a photo of {token} {class_word}"
+    """Instance prompt; {token} and {class_word} are filled in."""
+    resolution: int = 0
+    """Training image size (0 = the model's native size, 512 for SD)."""
+    flip: bool = True
+    """Random horizontal flips."""
+    crop_scale: float = 1.0
+    """Random crops of the shorter-edge-resized photo: side = crop_scale * resolution
+    resized back to resolution (1 = plain random crops as in DreamBooth)."""
+    adam_beta1: float = 0.9
+    adam_beta2: float = 0.999
+    weight_decay: float = 1e-2
+    adam_eps: float = 1e-8
+    max_grad_norm: float = 1.0
+    """Gradient-norm clip (diffusers' example default)."""
+    cache_dir: str = ""
+    """Where personalised UNets are cached ("" = $MITEXTURE_CACHE or ~/.cache/mitexture)."""
+
+    def validate(self) -> None:
+        _positive(self, "lr", "batch", "crop_scale", "max_grad_norm")
+        if self.steps < 0 or self.warmup < 0 or self.resolution < 0:
+            raise MitextureError("personalize.steps, warmup and resolution must be >= 0")
+        if not self.token.strip():
+            raise MitextureError("personalize.token must not be empty")
+        if self.crop_scale > 1:
+            raise MitextureError("personalize.crop_scale must be in (0, 1]")
+
+
+@dataclass
+class GuidanceConfig:
+    """Personalised geometry-aware score distillation (PGSD = VSD without LoRA)."""
+
+    mode: str = "vsd"
+    """vsd: w(t) (eps_psi - eps_phi); sds: w(t) (eps_psi - noise)."""
+    phi: str = "base"
+    """eps_phi's UNet: base (the original model, the paper's choice) or personalized."""
+    camera_encoder: str = "train"
+    """The camera encoder rho added to eps_phi's time embedding: train (lr camera_lr),
+    frozen (stays at its zero output) or none."""
+    camera_lr: float = 1e-4
+    """Adam learning rate of rho (and of the LoRA when lora is on)."""
+    camera_hidden: int = 0
+    """Width of rho's hidden layer (0 = the UNet's time-embedding width)."""
+    lora: bool = False
+    """Ablation: a LoRA in eps_phi's attention, trained on the renders with rho (VSD)."""
+    lora_rank: int = 4
+    """Rank of that LoRA."""
+    phi_updates: int = 1
+    """Denoising-loss updates of rho (and LoRA) per step."""
+    cfg: float = 1.0
+    """Classifier-free guidance scale (1 = one conditional pass per model)."""
+    cfg_phi: float = 0.0
+    """Guidance scale of eps_phi in VSD (0 = the same as cfg)."""
+    prompt: str = ""
+    """Prompt for distillation ("" = the personalisation prompt)."""
+    negative_prompt: str = ""
+    """Prompt of the unconditional pass when cfg != 1."""
+    view_prompts: bool = True
+    """Append ", front view" / ", side view" / ", back view" / ", overhead view"."""
+    t_min: float = 0.02
+    """Lowest diffusion time (fraction of the schedule)."""
+    t_max: float = 0.98
+    """Highest diffusion time at the start."""
+    t_max_final: float = 0.0
+    """Highest diffusion time at the end (0 = no annealing); linear in between."""
+    weighting: str = "1-alpha_bar"
+    """w(t): 1-alpha_bar (the paper's), sqrt-alpha_bar-1-alpha_bar or uniform."""
+    grad_clip: float = 0.0
+    """Clip the latent gradient's magnitude element-wise (0 = off)."""
+    encode_res: int = 0
+    """Resolution the render is resized to before the VAE (0 = the model's native size)."""
+
+    def validate(self) -> None:
+        _positive(self, "camera_lr", "lora_rank", "phi_updates", "cfg")
+        if self.mode not in ("vsd", "sds"):
+            raise MitextureError(f"guidance.mode must be vsd or sds, not {self.mode!r}")
+        if self.phi not in ("base", "personalized"):
+            raise MitextureError(f"guidance.phi must be base or personalized, not {self.phi!r}")
+        if self.camera_encoder not in ("train", "frozen", "none"):
+            raise MitextureError(
+                f"guidance.camera_encoder must be train, frozen or none, not "
+                f"{self.camera_encoder!r}"
+            )
+        if self.weighting not in ("1-alpha_bar", "sqrt-alpha_bar-1-alpha_bar", "uniform"):
+            raise MitextureError(f"guidance.weighting {self.weighting!r} is not known")
+        if not 0.0 < self.t_min < self.t_max <= 1.0:
+            raise MitextureError("guidance.t_min/t_max must satisfy 0 < t_min < t_max <= 1")
+        if self.t_max_final and not self.t_min < self.t_max_final <= 1.0:
+            raise MitextureError("guidance.t_max_final must be in (t_min, 1] (or 0 = off)")
+        if self.cfg_phi < 0 or self.grad_clip < 0 or self.encode_res < 0:
+            raise MitextureError("guidance.cfg_phi, grad_clip and encode_res must be >= 0")
+        if self.camera_hidden < 0:
+            raise MitextureError("guidance.camera_hidden must be >= 0")
+
+
+@dataclass
+class CameraSamplingConfig:
+    """Random training cameras around the mesh (distances in bounding-sphere radii)."""
+
+    elevation_deg: list[float] = field(default_factory=lambda: [-10.0, 45.0])
+    """Elevation range (degrees above the horizon)."""
+    azimuth_deg: list[float] = field(default_factory=lambda: [-180.0, 180.0])
+    """Azimuth range (0 = the front, +Z)."""
+    distance: list[float] = field(default_factory=lambda: [2.8, 3.8])
+    """Camera distance range in bounding-sphere radii (3.2 frames the sphere at 40 deg)."""
+    fov_deg: list[float] = field(default_factory=lambda: [35.0, 45.0])
+    """Horizontal field-of-view range."""
+
+    def validate(self) -> None:
+        for name in ("elevation_deg", "azimuth_deg", "distance", "fov_deg"):
+            v = getattr(self, name)
+            if len(v) != 2 or v[0] > v[1]:
+                raise MitextureError(f"cameras.{name} must be [min, max], got {v}")
+        if not (-90 <= self.elevation_deg[0] and self.elevation_deg[1] <= 90):
+            raise MitextureError("cameras.elevation_deg must lie in [-90, 90]")
+        if self.distance[0] <= 1.0:
+            raise MitextureError("cameras.distance must be > 1 radius (outside the mesh)")
+        if not (1.0 <= self.fov_deg[0] and self.fov_deg[1] < 170):
+            raise MitextureError("cameras.fov_deg must lie in [1, 170)")
+
+
+@dataclass
+class TransferOptimConfig:
+    """Adam on the texture during distillation."""
+
+    steps: int = 2000
+    """Distillation steps."""
+    lr: float = 0.01
+    """Texture learning rate (bitmaps; the hash-grid field uses its own rates)."""
+    lr_final: float = 0.003
+    """Learning rate at the last step (cosine decay)."""
+    ema: float = 0.0
+    """Moving average of the texture parameters that becomes the result (0 = last iterate)."""
+    tv_roughness: float = 0.0
+    """Total-variation smoothness weight on roughness."""
+    tv_metallic: float = 0.0
+    """Total-variation smoothness weight on metallic."""
+    checkpoint_every: int = 50
+    """Steps between checkpoints (resume points)."""
+
+    def validate(self) -> None:
+        _positive(self, "steps", "lr", "lr_final", "checkpoint_every")
+        if not 0.0 <= self.ema < 1.0:
+            raise MitextureError("optim.ema must be in [0, 1)")
+        if self.tv_roughness < 0 or self.tv_metallic < 0:
+            raise MitextureError("optim.tv_* weights must be >= 0")
+
+
+@dataclass
+class TransferConfig:
+    """``mitexture transfer``: DreamBooth on the photos, then PGSD into the mesh's texture."""
+
+    seed: int = 0
+    """Random seed (cameras, diffusion times, noise, Monte Carlo samples)."""
+    render: RenderConfig = field(default_factory=lambda: RenderConfig(res=512, spp=2))
+    texture: TextureConfig = field(default_factory=TextureConfig)
+    hashgrid: HashGridConfig = field(default_factory=HashGridConfig)
+    envmap: EnvmapConfig = field(default_factory=EnvmapConfig)
+    model: ModelConfig = field(default_factory=ModelConfig)
+    personalize: PersonalizeConfig = field(default_factory=PersonalizeConfig)
+    guidance: GuidanceConfig = field(default_factory=GuidanceConfig)
+    cameras: CameraSamplingConfig = field(default_factory=CameraSamplingConfig)
+    optim: TransferOptimConfig = field(default_factory=TransferOptimConfig)
+
+    def validate(self) -> None:
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            if dataclasses.is_dataclass(v):
+                v.validate()
+        if self.guidance.lora and self.guidance.mode != "vsd":
+            raise MitextureError("guidance.lora needs guidance.mode vsd")
+
+
 def _positive(obj, *names: str) -> None:
     section = _SECTION.get(type(obj), type(obj).__name__)
     for n in names:
@@ -213,6 +459,11 @@ _SECTION = {
     HashGridConfig: "hashgrid",
     EnvmapConfig: "envmap",
     OptimConfig: "optim",
+    ModelConfig: "model",
+    PersonalizeConfig: "personalize",
+    GuidanceConfig: "guidance",
+    CameraSamplingConfig: "cameras",
+    TransferOptimConfig: "optim",
 }
 
 

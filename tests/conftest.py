@@ -88,3 +88,38 @@ def constant_maps(t: int, albedo=0.5, roughness=0.5, metallic=0.0) -> dict[str, 
         "roughness": np.full((t, t, 1), roughness, np.float32),
         "metallic": np.full((t, t, 1), metallic, np.float32),
     }
+
+
+# --------------------------------------------------------------------------- diffusion models
+@pytest.fixture(scope="session")
+def tiny_sd_dirs(tmp_path_factory) -> dict:
+    """Tiny random SD 1.5-style pipeline + ControlNet + TAESD folders (diffusers layout)."""
+    from mitexture.guidance.random_models import save_random_sd
+
+    return save_random_sd(tmp_path_factory.mktemp("tiny_sd"), "tiny", seed=0, tiny_vae=True)
+
+
+@pytest.fixture(scope="session")
+def tiny_models(tiny_sd_dirs):
+    """The tiny models loaded through the real loader (frozen; tests must not modify them)."""
+    from mitexture.guidance.models import load_diffusion_models
+
+    return load_diffusion_models(str(tiny_sd_dirs["model"]), str(tiny_sd_dirs["controlnet"]))
+
+
+def write_photos(folder, n: int = 3, size=(40, 48), seed: int = 0):
+    """``n`` RGBA PNG "photos": a striped, coloured disc on a transparent background."""
+    from mitexture.assets.images import save_png
+
+    folder.mkdir(parents=True, exist_ok=True)
+    rng = np.random.default_rng(seed)
+    h, w = size
+    yy, xx = np.mgrid[0:h, 0:w]
+    for i in range(n):
+        cy, cx = h / 2 + rng.uniform(-3, 3), w / 2 + rng.uniform(-3, 3)
+        r = min(h, w) * 0.38
+        alpha = np.clip(r - np.hypot(yy - cy, xx - cx), 0, 1).astype(np.float32)
+        stripes = 0.5 + 0.5 * np.sin((xx + yy) / 3.0 + i)
+        rgb = np.stack([0.7 * stripes + 0.1, 0.2 + 0.0 * xx, 0.6 * (1 - stripes) + 0.1], -1)
+        save_png(folder / f"{i:02d}.png", np.dstack([rgb, alpha]).astype(np.float32))
+    return folder

@@ -93,3 +93,18 @@ def normalize_envmap(env: np.ndarray) -> np.ndarray:
     if not mean > 0:
         raise MitextureError("cannot normalise an envmap whose mean luminance is zero")
     return (np.asarray(env, dtype=np.float32) * np.float32(1.0 / mean)).astype(np.float32)
+
+
+def studio_envmap(width: int = 128) -> np.ndarray:
+    """A neutral, soft studio light: white from everywhere, brighter from above.
+
+    The default lighting of ``transfer`` when no envmap is given: colourless, so the texture
+    takes on the photos' colours instead of compensating a tinted light; directional enough
+    to shade the shape. Mean luminance 1.
+    """
+    h = width // 2
+    theta = (np.arange(h) + 0.5) / h * np.pi  # 0 at the top row (+Y)
+    up = np.cos(theta)
+    lum = 1.0 + 0.6 * up  # 1.6 overhead, 0.4 from below
+    env = np.repeat(np.repeat(lum[:, None, None], width, 1), 3, 2).astype(np.float32)
+    return normalize_envmap(env)

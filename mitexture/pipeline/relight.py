@@ -37,7 +37,7 @@ def maps_from_checkpoint(result: Path, texture_res: int | None = None) -> dict:
     texels of the new resolution."""
     import torch
 
-    from ..config import FitConfig, from_dict
+    from ..config import FitConfig, TransferConfig, from_dict
     from .fit import ParamEMA, make_texture
 
     path = Path(result) / R.CKPT / "state.pt"
@@ -47,7 +47,9 @@ def maps_from_checkpoint(result: Path, texture_res: int | None = None) -> dict:
         state = torch.load(path, weights_only=False)
     except Exception as exc:
         raise MitextureError(f"checkpoint {path} is unreadable: {exc}") from None
-    cfg = from_dict(FitConfig, state["config"])
+    # a transfer run's config has the distillation sections; a fit's does not
+    cls = TransferConfig if "guidance" in state["config"] else FitConfig
+    cfg = from_dict(cls, state["config"])
     tex = make_texture(cfg, mesh=R.load_mesh_npz(Path(result) / R.CKPT / "mesh.npz"))
     tex.load_state_dict(state["texture"])
     if state.get("ema"):  # the averaged parameters are the result

@@ -1,0 +1,94 @@
+"""Reference photos for transfer: a folder of images, each with a foreground mask.
+
+The foreground comes from the image's alpha channel, else from a mask file of the same stem in
+``--masks DIR`` (white = foreground). The background is then composited to white, which is
+what both the DreamBooth photos and the white-background renders show.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import MitextureError
+
+IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".webp", ".bmp", ".tif", ".tiff", ".exr")
+
+
+@dataclass
+class Photos:
+    """Photos as sRGB-over-white (H, W, 3) float32 arrays in [0, 1] with their masks."""
+
+    images: list[np.ndarray]
+    masks: list[np.ndarray]
+    paths: list[Path]
+
+    def __len__(self) -> int:
+        return len(self.images)
+
+    def digest(self) -> str:
+        """sha256 over every image and mask (the DreamBooth cache key's photo part)."""
+        h = hashlib.sha256()
+        for im, m in zip(self.images, self.masks, strict=True):
+            h.update(np.asarray(im.shape, np.int64).tobytes())
+            h.update(np.round(im * 65535).astype(np.uint16).tobytes())
+            h.update(np.round(m * 255).astype(np.uint8).tobytes())
+        return h.hexdigest()
+
+
+def _images_in(folder: Path) -> list[Path]:
+    return sorted(p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_EXTS)
+
+
+def load_photos(folder, masks_dir=None, *, require_mask: bool = True) -> Photos:
+    """Load every image in ``folder`` with its foreground mask (alpha, then ``masks_dir``).
+
+    Raises a one-line error for a missing folder, no images, unreadable files, masks that do
+    not exist or do not match their photo's size, and (with ``require_mask``) photos that have
+    neither an alpha channel nor a mask.
+    """
+    from .images import linear_to_srgb, load_image
+
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise MitextureError(f"photo folder not found: {folder}")
+    paths = _images_in(folder)
+    if not paths:
+        raise MitextureError(f"no images in {folder} (expected {', '.join(IMAGE_EXTS)})")
+    mdir = Path(masks_dir) if masks_dir else None
+    if mdir is not None and not mdir.is_dir():
+        raise MitextureError(f"mask folder not found: {mdir}")
+    images, masks = [], []
+    for p in paths:
+        rgba = load_image(p)
+        alpha = rgba[..., 3]
+        has_alpha = bool((alpha < 0.999).any())
+        if mdir is not None:
+            cands = [q for q in _images_in(mdir) if q.stem == p.stem]
+            if not cands:
+                raise MitextureError(f"no mask for {p.name} in {mdir} (expected {p.stem}.png)")
+            m = load_image(cands[0])
+            # a mask file is data, not colour: undo the sRGB decode of 8-bit files
+            mask = linear_to_srgb(m[..., :3]).mean(-1) if cands[0].suffix != ".exr" else m[..., 0]
+            if m[..., 3].min() < 0.999:
+                mask = mask * m[..., 3]
+            if mask.shape != alpha.shape:
+                raise MitextureError(
+                    f"mask {cands[0].name} is {mask.shape[1]}x{mask.shape[0]}, its photo "
+                    f"{p.name} is {alpha.shape[1]}x{alpha.shape[0]}"
+                )
+            alpha = np.clip(mask, 0.0, 1.0)
+        elif not has_alpha and require_mask:
+            raise MitextureError(
+                f"photo {p.name} has no alpha channel: give its foreground with --masks DIR"
+            )
+        if (alpha > 0.5).mean() < 1e-3:
+            raise MitextureError(f"the foreground of {p.name} is empty (check its alpha/mask)")
+        srgb = linear_to_srgb(np.clip(rgba[..., :3], 0.0, 1.0))
+        over_white = srgb * alpha[..., None] + (1.0 - alpha[..., None])
+        images.append(over_white.astype(np.float32))
+        masks.append(alpha.astype(np.float32))
+    return Photos(images, masks, paths)

@@ -1,0 +1,334 @@
+"""Personalised geometry-aware score distillation (PGSD) and its ablations.
+
+One step, given a differentiable render ``x`` (sRGB over white) and its geometry condition
+``k`` (normal or depth map):
+
+    z = E(x)                                   VAE encoder, with gradient
+    z_t = sqrt(ab_t) z + sqrt(1 - ab_t) eps    t ~ U[t_min, t_max(step)]
+    g = w(t) (eps_psi(z_t; y, k, t) - eps_phi(z_t; y, k, t, rho(c)))
+    loss = 0.5 || z - sg(z - g) ||^2           so that d loss / d z = g
+
+eps_psi is the personalised (DreamBooth) UNet, eps_phi the ORIGINAL UNet plus the camera
+encoder rho (no LoRA: the paper's choice); both see the same ControlNet. rho is trained with
+the ordinary denoising loss on the renders (``update_phi``). SDS replaces eps_phi by the noise;
+the other ablations swap eps_phi's UNet, add a LoRA to it, or freeze rho.
+"""
+
+from __future__ import annotations
+
+import contextlib
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from ..config import GuidanceConfig
+from .camera_encoder import CameraEncoder
+from .lora import LoRA
+from .prompts import VIEWS, view_prompt
+
+
+@dataclass
+class StepInfo:
+    """What one guidance step did (for logs and metrics)."""
+
+    t: int
+    """The diffusion timestep used."""
+    grad_norm: float
+    """L2 norm of the latent gradient g."""
+    loss_phi: float = float("nan")
+    """rho's (and the LoRA's) denoising loss, when they were updated."""
+
+
+class PGSD:
+    """The PGSD gradient and the online training of eps_phi's camera encoder.
+
+    ``models``: a loaded :class:`~mitexture.guidance.models.DiffusionModels` (its ``unet`` is
+    the base model); ``unet_psi``: the personalised UNet. Only rho and the LoRA (when enabled)
+    are trainable; every diffusion model stays frozen.
+    """
+
+    def __init__(
+        self,
+        models,
+        unet_psi,
+        cfg: GuidanceConfig,
+        prompt: str,
+        *,
+        controlnet_scale: float = 1.0,
+        seed: int = 0,
+    ):
+        from .models import encode_prompts
+
+        self.models = models
+        self.cfg = cfg
+        self.device = models.device
+        self.dtype = models.dtype
+        self.unet_psi = unet_psi
+        self.unet_phi = unet_psi if cfg.phi == "personalized" else models.unet
+        self.controlnet = models.controlnet
+        self.controlnet_scale = float(controlnet_scale)
+        self.scheduler = models.scheduler
+        self.num_train_timesteps = int(self.scheduler.config.num_train_timesteps)
+        self.alphas_cumprod = self.scheduler.alphas_cumprod.to(self.device, torch.float32)
+        self.prediction_type = self.scheduler.config.prediction_type
+        self.encode_res = int(cfg.encode_res or models.image_size)
+
+        torch.manual_seed(seed)  # rho's and the LoRA's initial weights
+        self.rho = None
+        if cfg.mode == "vsd" and cfg.camera_encoder != "none":
+            self.rho = CameraEncoder(models.time_embed_dim, cfg.camera_hidden).to(self.device)
+            self.rho.requires_grad_(cfg.camera_encoder == "train")
+        self.lora = LoRA(self.unet_phi, cfg.lora_rank) if (cfg.mode == "vsd" and cfg.lora) else None
+        params = []
+        if self.rho is not None and cfg.camera_encoder == "train":
+            params += list(self.rho.parameters())
+        if self.lora is not None:
+            params += list(self.lora.parameters())
+        self.phi_params = params
+        self.phi_optimizer = torch.optim.AdamW(params, lr=cfg.camera_lr) if params else None
+
+        # text embeddings, once: one per view suffix, plus the unconditional prompt
+        keys = list(VIEWS) if cfg.view_prompts else ["plain"]
+        texts = [view_prompt(prompt, v) if cfg.view_prompts else prompt for v in keys]
+        emb = encode_prompts(models, texts + [cfg.negative_prompt])
+        self.text = {k: emb[i : i + 1] for i, k in enumerate(keys)}
+        self.uncond = emb[-1:]
+
+    # -- state ------------------------------------------------------------------------------
+    def state_dict(self) -> dict:
+        """rho, the LoRA and their optimiser (what a resumed run needs)."""
+        return {
+            "rho": self.rho.state_dict() if self.rho is not None else None,
+            "lora": self.lora.state_dict() if self.lora is not None else None,
+            "optimizer": self.phi_optimizer.state_dict() if self.phi_optimizer else None,
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        if self.rho is not None and state.get("rho") is not None:
+            self.rho.load_state_dict(state["rho"])
+        if self.lora is not None and state.get("lora") is not None:
+            self.lora.load_state_dict(state["lora"])
+        if self.phi_optimizer is not None and state.get("optimizer") is not None:
+            self.phi_optimizer.load_state_dict(state["optimizer"])
+
+    # -- pieces -----------------------------------------------------------------------------
+    def text_for(self, view: str) -> torch.Tensor:
+        return self.text[view] if self.cfg.view_prompts else self.text["plain"]
+
+    def t_range(self, step: int, steps: int) -> tuple[int, int]:
+        """Integer timestep bounds at ``step``; the upper one anneals linearly to
+        ``t_max_final`` when that is set."""
+        c = self.cfg
+        hi = c.t_max
+        if c.t_max_final:
+            hi = c.t_max + (c.t_max_final - c.t_max) * min(1.0, step / max(1, steps - 1))
+        n = self.num_train_timesteps
+        lo_i = int(round(c.t_min * n))
+        hi_i = max(lo_i + 1, min(n - 1, int(round(hi * n))))
+        return lo_i, hi_i
+
+    def weight(self, t: torch.Tensor) -> torch.Tensor:
+        ab = self.alphas_cumprod[t]
+        if self.cfg.weighting == "1-alpha_bar":
+            return 1.0 - ab
+        if self.cfg.weighting == "sqrt-alpha_bar-1-alpha_bar":
+            return ab.sqrt() * (1.0 - ab)
+        return torch.ones_like(ab)
+
+    def encode(self, image: torch.Tensor) -> torch.Tensor:
+        """(B, 3, H, W) sRGB in [0, 1] -> scaled latents, differentiable."""
+        from .models import latent_dist_encode
+
+        x = image.to(self.device, torch.float32)
+        if x.shape[-1] != self.encode_res or x.shape[-2] != self.encode_res:
+            x = F.interpolate(
+                x, (self.encode_res, self.encode_res), mode="bilinear", antialias=True
+            )
+        x = x.to(self.dtype)
+        if self.models.channels_last:
+            x = x.contiguous(memory_format=torch.channels_last)
+        return latent_dist_encode(self.models.vae, x * 2.0 - 1.0).float()
+
+    def condition_image(self, cond: torch.Tensor) -> torch.Tensor:
+        """(B, 3, H, W) in [0, 1] -> the ControlNet's input at the encode resolution."""
+        c = cond.to(self.device, torch.float32)
+        if c.shape[-1] != self.encode_res:
+            c = F.interpolate(
+                c, (self.encode_res, self.encode_res), mode="bilinear", antialias=True
+            )
+        return c.to(self.dtype)
+
+    @contextlib.contextmanager
+    def _phi_mode(self, unet, camera: torch.Tensor | None, active: bool):
+        """eps_phi's extras on ``unet`` for the duration of a call: rho as the UNet's
+        ``class_embedding`` and the LoRA switched on; both removed afterwards so that the
+        same UNet object can also serve as eps_psi (the personalised-phi ablation)."""
+        if not active:
+            yield
+            return
+        use_rho = self.rho is not None and camera is not None
+        previous = getattr(unet, "class_embedding", None)
+        if use_rho:
+            if previous is not None:
+                raise ValueError("this UNet already has a class embedding; rho cannot hook in")
+            unet.class_embedding = self.rho
+        if self.lora is not None:
+            self.lora.enabled = True
+        try:
+            yield
+        finally:
+            if use_rho:
+                unet.class_embedding = previous
+            if self.lora is not None:
+                self.lora.enabled = False
+
+    def _unet(self, unet, z_t, t, text, cond, camera=None, phi: bool = False) -> torch.Tensor:
+        """One (batched) noise prediction as epsilon, with the ControlNet's residuals;
+        ``phi``: as eps_phi (rho fed ``camera``, the LoRA on)."""
+        z = z_t.to(self.dtype)
+        kwargs = {}
+        if self.controlnet is not None and cond is not None:
+            down, mid = self.controlnet(
+                z,
+                t,
+                encoder_hidden_states=text,
+                controlnet_cond=cond,
+                conditioning_scale=self.controlnet_scale,
+                return_dict=False,
+            )
+            kwargs = {"down_block_additional_residuals": down, "mid_block_additional_residual": mid}
+        labels = camera if (phi and self.rho is not None) else None
+        with self._phi_mode(unet, labels, phi):
+            out = unet(
+                z, t, encoder_hidden_states=text, class_labels=labels, return_dict=False, **kwargs
+            )[0].float()
+        if self.prediction_type == "v_prediction":  # eps = sqrt(ab) v + sqrt(1 - ab) z_t
+            ab = self.alphas_cumprod[t].view(-1, 1, 1, 1)
+            out = ab.sqrt() * out + (1 - ab).sqrt() * z_t.float()
+        elif self.prediction_type != "epsilon":
+            raise ValueError(f"unsupported prediction type {self.prediction_type!r}")
+        return out
+
+    def predict(
+        self, unet, z_t, t, view, cond, scale: float, camera=None, phi: bool = False
+    ) -> torch.Tensor:
+        """Guided epsilon: one conditional pass at scale 1, otherwise cond + uncond batched."""
+        b = z_t.shape[0]
+        text = self.text_for(view).expand(b, -1, -1)
+        if scale == 1.0:
+            return self._unet(unet, z_t, t, text, cond, camera, phi)
+        both = self._unet(
+            unet,
+            torch.cat([z_t, z_t]),
+            torch.cat([t, t]),
+            torch.cat([text, self.uncond.expand(b, -1, -1)]),
+            None if cond is None else torch.cat([cond, cond]),
+            None if camera is None else torch.cat([camera, camera]),
+            phi,
+        )
+        e_c, e_u = both.chunk(2)
+        return e_u + scale * (e_c - e_u)
+
+    def add_noise(self, z, noise, t):
+        ab = self.alphas_cumprod[t].view(-1, 1, 1, 1)
+        return ab.sqrt() * z + (1 - ab).sqrt() * noise
+
+    # -- the two updates --------------------------------------------------------------------
+    def loss(
+        self,
+        latents: torch.Tensor,
+        cond: torch.Tensor | None,
+        camera: torch.Tensor | None,
+        view: str,
+        step: int,
+        steps: int,
+        generator: torch.Generator,
+        timings: dict | None = None,
+    ) -> tuple[torch.Tensor, StepInfo]:
+        """The surrogate loss whose gradient w.r.t. ``latents`` is the PGSD gradient."""
+        import time
+
+        c = self.cfg
+        b = latents.shape[0]
+        lo, hi = self.t_range(step, steps)
+        t = torch.randint(lo, hi + 1, (b,), generator=generator).to(self.device)
+        noise = torch.randn(latents.shape, generator=generator).to(self.device)
+        with torch.no_grad():
+            z_t = self.add_noise(latents.detach(), noise, t)
+            t0 = time.perf_counter()
+            eps_psi = self.predict(self.unet_psi, z_t, t, view, cond, c.cfg)
+            t1 = time.perf_counter()
+            if c.mode == "vsd":
+                eps_phi = self.predict(
+                    self.unet_phi, z_t, t, view, cond, c.cfg_phi or c.cfg, camera, phi=True
+                )
+            else:
+                eps_phi = noise
+            t2 = time.perf_counter()
+            g = self.weight(t).view(-1, 1, 1, 1) * (eps_psi - eps_phi)
+            g = torch.nan_to_num(g, nan=0.0, posinf=0.0, neginf=0.0)
+            if c.grad_clip > 0:
+                g = g.clamp(-c.grad_clip, c.grad_clip)
+        if timings is not None:
+            timings["eps_psi"] = timings.get("eps_psi", 0.0) + (t1 - t0)
+            timings["eps_phi"] = timings.get("eps_phi", 0.0) + (t2 - t1)
+        target = (latents - g).detach()
+        loss = 0.5 * F.mse_loss(latents, target, reduction="sum") / b
+        return loss, StepInfo(t=int(t[0]), grad_norm=float(g.norm()))
+
+    def update_phi(
+        self,
+        latents: torch.Tensor,
+        cond: torch.Tensor | None,
+        camera: torch.Tensor | None,
+        view: str,
+        generator: torch.Generator,
+    ) -> float:
+        """Train rho (and the LoRA) with the denoising loss on the render's latents; returns
+        the mean loss (NaN when there is nothing to train)."""
+        if self.phi_optimizer is None:
+            return float("nan")
+        c = self.cfg
+        n = self.num_train_timesteps
+        z0 = latents.detach()
+        b = z0.shape[0]
+        losses = []
+        for _ in range(c.phi_updates):
+            # the whole range, not the annealed one: rho must model every noise level
+            t = torch.randint(int(c.t_min * n), int(c.t_max * n), (b,), generator=generator)
+            t = t.to(self.device)
+            noise = torch.randn(z0.shape, generator=generator).to(self.device)
+            z_t = self.add_noise(z0, noise, t)
+            text = self.text_for(view).expand(b, -1, -1)
+            pred = self._unet(self.unet_phi, z_t, t, text, cond, camera, phi=True)
+            loss = F.mse_loss(pred, noise)
+            self.phi_optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            self.phi_optimizer.step()
+            losses.append(float(loss.detach()))
+        return float(np.mean(losses))
+
+
+def srgb_over_white(rgba: torch.Tensor) -> torch.Tensor:
+    """(H, W, 4) premultiplied linear render -> (1, 3, H, W) sRGB over white, differentiable
+    (DESIGN.md: un-premultiply, clip, sRGB-encode, composite with alpha)."""
+    from ..assets.images import linear_to_srgb_torch
+
+    a = rgba[..., 3:4].clamp(0.0, 1.0)
+    rgb = (rgba[..., :3] / a.clamp(min=1e-4)).clamp(0.0, 1.0)
+    out = linear_to_srgb_torch(rgb) * a + (1.0 - a)
+    return out.permute(2, 0, 1).unsqueeze(0)
+
+
+def depth_condition(depth: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """(H, W) depth + coverage -> (H, W, 3) ControlNet-depth image: inverse depth normalised
+    to [0, 1] over the foreground (near = bright, as MiDaS), background black."""
+    fg = mask > 0.5
+    out = np.zeros(depth.shape, np.float32)
+    if fg.any():
+        disp = np.where(fg, 1.0 / np.maximum(depth, 1e-6), 0.0)
+        lo, hi = disp[fg].min(), disp[fg].max()
+        out = np.where(fg, 0.1 + 0.9 * (disp - lo) / max(hi - lo, 1e-8), 0.0) * mask
+    return np.repeat(out[..., None], 3, axis=2).astype(np.float32)

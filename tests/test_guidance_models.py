@@ -1,0 +1,292 @@
+"""The SD + ControlNet loading layer, run on tiny random models saved in the hub's layout.
+
+Everything is offline (HF_HUB_OFFLINE=1, an empty HF cache): local folders and a fake HF
+cache go through the same ``resolve_model`` -> ``from_pretrained`` path real weights take.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from mitexture.errors import MitextureError
+from mitexture.guidance.models import (
+    encode_prompts,
+    latent_dist_encode,
+    load_diffusion_models,
+    resolve_model,
+)
+from mitexture.guidance.random_models import (
+    build_random_controlnet,
+    save_random_sd,
+    unet_config,
+)
+
+FAKE_COMMIT = "0123456789abcdef0123456789abcdef01234567"
+
+
+@pytest.fixture(autouse=True)
+def offline(monkeypatch, tmp_path):
+    """No hub, and an empty cache so the user's own HF cache cannot leak into a test."""
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+    monkeypatch.setenv("HF_HUB_CACHE", str(tmp_path / "empty-hub"))
+    monkeypatch.delenv("HF_HOME", raising=False)
+
+
+@pytest.fixture(scope="module")
+def saved(tmp_path_factory) -> dict[str, Path]:
+    return save_random_sd(tmp_path_factory.mktemp("tiny-sd"), "tiny", seed=0, tiny_vae=True)
+
+
+@pytest.fixture(scope="module")
+def models(saved):
+    return load_diffusion_models(str(saved["model"]), str(saved["controlnet"]))
+
+
+def _is_one_line(msg: str) -> bool:
+    return "\n" not in msg and len(msg) < 400
+
+
+def _copy_model(saved, tmp_path: Path) -> Path:
+    dst = tmp_path / "model-copy"
+    shutil.copytree(saved["model"], dst)
+    return dst
+
+
+# ----------------------------------------------------------------------------- loading
+def test_properties_come_from_the_configs(models, saved):
+    assert models.time_embed_dim == 128  # not SD's 1280: nothing may hard-code it
+    assert models.vae_scale_factor == 2
+    assert models.latent_channels == 4
+    assert models.latent_size == 16
+    assert models.image_size == 32
+    assert models.cross_attention_dim == 32
+    assert models.scaling_factor == pytest.approx(0.18215)
+    assert models.prediction_type == "epsilon"
+    assert type(models.scheduler).__name__ == "DDPMScheduler"
+    assert models.scheduler.config.beta_schedule == "scaled_linear"
+    assert models.model_path == saved["model"].resolve()
+    assert models.controlnet_path == saved["controlnet"].resolve()
+    assert models.device == torch.device("cpu") and models.dtype == torch.float32
+    assert len(models.model_key) == 16
+
+
+def test_loaded_models_are_frozen_and_in_eval_mode(models):
+    for name in ("text_encoder", "vae", "unet", "controlnet"):
+        model = getattr(models, name)
+        assert not any(p.requires_grad for p in model.parameters()), name
+        assert not any(m.training for m in model.modules()), name
+
+
+def test_no_controlnet_and_bfloat16(saved):
+    m = load_diffusion_models(str(saved["model"]), "none", dtype="bfloat16")
+    assert m.controlnet is None and m.controlnet_path is None
+    assert {p.dtype for p in m.unet.parameters()} == {torch.bfloat16}
+    assert encode_prompts(m, ["a photo"]).dtype == torch.bfloat16
+
+
+def test_float16_on_cpu_is_refused(saved):
+    with pytest.raises(MitextureError, match="float16 needs a CUDA device"):
+        load_diffusion_models(str(saved["model"]), None, dtype="float16")
+
+
+def test_import_is_cheap():
+    code = (
+        "import sys, mitexture.guidance, mitexture.guidance.models;"
+        "print(sorted(m for m in ('torch', 'diffusers', 'transformers') if m in sys.modules))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]"
+
+
+# ----------------------------------------------------------------------------- errors
+def test_uncached_hub_id_gives_one_line(saved):
+    with pytest.raises(MitextureError) as info:
+        load_diffusion_models("nobody/no-such-model", None)
+    msg = str(info.value)
+    assert _is_one_line(msg)
+    assert "nobody/no-such-model" in msg and "--model" in msg
+    with pytest.raises(MitextureError) as info:
+        load_diffusion_models(str(saved["model"]), "nobody/no-such-controlnet")
+    assert _is_one_line(str(info.value)) and "model.controlnet=" in str(info.value)
+
+
+def test_folder_without_model_index(saved, tmp_path):
+    folder = tmp_path / "not-a-pipeline"
+    shutil.copytree(saved["model"] / "unet", folder / "unet")
+    with pytest.raises(MitextureError) as info:
+        resolve_model(str(folder), "model")
+    msg = str(info.value)
+    assert _is_one_line(msg) and "model_index.json" in msg and str(folder) in msg
+    with pytest.raises(MitextureError, match="does not exist"):
+        resolve_model(str(tmp_path / "missing"), "model")
+
+
+def test_truncated_unet_weights_name_the_unet(saved, tmp_path):
+    folder = _copy_model(saved, tmp_path)
+    weights = folder / "unet" / "diffusion_pytorch_model.safetensors"
+    data = weights.read_bytes()
+    weights.write_bytes(data[: len(data) // 2])
+    with pytest.raises(MitextureError) as info:
+        load_diffusion_models(str(folder), None)
+    msg = str(info.value)
+    assert _is_one_line(msg) and "UNet" in msg and str(folder / "unet") in msg
+
+
+def test_missing_component_config_names_the_component(saved, tmp_path):
+    folder = _copy_model(saved, tmp_path)
+    (folder / "vae" / "config.json").unlink()
+    with pytest.raises(MitextureError) as info:
+        load_diffusion_models(str(folder), None)
+    msg = str(info.value)
+    assert _is_one_line(msg) and "VAE" in msg and "config.json" in msg
+
+
+def test_controlnet_of_another_base_model_is_refused(saved, models, tmp_path):
+    other = dict(models.unet.config)
+    other["cross_attention_dim"] = 16
+    build_random_controlnet(other, "tiny").save_pretrained(tmp_path / "cn16")
+    with pytest.raises(MitextureError, match="does not fit"):
+        load_diffusion_models(str(saved["model"]), str(tmp_path / "cn16"))
+
+
+# ----------------------------------------------------------------------------- HF cache
+def _fake_cache_repo(hub: Path, repo_id: str, source: Path) -> None:
+    """``source`` as ``snapshot_download`` leaves a repo in the cache: content-addressed blobs,
+    a snapshot of relative symlinks to them, refs/main naming the commit."""
+    repo = hub / ("models--" + repo_id.replace("/", "--"))
+    snapshot = repo / "snapshots" / FAKE_COMMIT
+    for f in sorted(p for p in source.rglob("*") if p.is_file()):
+        data = f.read_bytes()
+        blob = repo / "blobs" / hashlib.sha256(data).hexdigest()
+        blob.parent.mkdir(parents=True, exist_ok=True)
+        blob.write_bytes(data)
+        link = snapshot / f.relative_to(source)
+        link.parent.mkdir(parents=True, exist_ok=True)
+        os.symlink(os.path.relpath(blob, link.parent), link)
+    (repo / "refs").mkdir(parents=True, exist_ok=True)
+    (repo / "refs" / "main").write_text(FAKE_COMMIT)
+
+
+@pytest.mark.parametrize("env", ["HF_HUB_CACHE", "HF_HOME"])
+def test_hub_ids_load_from_the_cache_offline(saved, tmp_path, monkeypatch, env):
+    hub = tmp_path / "hub"
+    _fake_cache_repo(hub, "org/name", saved["model"])
+    _fake_cache_repo(hub, "org/controlnet", saved["controlnet"])
+    if env == "HF_HOME":
+        monkeypatch.delenv("HF_HUB_CACHE")
+        monkeypatch.setenv("HF_HOME", str(tmp_path))
+    else:
+        monkeypatch.setenv("HF_HUB_CACHE", str(hub))
+    m = load_diffusion_models("org/name", "org/controlnet")
+    assert m.model_path == hub / "models--org--name" / "snapshots" / FAKE_COMMIT
+    assert m.controlnet_path.parent.name == "snapshots"
+    assert m.time_embed_dim == 128 and m.controlnet is not None
+    # the key of a cached snapshot comes from its blob names (content hashes)
+    assert m.model_key == load_diffusion_models("org/name", None).model_key
+
+
+def test_download_asks_only_for_the_diffusers_files(saved, monkeypatch):
+    """The online fallback (a stand-in hub here): cache first, then only the fp32
+    safetensors, configs and tokenizer; a failed download is one line."""
+    import huggingface_hub
+    from huggingface_hub.errors import LocalEntryNotFoundError
+
+    import mitexture.guidance.models as models_module
+
+    calls = []
+
+    def fake_snapshot_download(repo_id, *, allow_patterns, local_files_only=False, **kw):
+        calls.append((repo_id, local_files_only, list(allow_patterns)))
+        if local_files_only:
+            raise LocalEntryNotFoundError("not cached")
+        if repo_id == "org/broken":
+            raise ConnectionError("connection reset\nby peer")
+        return str(saved["model"])
+
+    monkeypatch.setattr(huggingface_hub, "snapshot_download", fake_snapshot_download)
+    monkeypatch.setattr(models_module, "_hub_offline", lambda: False)
+    monkeypatch.setattr(models_module, "_hub_reachable", lambda: True)
+    assert resolve_model("org/online", "model") == saved["model"]
+    assert [c[:2] for c in calls] == [("org/online", True), ("org/online", False)]
+    patterns = calls[-1][2]
+    assert "unet/diffusion_pytorch_model.safetensors" in patterns
+    assert not any(p.endswith((".bin", ".ckpt")) or "fp16" in p or p == "*" for p in patterns)
+    with pytest.raises(MitextureError) as info:
+        resolve_model("org/broken", "model")
+    assert _is_one_line(str(info.value)) and "org/broken" in str(info.value)
+
+
+# ----------------------------------------------------------------------------- forward
+def test_encode_prompts_shape(models):
+    emb = encode_prompts(models, ["a photo of sks object, front view", "the back view"])
+    assert emb.shape == (2, models.tokenizer.model_max_length, models.cross_attention_dim)
+    assert emb.dtype == models.dtype and torch.isfinite(emb).all()
+    assert not emb.requires_grad
+
+
+def test_latent_dist_encode_is_differentiable(models):
+    images = torch.rand(2, 3, 32, 32, requires_grad=True)
+    latents = latent_dist_encode(models.vae, images * 2 - 1)
+    assert latents.shape == (2, 4, 16, 16)
+    latents.square().sum().backward()
+    assert images.grad is not None and torch.isfinite(images.grad).all()
+    assert images.grad.abs().sum() > 0
+
+
+def test_tiny_vae_encodes_to_the_same_latent_grid(saved):
+    m = load_diffusion_models(str(saved["model"]), None, tiny_vae=str(saved["tiny_vae"]))
+    assert type(m.vae).__name__ == "AutoencoderTiny"
+    assert m.vae_scale_factor == 2 and m.image_size == 32
+    images = torch.rand(2, 3, 32, 32, requires_grad=True)
+    latents = latent_dist_encode(m.vae, images * 2 - 1)
+    assert latents.shape == (2, 4, 16, 16)
+    latents.sum().backward()
+    assert torch.isfinite(images.grad).all() and images.grad.abs().sum() > 0
+
+
+def test_controlnet_residuals_fit_the_unet(models):
+    b = 2
+    latents = torch.randn(b, models.latent_channels, models.latent_size, models.latent_size)
+    t = torch.tensor([20, 700])
+    emb = encode_prompts(models, ["a photo"] * b)
+    cond = torch.rand(b, 3, models.image_size, models.image_size)
+    with torch.no_grad():
+        down, mid = models.controlnet(
+            latents, t, encoder_hidden_states=emb, controlnet_cond=cond, return_dict=False
+        )
+        eps = models.unet(
+            latents,
+            t,
+            encoder_hidden_states=emb,
+            down_block_additional_residuals=down,
+            mid_block_additional_residual=mid,
+        ).sample
+        eps_plain = models.unet(latents, t, encoder_hidden_states=emb).sample
+    assert eps.shape == latents.shape and torch.isfinite(eps).all()
+    # the random ControlNet's residuals are not zero: the condition reaches the prediction
+    assert (eps - eps_plain).abs().mean() > 1e-4
+
+
+# ----------------------------------------------------------------------------- model key
+def test_model_key_is_stable_and_follows_the_unet_weights(saved, tmp_path):
+    folder = _copy_model(saved, tmp_path)
+    first = load_diffusion_models(str(folder), None).model_key
+    assert load_diffusion_models(str(folder), None).model_key == first
+    weights = folder / "unet" / "diffusion_pytorch_model.safetensors"
+    from diffusers import UNet2DConditionModel
+
+    torch.manual_seed(1)
+    UNet2DConditionModel(**unet_config("tiny")).save_pretrained(tmp_path / "other-unet")
+    shutil.copyfile(tmp_path / "other-unet" / weights.name, weights)
+    # same size, new content: a coarse-mtime filesystem could hide the copy, so age it
+    st = weights.stat()
+    os.utime(weights, ns=(st.st_atime_ns, st.st_mtime_ns + 2_000_000_000))
+    assert load_diffusion_models(str(folder), None).model_key != first

@@ -1,0 +1,218 @@
+"""``mitexture transfer`` / ``personalize`` end to end on tiny random models, as a user runs
+them: the result folder, the DreamBooth cache, resume, every ablation preset, bad input."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from conftest import write_photos
+
+from mitexture.cli import main
+
+ABLATIONS = Path(__file__).resolve().parents[1] / "configs" / "ablations"
+FAST = ["--steps", "3", "--res", "32", "--texture-res", "32", "--personalize-steps", "4"]
+FAST_SET = ["texture.levels=2", "render.spp=1", "optim.checkpoint_every=2"]
+
+
+@pytest.fixture(scope="module")
+def inputs(tmp_path_factory):
+    from mitexture.demo import procedural_mesh, save_obj
+
+    root = tmp_path_factory.mktemp("transfer_inputs")
+    return {
+        "images": write_photos(root / "photos"),
+        "mesh": save_obj(root / "vase.obj", procedural_mesh()),
+    }
+
+
+@pytest.fixture
+def cache(tmp_path, monkeypatch):
+    monkeypatch.setenv("MITEXTURE_CACHE", str(tmp_path / "cache"))
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+    return tmp_path / "cache"
+
+
+def transfer_args(inputs, dirs, out, *extra, sets=()):
+    args = [
+        "transfer",
+        "--images", inputs["images"],
+        "--mesh", inputs["mesh"],
+        "--out", out,
+        "--model", dirs["model"],
+        "--controlnet", dirs["controlnet"],
+        *FAST,
+        "--quiet",
+        *extra,
+    ]  # fmt: skip
+    for s in [*FAST_SET, *sets]:
+        args += ["--set", s]
+    return [str(a) for a in args]
+
+
+def test_transfer_writes_the_result_folder_and_reuses_the_personalised_model(
+    inputs, tiny_sd_dirs, cache, tmp_path, capsys
+):
+    out = tmp_path / "r1"
+    assert main(transfer_args(inputs, tiny_sd_dirs, out)) == 0
+    for rel in [
+        "config.yaml",
+        "textures/albedo.png",
+        "textures/roughness.exr",
+        "model.glb",
+        "model.obj",
+        "scene.xml",
+        "renders/left_front.png",
+        "checkpoints/state.pt",
+    ]:
+        assert (out / rel).is_file(), rel
+    m = json.loads((out / "metrics.json").read_text())
+    p = m["personalize"]
+    assert p["cached"] is False and p["steps_trained"] == 4 and len(p["cache_key"]) >= 16
+    t = m["timings"]
+    for phase in ("render", "condition", "encode", "eps_psi", "eps_phi", "backward", "rho"):
+        assert t[f"{phase}_s"] > 0, phase
+    assert t["steps"] == 3 and len(m["curve"]) == 3
+    assert (cache / "dreambooth" / p["cache_key"] / "unet" / "config.json").is_file()
+    capsys.readouterr()
+
+    out2 = tmp_path / "r2"
+    assert main(transfer_args(inputs, tiny_sd_dirs, out2, "--seed", "0")) == 0
+    m2 = json.loads((out2 / "metrics.json").read_text())
+    assert m2["personalize"]["cached"] is True
+    assert m2["personalize"]["cache_key"] == p["cache_key"]
+    assert "cached" in capsys.readouterr().out
+
+
+def test_the_texture_moves_and_only_it_and_rho_train(inputs, tiny_sd_dirs, cache, tmp_path):
+    from mitexture.config import TransferConfig, load_config
+    from mitexture.pipeline.transfer import load_models, run_transfer
+
+    cfg = load_config(
+        TransferConfig,
+        overrides=[
+            f"model.model={tiny_sd_dirs['model']}",
+            f"model.controlnet={tiny_sd_dirs['controlnet']}",
+            "optim.steps=3",
+            "render.res=32",
+            "texture.res=32",
+            "personalize.steps=2",
+            "optim.lr=0.05",
+            *FAST_SET,
+        ],
+    )
+    models = load_models(cfg)
+    before = {
+        name: {k: v.clone() for k, v in getattr(models, name).state_dict().items()}
+        for name in ("unet", "controlnet", "vae", "text_encoder")
+    }
+    run_transfer(
+        inputs["images"], inputs["mesh"], None, tmp_path / "r", cfg, progress=False, models=models
+    )
+    for name, sd in before.items():
+        for k, v in getattr(models, name).state_dict().items():
+            assert torch.equal(v, sd[k]), f"{name}.{k}"
+    state = torch.load(tmp_path / "r" / "checkpoints" / "state.pt", weights_only=False)
+    assert state["guidance"]["rho"]["fc2.weight"].abs().sum() > 0  # rho left its zero start
+    from mitexture.export.textures import read_textures
+
+    albedo = read_textures(tmp_path / "r" / "textures")["albedo"]
+    assert np.abs(albedo - 0.5).max() > 1e-3  # the texture moved from its grey start
+
+
+def test_resume_continues_exactly(inputs, tiny_sd_dirs, cache, tmp_path, monkeypatch):
+    from mitexture.pipeline import transfer as T
+
+    full = tmp_path / "full"
+    args = ["--set", "optim.steps=4"]
+    assert main(transfer_args(inputs, tiny_sd_dirs, full, *args)) == 0
+
+    cut = tmp_path / "cut"
+    orig = T.Distiller.run_step
+
+    def dying(self):
+        if self.step == 3:
+            raise KeyboardInterrupt
+        return orig(self)
+
+    monkeypatch.setattr(T.Distiller, "run_step", dying)
+    assert main(transfer_args(inputs, tiny_sd_dirs, cut, *args)) == 130
+    assert not (cut / "metrics.json").exists()
+    assert torch.load(cut / "checkpoints" / "state.pt", weights_only=False)["step"] == 2
+    monkeypatch.setattr(T.Distiller, "run_step", orig)
+    assert main(transfer_args(inputs, tiny_sd_dirs, cut, *args, "--resume")) == 0
+    a = torch.load(full / "checkpoints" / "state.pt", weights_only=False)
+    b = torch.load(cut / "checkpoints" / "state.pt", weights_only=False)
+    # equal up to the float summation order of Dr.Jit's threaded gradient scatter
+    moved = max(float((v - v.mean()).abs().max()) for v in a["texture"].values())
+    for k in a["texture"]:
+        diff = float((a["texture"][k] - b["texture"][k]).abs().max())
+        print("texture", k, diff, moved)
+        assert diff < 1e-3 * max(moved, 1.0), k
+    for k in a["guidance"]["rho"]:
+        ra, rb = a["guidance"]["rho"][k], b["guidance"]["rho"][k]
+        print("rho", k, float((ra - rb).abs().max()), float(ra.abs().max()))
+        torch.testing.assert_close(ra, rb, rtol=1e-3, atol=1e-6)
+    assert b["step"] == 4 and len(b["curve"]) == 4
+    assert [r["t"] for r in a["curve"]] == [r["t"] for r in b["curve"]]
+
+
+@pytest.mark.parametrize("preset", sorted(p.stem for p in ABLATIONS.glob("*.yaml")))
+def test_every_ablation_preset_runs(preset, inputs, tiny_sd_dirs, cache, tmp_path):
+    from mitexture.config import TransferConfig, load_config
+
+    cfg = load_config(TransferConfig, ABLATIONS / f"{preset}.yaml")
+    extra = ["--config", ABLATIONS / f"{preset}.yaml"]
+    args = transfer_args(inputs, tiny_sd_dirs, tmp_path / preset, *extra, sets=["optim.steps=2"])
+    if not cfg.model.use_controlnet:  # keep the preset's "none"
+        i = args.index("--controlnet")
+        del args[i : i + 2]
+    assert main(args) == 0
+    m = json.loads((tmp_path / preset / "metrics.json").read_text())
+    assert m["timings"]["steps"] == 2
+    assert all(np.isfinite(r["grad_norm"]) for r in m["curve"])
+    assert (m["controlnet"] is None) == (not cfg.model.use_controlnet)
+
+
+def test_personalize_command_fills_the_cache(inputs, tiny_sd_dirs, cache, capsys):
+    args = ["personalize", "--images", inputs["images"], "--model", tiny_sd_dirs["model"]]
+    args = [str(a) for a in args] + ["--steps", "2", "--quiet"]
+    assert main(args) == 0
+    first = capsys.readouterr().out
+    assert "trained 2 steps" in first
+    assert main(args) == 0
+    assert "already cached" in capsys.readouterr().out
+
+
+def test_missing_weights_are_one_line_and_write_nothing(inputs, cache, tmp_path, capsys):
+    out = tmp_path / "r"
+    args = [
+        "transfer", "--images", str(inputs["images"]), "--mesh", str(inputs["mesh"]),
+        "--out", str(out), "--model", "nobody/no-such-model", "--quiet",
+    ]  # fmt: skip
+    assert main(args) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "nobody/no-such-model" in err and "--model" in err
+    assert not out.exists()
+
+
+def test_bad_inputs_are_one_line_errors(inputs, tiny_sd_dirs, cache, tmp_path, capsys):
+    out = tmp_path / "r"
+    bad = [
+        (["--images", tmp_path / "none"], "photo folder not found"),
+        (["--set", "guidance.mode=xsd"], "guidance.mode"),
+        (["--set", "guidance.nope=1"], "unknown config key 'guidance.nope'"),
+        (["--set", "cameras.distance=[0.5, 2]"], "cameras.distance"),
+    ]
+    for extra, msg in bad:
+        args = transfer_args(inputs, tiny_sd_dirs, out)
+        args += [str(e) for e in extra]
+        assert main(args) == 2, extra
+        err = capsys.readouterr().err.strip()
+        assert len(err.splitlines()) == 1 and msg in err, err
+        assert not out.exists()
+    assert main(["transfer", "--out", str(out)]) == 2
+    assert "--images" in capsys.readouterr().err
