@@ -322,3 +322,23 @@ def test_ablation_presets_load_and_differ():
     assert cfgs["frozen_camera_encoder"].guidance.camera_encoder == "frozen"
     dumped = {n: repr(c) for n, c in cfgs.items()}
     assert len(set(dumped.values())) == len(names)  # every preset changes something
+
+
+def test_shared_controlnet_pass_matches_separate_passes_under_mixed_guidance(tiny_models, renderer):
+    """psi guided at 3, phi at 1: the one ControlNet pass (cond + uncond) serves both."""
+    psi = perturbed(tiny_models.unet)
+    g = PGSD(tiny_models, psi, gcfg(cfg=3.0, cfg_phi=1.0), "a photo of sks object")
+    torch.nn.init.normal_(g.rho.fc2.weight, std=0.1)
+    latents, cond, feats, view = frame(renderer, leaf_maps(), g)
+    z = latents.detach().requires_grad_(True)
+    loss, _ = g.loss(z, cond, feats, view, 0, 10, torch.Generator().manual_seed(2))
+    loss.backward()
+    gen = torch.Generator().manual_seed(2)
+    lo, hi = g.t_range(0, 10)
+    t = torch.randint(lo, hi + 1, (1,), generator=gen)
+    noise = torch.randn(z.shape, generator=gen)
+    with torch.no_grad():
+        z_t = g.add_noise(z, noise, t)
+        e_psi = g.predict(psi, z_t, t, view, cond, 3.0)
+        e_phi = g.predict(tiny_models.unet, z_t, t, view, cond, 1.0, feats, phi=True)
+    torch.testing.assert_close(z.grad, g.weight(t).view(-1, 1, 1, 1) * (e_psi - e_phi))

@@ -184,12 +184,45 @@ class PGSD:
             if self.lora is not None:
                 self.lora.enabled = False
 
-    def _unet(self, unet, z_t, t, text, cond, camera=None, phi: bool = False) -> torch.Tensor:
-        """One (batched) noise prediction as epsilon, with the ControlNet's residuals;
-        ``phi``: as eps_phi (rho fed ``camera``, the LoRA on)."""
+    def _batch(self, z_t, t, view, cond, two: bool):
+        """The conditional batch, with the unconditional one appended when ``two``."""
+        b = z_t.shape[0]
+        text = self.text_for(view).expand(b, -1, -1)
+        if not two:
+            return z_t, t, text, cond
+        return (
+            torch.cat([z_t, z_t]),
+            torch.cat([t, t]),
+            torch.cat([text, self.uncond.expand(b, -1, -1)]),
+            None if cond is None else torch.cat([cond, cond]),
+        )
+
+    def residuals(self, z_t, t, view, cond, two: bool = False):
+        """The ControlNet's residuals for (z_t, t, prompt, condition), or None without one.
+
+        They do not depend on which UNet consumes them, so eps_psi and eps_phi share one
+        ControlNet pass per step."""
+        if self.controlnet is None or cond is None:
+            return None
+        z, tt, text, c = self._batch(z_t, t, view, cond, two)
+        down, mid = self.controlnet(
+            z.to(self.dtype),
+            tt,
+            encoder_hidden_states=text,
+            controlnet_cond=c,
+            conditioning_scale=self.controlnet_scale,
+            return_dict=False,
+        )
+        return list(down), mid
+
+    def _unet(
+        self, unet, z_t, t, text, cond, camera=None, phi: bool = False, residuals=None
+    ) -> torch.Tensor:
+        """One (batched) noise prediction as epsilon, with the ControlNet's residuals
+        (computed here unless given); ``phi``: as eps_phi (rho fed ``camera``, the LoRA on)."""
         z = z_t.to(self.dtype)
-        kwargs = {}
-        if self.controlnet is not None and cond is not None:
+        b = z.shape[0]
+        if residuals is None and self.controlnet is not None and cond is not None:
             down, mid = self.controlnet(
                 z,
                 t,
@@ -198,7 +231,14 @@ class PGSD:
                 conditioning_scale=self.controlnet_scale,
                 return_dict=False,
             )
-            kwargs = {"down_block_additional_residuals": down, "mid_block_additional_residual": mid}
+            residuals = (list(down), mid)
+        kwargs = {}
+        if residuals is not None:
+            down, mid = residuals
+            kwargs = {
+                "down_block_additional_residuals": [d[:b] for d in down],
+                "mid_block_additional_residual": mid[:b],
+            }
         labels = camera if (phi and self.rho is not None) else None
         with self._phi_mode(unet, labels, phi):
             out = unet(
@@ -212,23 +252,28 @@ class PGSD:
         return out
 
     def predict(
-        self, unet, z_t, t, view, cond, scale: float, camera=None, phi: bool = False
+        self,
+        unet,
+        z_t,
+        t,
+        view,
+        cond,
+        scale: float,
+        camera=None,
+        phi: bool = False,
+        residuals=None,
     ) -> torch.Tensor:
-        """Guided epsilon: one conditional pass at scale 1, otherwise cond + uncond batched."""
-        b = z_t.shape[0]
-        text = self.text_for(view).expand(b, -1, -1)
-        if scale == 1.0:
-            return self._unet(unet, z_t, t, text, cond, camera, phi)
-        both = self._unet(
-            unet,
-            torch.cat([z_t, z_t]),
-            torch.cat([t, t]),
-            torch.cat([text, self.uncond.expand(b, -1, -1)]),
-            None if cond is None else torch.cat([cond, cond]),
-            None if camera is None else torch.cat([camera, camera]),
-            phi,
-        )
-        e_c, e_u = both.chunk(2)
+        """Guided epsilon: one conditional pass at scale 1, otherwise cond + uncond batched.
+        ``residuals`` from :meth:`residuals` (the conditional half is used at scale 1)."""
+        two = scale != 1.0
+        z, tt, text, c = self._batch(z_t, t, view, cond, two)
+        cam = camera
+        if two and camera is not None:
+            cam = torch.cat([camera, camera])
+        out = self._unet(unet, z, tt, text, c, cam, phi, residuals)
+        if not two:
+            return out
+        e_c, e_u = out.chunk(2)
         return e_u + scale * (e_c - e_u)
 
     def add_noise(self, z, noise, t):
@@ -255,14 +300,18 @@ class PGSD:
         lo, hi = self.t_range(step, steps)
         t = torch.randint(lo, hi + 1, (b,), generator=generator).to(self.device)
         noise = torch.randn(latents.shape, generator=generator).to(self.device)
+        phi_scale = c.cfg_phi or c.cfg
+        two = c.cfg != 1.0 or (c.mode == "vsd" and phi_scale != 1.0)
         with torch.no_grad():
             z_t = self.add_noise(latents.detach(), noise, t)
+            tc = time.perf_counter()
+            res = self.residuals(z_t, t, view, cond, two)
             t0 = time.perf_counter()
-            eps_psi = self.predict(self.unet_psi, z_t, t, view, cond, c.cfg)
+            eps_psi = self.predict(self.unet_psi, z_t, t, view, cond, c.cfg, residuals=res)
             t1 = time.perf_counter()
             if c.mode == "vsd":
                 eps_phi = self.predict(
-                    self.unet_phi, z_t, t, view, cond, c.cfg_phi or c.cfg, camera, phi=True
+                    self.unet_phi, z_t, t, view, cond, phi_scale, camera, phi=True, residuals=res
                 )
             else:
                 eps_phi = noise
@@ -272,6 +321,7 @@ class PGSD:
             if c.grad_clip > 0:
                 g = g.clamp(-c.grad_clip, c.grad_clip)
         if timings is not None:
+            timings["controlnet"] = timings.get("controlnet", 0.0) + (t0 - tc)
             timings["eps_psi"] = timings.get("eps_psi", 0.0) + (t1 - t0)
             timings["eps_phi"] = timings.get("eps_phi", 0.0) + (t2 - t1)
         target = (latents - g).detach()

@@ -24,7 +24,17 @@ from ..config import TransferConfig, save_config, to_dict
 from ..errors import MitextureError
 from . import result as R
 
-PHASES = ("render", "condition", "encode", "eps_psi", "eps_phi", "backward", "optimizer", "rho")
+PHASES = (
+    "render",
+    "condition",
+    "encode",
+    "controlnet",
+    "eps_psi",
+    "eps_phi",
+    "backward",
+    "optimizer",
+    "rho",
+)
 """Where a step's time goes (seconds summed over steps in metrics.json)."""
 
 
@@ -168,6 +178,7 @@ class Distiller:
         loss, info = self.guidance.loss(
             latents, cond, cam, view, step, oc.steps, gen, timings=inner
         )
+        tm.add("controlnet", inner.get("controlnet", 0.0))
         tm.add("eps_psi", inner.get("eps_psi", 0.0))
         tm.add("eps_phi", inner.get("eps_phi", 0.0))
         t4 = time.perf_counter()
