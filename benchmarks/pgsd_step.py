@@ -31,7 +31,7 @@ VARIANTS = {
 }
 
 
-def build_models(device: str, dtype: str):
+def build_models(device: str, dtype: str, channels_last: bool = False):
     import torch
 
     from mitexture.guidance.models import DiffusionModels
@@ -48,6 +48,9 @@ def build_models(device: str, dtype: str):
     taesd = build_random_tiny_vae("sd", seed=0)
     for m in (parts["text_encoder"], parts["vae"], parts["unet"], cn, taesd):
         m.to(device, dt).eval().requires_grad_(False)
+    if channels_last:
+        for m in (parts["vae"], parts["unet"], cn, taesd):
+            m.to(memory_format=torch.channels_last)
     psi = copy.deepcopy(parts["unet"])
     print(f"built SD-shaped random models in {time.perf_counter() - t0:.0f} s", flush=True)
 
@@ -64,6 +67,7 @@ def build_models(device: str, dtype: str):
             model_key="random",
             device=torch.device(device),
             dtype=dt,
+            channels_last=channels_last,
         )
 
     return models, psi
@@ -79,6 +83,9 @@ def main() -> int:
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--dtype", default="float32")
     ap.add_argument("--texture-res", type=int, default=1024)
+    ap.add_argument(
+        "--channels-last", action="store_true", help="channels_last denoisers and encoder"
+    )
     args = ap.parse_args()
 
     import numpy as np
@@ -98,7 +105,8 @@ def main() -> int:
         print(f"unknown variants {unknown}; have {list(VARIANTS)}", file=sys.stderr)
         return 2
     mesh = load_mesh(args.mesh)
-    models_for, psi = build_models(args.device, args.dtype)
+    models_for, psi = build_models(args.device, args.dtype, args.channels_last)
+    print(f"device {args.device}, {args.dtype}, channels_last={args.channels_last}")
     variant = "cuda_ad_rgb" if args.device.startswith("cuda") else "llvm_ad_rgb"
     rows = []
     for name in names:

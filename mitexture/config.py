@@ -39,9 +39,13 @@ class RenderConfig:
     """Threads for Dr.Jit and torch together (0 = all cores)."""
     rfilter: str = "box"
     """Film reconstruction filter (box integrates each pixel exactly)."""
+    views_res: int = 512
+    """Size of the 4 standard views written to renders/ at the end."""
+    views_spp: int = 64
+    """Samples per pixel of those views."""
 
     def validate(self) -> None:
-        _positive(self, "res", "spp")
+        _positive(self, "res", "spp", "views_res", "views_spp")
         if self.max_depth < 2:
             raise MitextureError("render.max_depth must be >= 2 (2 = direct lighting)")
         if self.rfilter not in ("box", "gaussian", "tent"):
@@ -223,9 +227,11 @@ class ModelConfig:
     device: str = "cpu"
     """Torch device of the denoisers: cpu or cuda."""
     dtype: str = "float32"
-    """Denoiser precision: float32, float16 (GPU) or bfloat16."""
+    """Denoiser precision: float32, float16 (GPU) or bfloat16 (GPU, or CPUs with AMX/
+    AVX512-BF16, where it is ~4x faster: benchmarks/README.md)."""
     channels_last: bool = False
-    """channels_last memory format for the convolutional models (faster on GPU)."""
+    """channels_last memory format for the convolutional models (faster on GPU, and with
+    bfloat16 on the CPU)."""
     controlnet_scale: float = 1.0
     """Strength of the ControlNet residuals."""
 

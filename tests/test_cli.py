@@ -17,6 +17,7 @@ import yaml
 from mitexture.cli import main
 
 FAST = ["--steps", "6", "--texture-res", "32", "--spp", "1", "--quiet", "--set", "texture.levels=2"]
+FAST += ["--set", "render.views_res=64", "--set", "render.views_spp=4"]
 
 
 @pytest.fixture(scope="module")

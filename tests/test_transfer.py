@@ -15,7 +15,13 @@ from mitexture.cli import main
 
 ABLATIONS = Path(__file__).resolve().parents[1] / "configs" / "ablations"
 FAST = ["--steps", "3", "--res", "32", "--texture-res", "32", "--personalize-steps", "4"]
-FAST_SET = ["texture.levels=2", "render.spp=1", "optim.checkpoint_every=2"]
+FAST_SET = [
+    "texture.levels=2",
+    "render.spp=1",
+    "optim.checkpoint_every=2",
+    "render.views_res=64",
+    "render.views_spp=4",
+]
 
 
 @pytest.fixture(scope="module")

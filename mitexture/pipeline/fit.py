@@ -493,8 +493,9 @@ def finalize_result(
         dilate_coverage=chart_mask(mesh, cfg.texture.res),
     )
     (out / "renders").mkdir(exist_ok=True)
-    for name, cam in standard_views(mesh.center, mesh.radius, res=512).items():
-        img = renderer.render(maps, cam, spp=64, seed=1).numpy()
+    rc = cfg.render
+    for name, cam in standard_views(mesh.center, mesh.radius, res=rc.views_res).items():
+        img = renderer.render(maps, cam, spp=rc.views_spp, seed=1).numpy()
         save_render_png(out / "renders" / f"{name}.png", img)
     save_config(cfg, out / "config.yaml")
     metrics.setdefault("timings", {})["export_s"] = time.perf_counter() - t0
