@@ -73,6 +73,62 @@ def build_models(device: str, dtype: str, channels_last: bool = False):
     return models, psi
 
 
+def time_dreambooth(steps: int, device: str, dtype: str) -> None:
+    """Seconds per DreamBooth step at SD scale (full-UNet AdamW in float32, batch 1)."""
+    import torch
+
+    from mitexture.assets.photos import Photos
+    from mitexture.config import PersonalizeConfig
+    from mitexture.guidance import dreambooth as db
+
+    models_for, psi = build_models(device, dtype)
+    del psi  # the PGSD copy is not needed; training makes its own
+    models = models_for(False)
+    rng = torch.Generator().manual_seed(0)
+    photos = Photos([torch.rand(600, 520, 3, generator=rng).numpy()], [], [])
+    cfg = PersonalizeConfig(steps=steps + 1)
+    t0 = time.perf_counter()
+    db.train_dreambooth(models, photos, cfg, "a photo of sks object", progress=True)
+    total = time.perf_counter() - t0
+    print(f"dreambooth: {total / cfg.steps:.1f} s/step over {cfg.steps} steps (incl. warm-up)")
+
+
+def time_encoders(repeats: int = 2) -> None:
+    """The VAE's and TAESD's encoders alone at 512 px: forward and backward to the input, in
+    float32 / bfloat16 and NCHW / channels_last (the last of ``repeats`` runs)."""
+    import torch
+    from diffusers import AutoencoderKL, AutoencoderTiny
+
+    from mitexture.guidance.models import latent_dist_encode
+    from mitexture.guidance.random_models import tiny_vae_config, vae_config
+
+    for name, cls, cfg in (
+        ("vae", AutoencoderKL, vae_config("sd")),
+        ("taesd", AutoencoderTiny, tiny_vae_config("sd")),
+    ):
+        for dt in (torch.float32, torch.bfloat16):
+            for cl in (False, True):
+                m = cls(**cfg).eval().requires_grad_(False).to(dt)
+                if cl:
+                    m.to(memory_format=torch.channels_last)
+                for _ in range(repeats):
+                    x = torch.rand(1, 3, 512, 512, requires_grad=True)
+                    t0 = time.perf_counter()
+                    xx = (x * 2 - 1).to(dt)
+                    if cl:
+                        xx = xx.contiguous(memory_format=torch.channels_last)
+                    z = latent_dist_encode(m, xx).float()
+                    t1 = time.perf_counter()
+                    z.sum().backward()
+                    t2 = time.perf_counter()
+                print(
+                    f"{name} {str(dt)[6:]} channels_last={cl}: forward {t1 - t0:.2f} s, "
+                    f"backward {t2 - t1:.2f} s",
+                    flush=True,
+                )
+                del m
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument(
@@ -86,7 +142,17 @@ def main() -> int:
     ap.add_argument(
         "--channels-last", action="store_true", help="channels_last denoisers and encoder"
     )
+    ap.add_argument(
+        "--dreambooth", type=int, default=0, metavar="N", help="instead: time N DreamBooth steps"
+    )
+    ap.add_argument("--encoders", action="store_true", help="instead: time the encoders alone")
     args = ap.parse_args()
+    if args.encoders:
+        time_encoders()
+        return 0
+    if args.dreambooth:
+        time_dreambooth(args.dreambooth, args.device, args.dtype)
+        return 0
 
     import numpy as np
 
