@@ -28,9 +28,16 @@ def _common_run_args(p: argparse.ArgumentParser) -> None:
 
 def _model_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--masks", help="folder of foreground masks named like the photos")
-    p.add_argument("--backend", choices=["diffusers"], help="denoiser backend")
     p.add_argument(
-        "--model", help="diffusion model: hub id or diffusers folder (default: SD 1.5)"
+        "--backend",
+        choices=["tiny", "diffusers"],
+        help="tiny: a prior trained on the photos, no pretrained weights (default without "
+        "--model); diffusers: Stable Diffusion + ControlNet",
+    )
+    p.add_argument(
+        "--model",
+        help="diffusers model: hub id or folder (default: stable-diffusion-v1-5/"
+        "stable-diffusion-v1-5 with --backend diffusers)",
     )
     p.add_argument(
         "--device",
@@ -83,9 +90,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--personalize-steps", type=int, help="DreamBooth steps (0 = skip)")
     p.add_argument("--res", type=int, help="render resolution during distillation")
     p.add_argument("--texture-res", type=int, help="texture resolution")
-    p.add_argument(
-        "--texture", choices=["bitmap", "hashgrid"], help="texture parameterisation"
-    )
+    p.add_argument("--texture", choices=["bitmap", "hashgrid"], help="texture parameterisation")
     _common_run_args(p)
 
     p = sub.add_parser(

@@ -75,7 +75,7 @@ def cmd_fit(args) -> int:
 
 def transfer_config_from_args(args, *, personalize_only: bool = False):
     """TransferConfig from --config, the dedicated flags and --set overrides (in that order)."""
-    from .config import TransferConfig, load_config
+    from .config import load_transfer_config
 
     if personalize_only:
         flags = {"--steps": ("personalize.steps", args.steps)}
@@ -105,9 +105,11 @@ def transfer_config_from_args(args, *, personalize_only: bool = False):
         overrides.append(f"model.backend={args.backend}")
     if args.model:
         overrides.append(f"model.model={args.model}")
+        if not args.backend:
+            overrides.append("model.backend=diffusers")
     if args.device == "cuda":
         overrides += ["model.device=cuda", "render.variant=cuda_ad_rgb"]
-    return load_config(TransferConfig, args.config, overrides + list(args.set))
+    return load_transfer_config(args.config, overrides + list(args.set))
 
 
 def cmd_transfer(args) -> int:

@@ -214,10 +214,13 @@ DEPTH_CONTROLNET = "lllyasviel/control_v11f1p_sd15_depth"
 class ModelConfig:
     """The diffusion models: a hub id or a local folder in the diffusers layout."""
 
-    backend: str = "diffusers"
-    """Denoiser backend: diffusers (Stable Diffusion + ControlNet)."""
-    model: str = DEFAULT_MODEL
-    """Base latent diffusion model (hub id or folder with model_index.json)."""
+    backend: str = "auto"
+    """Denoiser backend: tiny (a small prior trained on the photos, no pretrained weights),
+    diffusers (Stable Diffusion + ControlNet), or auto (diffusers when model.model is set,
+    else tiny)."""
+    model: str = ""
+    """Base latent diffusion model for the diffusers backend: hub id or folder with
+    model_index.json ("" = stable-diffusion-v1-5/stable-diffusion-v1-5)."""
     controlnet: str = DEFAULT_CONTROLNET
     """ControlNet fed the rendered geometry (hub id, folder, or none)."""
     condition: str = "normal"
@@ -250,17 +253,65 @@ class ModelConfig:
             )
         if self.dtype == "float16" and self.device == "cpu":
             raise MitextureError("model.dtype float16 needs model.device cuda (use bfloat16)")
-        if not self.model:
-            raise MitextureError("model.model must name a model")
         if self.controlnet_scale < 0:
             raise MitextureError("model.controlnet_scale must be >= 0")
 
     @property
+    def resolved_backend(self) -> str:
+        """tiny or diffusers (auto resolved)."""
+        if self.backend == "auto":
+            return "diffusers" if self.model.strip() else "tiny"
+        return self.backend
+
+    @property
+    def model_id(self) -> str:
+        """The diffusers model to load (the default SD 1.5 when none is named)."""
+        return self.model.strip() or DEFAULT_MODEL
+
+    @property
     def use_controlnet(self) -> bool:
-        return self.controlnet.strip().lower() not in ("", "none")
+        """Whether a ControlNet is loaded (the tiny backend has none)."""
+        return self.resolved_backend == "diffusers" and self.controlnet.strip().lower() not in (
+            "",
+            "none",
+        )
 
 
-BACKENDS = ("diffusers",)
+BACKENDS = ("auto", "tiny", "diffusers")
+
+
+@dataclass
+class TinyConfig:
+    """The tiny backend's prior: a pixel-space UNet trained from scratch on the photos."""
+
+    size: int = 32
+    """Patch size in pixels the prior models (and distils through)."""
+    channels: list[int] = field(default_factory=lambda: [16, 32, 64])
+    """UNet block widths (one per resolution level)."""
+    layers_per_block: int = 1
+    """ResNet layers per UNet block."""
+    steps: int = 1500
+    """Training steps of the prior (the personalisation stage)."""
+    batch: int = 16
+    """Patches per training step."""
+    lr: float = 1e-3
+    """AdamW learning rate (cosine decay to 10 %)."""
+    photo_res: int = 112
+    """The photos' foreground is scaled so its longest side has this many pixels; renders
+    show the object at about this size too."""
+    min_fg: float = 0.95
+    """Fraction of a training patch that must be foreground."""
+
+    def validate(self) -> None:
+        _positive(self, "size", "layers_per_block", "steps", "batch", "lr", "photo_res")
+        if not self.channels or any(c <= 0 for c in self.channels):
+            raise MitextureError("tiny.channels must be a non-empty list of positive widths")
+        if self.size % (2 ** (len(self.channels) - 1)):
+            raise MitextureError("tiny.size must be divisible by 2**(len(tiny.channels) - 1)")
+        if not 0.0 < self.min_fg <= 1.0:
+            raise MitextureError("tiny.min_fg must be in (0, 1]")
+        if self.photo_res < 2 * self.size:
+            raise MitextureError("tiny.photo_res must be at least 2 * tiny.size")
 
 
 @dataclass
@@ -314,7 +365,13 @@ class GuidanceConfig:
     mode: str = "vsd"
     """vsd: w(t) (eps_psi - eps_phi); sds: w(t) (eps_psi - noise)."""
     phi: str = "base"
-    """eps_phi's UNet: base (the original model, the paper's choice) or personalized."""
+    """eps_phi's UNet: base (the original model, the paper's choice), personalized, or copy
+    (a copy of eps_psi fine-tuned on the renders at phi_lr: the tiny backend's VSD)."""
+    phi_lr: float = 1e-4
+    """Learning rate of eps_phi's weights when phi is copy."""
+    patches: int = 0
+    """0: the whole render goes to the denoiser (resized to its resolution, as SD); N > 0:
+    N random crops of the denoiser's size lying on the object (the tiny backend)."""
     camera_encoder: str = "train"
     """The camera encoder rho added to eps_phi's time embedding: train (lr camera_lr),
     frozen (stays at its zero output) or none."""
@@ -355,8 +412,12 @@ class GuidanceConfig:
         _positive(self, "camera_lr", "lora_rank", "phi_updates", "cfg")
         if self.mode not in ("vsd", "sds"):
             raise MitextureError(f"guidance.mode must be vsd or sds, not {self.mode!r}")
-        if self.phi not in ("base", "personalized"):
-            raise MitextureError(f"guidance.phi must be base or personalized, not {self.phi!r}")
+        if self.phi not in ("base", "personalized", "copy"):
+            raise MitextureError(
+                f"guidance.phi must be base, personalized or copy, not {self.phi!r}"
+            )
+        if self.phi_lr <= 0 or self.patches < 0:
+            raise MitextureError("guidance.phi_lr must be > 0 and guidance.patches >= 0")
         if self.camera_encoder not in ("train", "frozen", "none"):
             raise MitextureError(
                 f"guidance.camera_encoder must be train, frozen or none, not "
@@ -438,6 +499,7 @@ class TransferConfig:
     hashgrid: HashGridConfig = field(default_factory=HashGridConfig)
     envmap: EnvmapConfig = field(default_factory=EnvmapConfig)
     model: ModelConfig = field(default_factory=ModelConfig)
+    tiny: TinyConfig = field(default_factory=TinyConfig)
     personalize: PersonalizeConfig = field(default_factory=PersonalizeConfig)
     guidance: GuidanceConfig = field(default_factory=GuidanceConfig)
     cameras: CameraSamplingConfig = field(default_factory=CameraSamplingConfig)
@@ -450,6 +512,11 @@ class TransferConfig:
                 v.validate()
         if self.guidance.lora and self.guidance.mode != "vsd":
             raise MitextureError("guidance.lora needs guidance.mode vsd")
+        if self.guidance.patches > 0 and self.model.use_controlnet:
+            raise MitextureError(
+                "guidance.patches crops the render, which a ControlNet cannot follow: "
+                "set model.controlnet=none"
+            )
 
 
 def _positive(obj, *names: str) -> None:
@@ -466,6 +533,7 @@ _SECTION = {
     EnvmapConfig: "envmap",
     OptimConfig: "optim",
     ModelConfig: "model",
+    TinyConfig: "tiny",
     PersonalizeConfig: "personalize",
     GuidanceConfig: "guidance",
     CameraSamplingConfig: "cameras",
@@ -615,6 +683,34 @@ def load_config(
     cfg = from_dict(cls, data)
     cfg.validate()
     return cfg
+
+
+TINY_TRANSFER_DEFAULTS = {
+    "render": {"res": 128, "spp": 2, "views_res": 512},
+    "texture": {"res": 512, "levels": 5},
+    "guidance": {
+        "phi": "copy",
+        "patches": 8,
+        "view_prompts": False,
+        "camera_encoder": "train",
+        "camera_lr": 1e-3,
+        "phi_lr": 1e-4,
+    },
+    "optim": {"steps": 600, "lr": 0.02, "lr_final": 0.004, "ema": 0.9},
+}
+"""What ``transfer`` changes from TransferConfig's (Stable Diffusion) defaults when the
+backend is tiny; any of it can still be set by a preset or --set."""
+
+
+def load_transfer_config(
+    yaml_path: str | Path | None = None, overrides: list[str] | None = None
+) -> TransferConfig:
+    """TransferConfig from a preset and overrides, on top of the defaults of the backend they
+    select (:data:`TINY_TRANSFER_DEFAULTS` under the tiny backend)."""
+    first = load_config(TransferConfig, yaml_path, overrides)
+    if first.model.resolved_backend != "tiny":
+        return first
+    return load_config(TransferConfig, yaml_path, overrides, base=TINY_TRANSFER_DEFAULTS)
 
 
 def _merge(dst: dict, src: dict) -> None:

@@ -119,7 +119,7 @@ def test_photos_need_a_foreground(tmp_path):
     d.mkdir()
     save_png(d / "a.jpg.png", np.full((8, 8, 3), 0.5, np.float32))
     with pytest.raises(MitextureError, match="no alpha channel.*--masks"):
-        load_photos(d)
+        load_photos(d, auto=False)
     m = tmp_path / "masks"
     m.mkdir()
     mask = np.zeros((8, 8, 3), np.float32)

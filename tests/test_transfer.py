@@ -173,14 +173,15 @@ def test_every_ablation_preset_runs(preset, inputs, tiny_sd_dirs, cache, tmp_pat
     cfg = load_config(TransferConfig, ABLATIONS / f"{preset}.yaml")
     extra = ["--config", ABLATIONS / f"{preset}.yaml"]
     args = transfer_args(inputs, tiny_sd_dirs, tmp_path / preset, *extra, sets=["optim.steps=2"])
-    if not cfg.model.use_controlnet:  # keep the preset's "none"
+    has_controlnet = cfg.model.controlnet.strip().lower() not in ("", "none")
+    if not has_controlnet:  # keep the preset's "none"
         i = args.index("--controlnet")
         del args[i : i + 2]
     assert main(args) == 0
     m = json.loads((tmp_path / preset / "metrics.json").read_text())
     assert m["timings"]["steps"] == 2
     assert all(np.isfinite(r["grad_norm"]) for r in m["curve"])
-    assert (m["controlnet"] is None) == (not cfg.model.use_controlnet)
+    assert (m["controlnet"] is None) == (not has_controlnet)
 
 
 def test_personalize_command_fills_the_cache(inputs, tiny_sd_dirs, cache, capsys):

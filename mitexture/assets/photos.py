@@ -1,19 +1,24 @@
 """Reference photos for transfer: a folder of images, each with a foreground mask.
 
 The foreground comes from the image's alpha channel, else from a mask file of the same stem in
-``--masks DIR`` (white = foreground). The background is then composited to white, which is
-what both the DreamBooth photos and the white-background renders show.
+``--masks DIR`` (white = foreground), else (``auto=True``, the default) from an automatic,
+offline segmentation (:mod:`mitexture.assets.masks`: rembg if it and its model are already on
+disk, else GrabCut). The background is then composited to white, which is what both the
+DreamBooth photos and the white-background renders show.
 """
 
 from __future__ import annotations
 
 import hashlib
-from dataclasses import dataclass
+import logging
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from ..errors import MitextureError
+
+log = logging.getLogger(__name__)
 
 IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".webp", ".bmp", ".tif", ".tiff", ".exr")
 
@@ -25,6 +30,10 @@ class Photos:
     images: list[np.ndarray]
     masks: list[np.ndarray]
     paths: list[Path]
+    mask_sources: list[str] = field(default_factory=list)
+    """Per photo, where its mask came from: "alpha", "file", "rembg" or "grabcut"."""
+    warnings: list[str] = field(default_factory=list)
+    """Warnings about automatic masks that look wrong ("<photo>: <problem>"), also logged."""
 
     def __len__(self) -> int:
         return len(self.images)
@@ -43,12 +52,19 @@ def _images_in(folder: Path) -> list[Path]:
     return sorted(p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_EXTS)
 
 
-def load_photos(folder, masks_dir=None, *, require_mask: bool = True) -> Photos:
-    """Load every image in ``folder`` with its foreground mask (alpha, then ``masks_dir``).
+def load_photos(folder, masks_dir=None, *, require_mask: bool = True, auto: bool = True) -> Photos:
+    """Load every image in ``folder`` with its foreground mask.
+
+    The mask is the alpha channel, else the file of the same stem in ``masks_dir``, else (with
+    ``auto``) an automatic mask (:func:`~mitexture.assets.masks.rembg_mask` when available,
+    else :func:`~mitexture.assets.masks.auto_mask`); ``Photos.mask_sources`` says which, and
+    automatic masks that look wrong are logged (one line each) and kept in
+    ``Photos.warnings``. With ``auto=False`` a photo without alpha or mask is an error (with
+    ``require_mask``) or all foreground (without).
 
     Raises a one-line error for a missing folder, no images, unreadable files, masks that do
-    not exist or do not match their photo's size, and (with ``require_mask``) photos that have
-    neither an alpha channel nor a mask.
+    not exist or do not match their photo's size, an empty foreground, and (with
+    ``require_mask`` and not ``auto``) photos that have neither an alpha channel nor a mask.
     """
     from .images import linear_to_srgb, load_image
 
@@ -61,7 +77,7 @@ def load_photos(folder, masks_dir=None, *, require_mask: bool = True) -> Photos:
     mdir = Path(masks_dir) if masks_dir else None
     if mdir is not None and not mdir.is_dir():
         raise MitextureError(f"mask folder not found: {mdir}")
-    images, masks = [], []
+    images, masks, sources, warns = [], [], [], []
     for p in paths:
         rgba = load_image(p)
         alpha = rgba[..., 3]
@@ -81,14 +97,36 @@ def load_photos(folder, masks_dir=None, *, require_mask: bool = True) -> Photos:
                     f"{p.name} is {alpha.shape[1]}x{alpha.shape[0]}"
                 )
             alpha = np.clip(mask, 0.0, 1.0)
-        elif not has_alpha and require_mask:
+            source = "file"
+        elif has_alpha:
+            source = "alpha"
+        elif auto:
+            from .masks import auto_mask, mask_problems, rembg_mask
+
+            srgb = linear_to_srgb(np.clip(rgba[..., :3], 0.0, 1.0))
+            alpha = rembg_mask(srgb)
+            source = "rembg"
+            if alpha is None or alpha.shape != srgb.shape[:2]:
+                alpha, source = auto_mask(srgb), "grabcut"
+            if (alpha > 0.5).mean() < 1e-3:
+                raise MitextureError(
+                    f"no foreground found in {p.name} ({source}): give it with --masks DIR"
+                )
+            for problem in mask_problems(alpha):
+                msg = f"{p.name}: automatic mask ({source}): {problem}"
+                warns.append(msg)
+                log.warning("mitexture: warning: %s", msg)
+        elif require_mask:
             raise MitextureError(
                 f"photo {p.name} has no alpha channel: give its foreground with --masks DIR"
             )
+        else:
+            source = "none"  # opted out of masks: the whole image is foreground
         if (alpha > 0.5).mean() < 1e-3:
             raise MitextureError(f"the foreground of {p.name} is empty (check its alpha/mask)")
         srgb = linear_to_srgb(np.clip(rgba[..., :3], 0.0, 1.0))
         over_white = srgb * alpha[..., None] + (1.0 - alpha[..., None])
         images.append(over_white.astype(np.float32))
         masks.append(alpha.astype(np.float32))
-    return Photos(images, masks, paths)
+        sources.append(source)
+    return Photos(images, masks, paths, sources, warns)

@@ -157,6 +157,28 @@ def personalize(
     )  # fmt: skip
 
 
+def personalize_tiny(
+    photos, tiny_cfg, *, seed: int = 0, progress: bool = True, cache: Path, force: bool = False
+) -> PersonalizeResult:
+    """The tiny backend's personalisation: a pixel-space prior trained from scratch on the
+    photos (:mod:`mitexture.guidance.tiny`), cached like a DreamBooth UNet."""
+    from . import tiny
+
+    key = tiny.tiny_cache_key(photos.digest(), tiny_cfg, seed)
+    path = Path(cache) / "tiny" / key
+    t0 = time.perf_counter()
+    if not force and (path / "done.json").is_file():
+        unet = tiny.load_tiny(path)
+        return PersonalizeResult(
+            unet, key, path, cached=True, prompt="", seconds=time.perf_counter() - t0
+        )
+    unet, losses = tiny.train_tiny_prior(photos, tiny_cfg, seed=seed, progress=progress)
+    _save(unet, path, {"steps": tiny_cfg.steps, "losses": losses, "key": key})
+    return PersonalizeResult(
+        unet, key, path, cached=False, prompt="", losses=losses, seconds=time.perf_counter() - t0
+    )
+
+
 def train_dreambooth(models, photos, cfg: PersonalizeConfig, prompt: str, *, seed=0, progress=True):
     """Fine-tune a float32 copy of ``models.unet`` on the photos; returns (unet, losses)."""
     import torch
@@ -170,7 +192,10 @@ def train_dreambooth(models, photos, cfg: PersonalizeConfig, prompt: str, *, see
     resized = [_resize_shorter(im, size) for im in photos.images]
     text = encode_prompts(models, [prompt]).float()
 
-    unet = copy.deepcopy(models.unet).to(dev, torch.float32)
+    from .models import quiet_libraries
+
+    with quiet_libraries():  # diffusers warns on any dtype cast after loading
+        unet = copy.deepcopy(models.unet).to(dev, torch.float32)
     unet.train()
     unet.requires_grad_(True)
     params = [p for p in unet.parameters() if p.requires_grad]

@@ -220,11 +220,15 @@ class DiffusionModels:
     dtype: torch.dtype
     channels_last: bool = False
     """Whether the convolutional models (and so their inputs) use channels_last."""
+    backend: str = "diffusers"
+    """diffusers, or tiny: a pixel-space prior (``vae`` and ``text_encoder`` None)."""
 
     @property
     def vae_scale_factor(self) -> int:
         """Image pixels per latent pixel (8 for SD). An AutoencoderTiny registers its
         decoder's widths as ``block_out_channels`` too, one per 2x level."""
+        if self.vae is None:  # pixel space
+            return 1
         return 2 ** (len(self.vae.config.block_out_channels) - 1)
 
     @property
@@ -249,11 +253,12 @@ class DiffusionModels:
 
     @property
     def cross_attention_dim(self) -> int:
-        return int(self.unet.config.cross_attention_dim)
+        """Width of the text embeddings (1 for a prior without text conditioning)."""
+        return int(getattr(self.unet.config, "cross_attention_dim", None) or 1)
 
     @property
     def scaling_factor(self) -> float:
-        return float(self.vae.config.scaling_factor)
+        return float(self.vae.config.scaling_factor) if self.vae is not None else 1.0
 
     @property
     def prediction_type(self) -> str:
@@ -521,6 +526,10 @@ def encode_prompts(models: DiffusionModels, prompts: list[str]) -> torch.Tensor:
     tokenizer's length as SD was trained, on the models' device and dtype."""
     import torch
 
+    if models.text_encoder is None:  # a prior without text: one empty token per prompt
+        return torch.zeros(
+            len(prompts), 1, models.cross_attention_dim, device=models.device, dtype=models.dtype
+        )
     tok = models.tokenizer
     # a tokenizer folder without tokenizer_config.json reports an "infinite" model_max_length
     length = min(int(tok.model_max_length), models.text_encoder.config.max_position_embeddings)
@@ -539,7 +548,9 @@ def encode_prompts(models: DiffusionModels, prompts: list[str]) -> torch.Tensor:
 def latent_dist_encode(vae, images: torch.Tensor) -> torch.Tensor:
     """Scaled latents of ``images`` (B, 3, H, W) in [-1, 1]: the posterior mean for an
     AutoencoderKL, the latents of an AutoencoderTiny. Differentiable (SDS backpropagates
-    through the encoder into the render)."""
+    through the encoder into the render). ``vae`` None: pixel space, the images themselves."""
+    if vae is None:
+        return images
     p = next(vae.parameters())
     out = vae.encode(images.to(device=p.device, dtype=p.dtype))
     latents = out.latent_dist.mean if hasattr(out, "latent_dist") else out.latents

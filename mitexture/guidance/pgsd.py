@@ -66,7 +66,12 @@ class PGSD:
         self.device = models.device
         self.dtype = models.dtype
         self.unet_psi = unet_psi
-        self.unet_phi = unet_psi if cfg.phi == "personalized" else models.unet
+        if cfg.phi == "copy":  # a trainable copy of eps_psi, fine-tuned on the renders
+            import copy
+
+            self.unet_phi = copy.deepcopy(unet_psi).requires_grad_(cfg.mode == "vsd")
+        else:
+            self.unet_phi = unet_psi if cfg.phi == "personalized" else models.unet
         self.controlnet = models.controlnet
         self.controlnet_scale = float(controlnet_scale)
         self.scheduler = models.scheduler
@@ -81,13 +86,15 @@ class PGSD:
             self.rho = CameraEncoder(models.time_embed_dim, cfg.camera_hidden).to(self.device)
             self.rho.requires_grad_(cfg.camera_encoder == "train")
         self.lora = LoRA(self.unet_phi, cfg.lora_rank) if (cfg.mode == "vsd" and cfg.lora) else None
-        params = []
+        groups = []
         if self.rho is not None and cfg.camera_encoder == "train":
-            params += list(self.rho.parameters())
+            groups.append({"params": list(self.rho.parameters()), "lr": cfg.camera_lr})
         if self.lora is not None:
-            params += list(self.lora.parameters())
-        self.phi_params = params
-        self.phi_optimizer = torch.optim.AdamW(params, lr=cfg.camera_lr) if params else None
+            groups.append({"params": list(self.lora.parameters()), "lr": cfg.camera_lr})
+        if cfg.phi == "copy" and cfg.mode == "vsd":
+            groups.append({"params": list(self.unet_phi.parameters()), "lr": cfg.phi_lr})
+        self.phi_params = [p for g in groups for p in g["params"]]
+        self.phi_optimizer = torch.optim.AdamW(groups, weight_decay=0.0) if groups else None
 
         # text embeddings, once: one per view suffix, plus the unconditional prompt
         keys = list(VIEWS) if cfg.view_prompts else ["plain"]
@@ -98,10 +105,11 @@ class PGSD:
 
     # -- state ------------------------------------------------------------------------------
     def state_dict(self) -> dict:
-        """rho, the LoRA and their optimiser (what a resumed run needs)."""
+        """rho, the LoRA, a trained eps_phi copy and their optimiser (for resuming)."""
         return {
             "rho": self.rho.state_dict() if self.rho is not None else None,
             "lora": self.lora.state_dict() if self.lora is not None else None,
+            "phi": self.unet_phi.state_dict() if self.cfg.phi == "copy" else None,
             "optimizer": self.phi_optimizer.state_dict() if self.phi_optimizer else None,
         }
 
@@ -110,6 +118,8 @@ class PGSD:
             self.rho.load_state_dict(state["rho"])
         if self.lora is not None and state.get("lora") is not None:
             self.lora.load_state_dict(state["lora"])
+        if self.cfg.phi == "copy" and state.get("phi") is not None:
+            self.unet_phi.load_state_dict(state["phi"])
         if self.phi_optimizer is not None and state.get("optimizer") is not None:
             self.phi_optimizer.load_state_dict(state["optimizer"])
 

@@ -168,11 +168,16 @@ class Distiller:
             )
         t2 = time.perf_counter()
         tm.add("condition", t2 - t1)
+        gc = cfg.guidance
+        if gc.patches > 0:  # the tiny prior models patches of the object, not whole views
+            from ..guidance.tiny import foreground_crops
+
+            image = foreground_crops(image, rgba[..., 3], self.guidance.encode_res, gc.patches, gen)
         latents = self.guidance.encode(image)
         t3 = time.perf_counter()
         tm.add("encode", t3 - t2)
         cam = torch.from_numpy(camera_features(camera.to_world, self.mesh.center, self.mesh.radius))
-        cam = cam[None].to(self.guidance.device)
+        cam = cam[None].expand(latents.shape[0], -1).to(self.guidance.device)
         view = view_name(az, el)
         inner: dict = {}
         loss, info = self.guidance.loss(
@@ -225,8 +230,10 @@ def load_models(cfg: TransferConfig, *, controlnet: bool = True):
     from ..guidance.models import load_diffusion_models
 
     m = cfg.model
+    if m.resolved_backend != "diffusers":
+        raise MitextureError("the tiny backend has no pretrained models to load")
     return load_diffusion_models(
-        m.model,
+        m.model_id,
         m.controlnet if (controlnet and m.use_controlnet) else None,
         device=m.device,
         dtype=m.dtype,
@@ -240,12 +247,32 @@ def run_personalize(
 ) -> dict:
     """``mitexture personalize``: the DreamBooth stage alone (fills the cache)."""
     from ..assets.photos import load_photos
-    from ..guidance.dreambooth import personalize
 
     photos = load_photos(images_dir, masks_dir)
-    models = models or load_models(cfg, controlnet=False)
-    res = personalize(models, photos, cfg.personalize, seed=cfg.seed, progress=progress)
+    if cfg.model.resolved_backend == "diffusers":
+        models = models or load_models(cfg, controlnet=False)
+    res, _ = personalize_stage(cfg, photos, models, progress=progress)
     return res.info()
+
+
+def personalize_stage(cfg: TransferConfig, photos, models, *, progress: bool = True):
+    """(PersonalizeResult, models): DreamBooth on ``models`` (diffusers), or the tiny prior
+    trained from scratch, whose models are then built around it."""
+    from ..guidance import dreambooth, tiny
+
+    if cfg.model.resolved_backend == "diffusers":
+        psi = dreambooth.personalize(
+            models, photos, cfg.personalize, seed=cfg.seed, progress=progress
+        )
+        return psi, models
+    psi = dreambooth.personalize_tiny(
+        photos,
+        cfg.tiny,
+        seed=cfg.seed,
+        progress=progress,
+        cache=dreambooth.cache_root(cfg.personalize),
+    )
+    return psi, tiny.tiny_models(psi.unet, cfg.model.device)
 
 
 def run_transfer(
@@ -269,7 +296,6 @@ def run_transfer(
     from ..assets.mesh import load_mesh
     from ..assets.photos import load_photos
     from ..config import load_config
-    from ..guidance.dreambooth import personalize
     from ..render.bridge import Renderer
     from .fit import finalize_result
 
@@ -285,7 +311,7 @@ def run_transfer(
     photos = load_photos(images_dir, masks_dir)
     mesh = load_mesh(mesh_path)
     envmap = load_envmap(envmap_path) if envmap_path else studio_envmap()
-    if models is None:
+    if models is None and cfg.model.resolved_backend == "diffusers":
         models = load_models(cfg)
     if not resume:
         R.prepare_out(out, resume=False, overwrite=overwrite)
@@ -310,7 +336,7 @@ def run_transfer(
             },
         )
         t0 = time.perf_counter()
-        psi = personalize(models, photos, cfg.personalize, seed=cfg.seed, progress=progress)
+        psi, models = personalize_stage(cfg, photos, models, progress=progress)
         t_personalize = time.perf_counter() - t0
         rc = cfg.render
         renderer = Renderer(
@@ -355,7 +381,8 @@ def run_transfer(
         maps = texture.bake()
         metrics = {
             "command": "transfer",
-            "model": cfg.model.model,
+            "backend": cfg.model.resolved_backend,
+            "model": cfg.model.model_id if cfg.model.resolved_backend == "diffusers" else "tiny",
             "controlnet": cfg.model.controlnet if cfg.model.use_controlnet else None,
             "prompt": prompt,
             "personalize": psi.info(),

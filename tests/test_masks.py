@@ -1,0 +1,220 @@
+"""Automatic foreground masks: GrabCut on synthetic photos, the mask checks, load_photos'
+fallback order (alpha, --masks, automatic) and the mask report; the shared casual photos
+(/work/shared/data/photos) when they are present."""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+import numpy as np
+import pytest
+from conftest import write_photos
+
+from mitexture.assets import masks as M
+from mitexture.assets.photos import load_photos
+
+SHARED = Path("/work/shared/data/photos")
+
+
+def synthetic_photo(h=192, w=256, seed=0, centre=(0.5, 0.52)):
+    """A textured reddish blob on a textured blue-green gradient (it does not touch the
+    border); returns (sRGB image, true mask)."""
+    rng = np.random.default_rng(seed)
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
+    bg = np.stack(
+        [
+            0.15 + 0.2 * xx / w,
+            0.35 + 0.25 * yy / h + 0.08 * np.sin(xx / 7.0),
+            0.55 + 0.15 * np.cos(yy / 11.0),
+        ],
+        -1,
+    )
+    cy, cx = centre[0] * h, centre[1] * w
+    ang = np.arctan2(yy - cy, xx - cx)
+    radius = 0.3 * min(h, w) * (1 + 0.15 * np.sin(3 * ang))  # a lobed blob, not a disc
+    truth = np.hypot(yy - cy, xx - cx) < radius
+    stripes = 0.5 + 0.5 * np.sin((xx - yy) / 4.0)
+    obj = np.stack([0.75 + 0.15 * stripes, 0.25 + 0.2 * stripes, 0.15 + 0.05 * stripes], -1)
+    img = np.where(truth[..., None], obj, bg) + rng.normal(0, 0.04, (h, w, 3))
+    return np.clip(img, 0, 1).astype(np.float32), truth
+
+
+def iou(a, b):
+    return float((a & b).sum() / max(1, (a | b).sum()))
+
+
+def save_jpg(path, srgb):
+    from PIL import Image
+
+    Image.fromarray(np.round(np.clip(srgb, 0, 1) * 255).astype(np.uint8)).save(path, quality=92)
+
+
+def test_auto_mask_finds_a_textured_object():
+    for seed, centre in ((0, (0.5, 0.52)), (1, (0.45, 0.42))):
+        img, truth = synthetic_photo(seed=seed, centre=centre)
+        m = M.auto_mask(img)
+        assert m.shape == truth.shape and m.dtype == np.float32
+        assert 0.0 <= m.min() and m.max() <= 1.0
+        assert iou(m > 0.5, truth) > 0.9, (seed, iou(m > 0.5, truth))
+        assert M.mask_problems(m) == []
+        # the edge is feathered a little, not hard
+        assert ((m > 0.02) & (m < 0.98)).any()
+    # the reduced working size keeps large photos quick and the result full-size
+    big, truth = synthetic_photo(h=700, w=900)
+    mb = M.auto_mask(big)
+    assert mb.shape == (700, 900) and iou(mb > 0.5, truth) > 0.9
+
+
+def test_auto_mask_of_a_flat_image_is_empty_not_an_error():
+    m = M.auto_mask(np.full((40, 50, 3), 0.5, np.float32))
+    assert m.shape == (40, 50)
+    assert M.mask_problems(m) == ["mask is empty"]
+
+
+def test_mask_problems():
+    h, w = 100, 120
+    assert M.mask_problems(np.zeros((h, w))) == ["mask is empty"]
+    tiny = np.zeros((h, w))
+    tiny[50:54, 50:54] = 1
+    assert any("tiny" in p for p in M.mask_problems(tiny))
+    ring = np.zeros((h, w))  # touching the border all round, and only 35 % of the image
+    ring[:10] = ring[-10:] = 1
+    ring[:, :10] = ring[:, -10:] = 1
+    probs = M.mask_problems(ring)
+    assert len(probs) == 1 and "border" in probs[0], probs
+    full = np.ones((h, w))
+    probs = M.mask_problems(full)
+    assert any("border" in p for p in probs) and any("covers" in p for p in probs)
+    good = np.zeros((h, w))
+    good[20:80, 30:90] = 1
+    good[80:, 50:60] = 1  # touching the bottom edge a little is fine (an object on a table)
+    assert M.mask_problems(good) == []
+
+
+def test_load_photos_masks_opaque_photos_automatically(tmp_path, caplog):
+    d = tmp_path / "casual"
+    d.mkdir()
+    truths = []
+    for i in range(3):
+        img, truth = synthetic_photo(seed=i, centre=(0.5 + 0.03 * i, 0.5 - 0.04 * i))
+        save_jpg(d / f"{i:02d}.jpg", img)
+        truths.append(truth)
+    with caplog.at_level(logging.WARNING):
+        ph = load_photos(d)
+    assert ph.mask_sources == ["grabcut"] * 3
+    assert ph.warnings == [] and not caplog.records
+    for im, m, truth in zip(ph.images, ph.masks, truths, strict=True):
+        assert iou(m > 0.5, truth) > 0.9
+        assert np.allclose(im[0, 0], 1.0)  # the background is white
+    # the cache key covers the automatic masks
+    d2 = tmp_path / "casual2"
+    d2.mkdir()
+    for i in range(3):
+        (d2 / f"{i:02d}.jpg").write_bytes((d / f"{i:02d}.jpg").read_bytes())
+    ph2 = load_photos(d2)
+    assert ph2.digest() == ph.digest()
+    ph2.masks[0] = ph2.masks[0] * 0.5
+    assert ph2.digest() != ph.digest()
+    # opting out keeps the old error
+    from mitexture.errors import MitextureError
+
+    with pytest.raises(MitextureError, match="no alpha channel.*--masks"):
+        load_photos(d, auto=False)
+
+
+def test_bad_automatic_masks_are_reported(tmp_path, caplog, monkeypatch):
+    d = tmp_path / "p"
+    d.mkdir()
+    img, _ = synthetic_photo()
+    save_jpg(d / "whole.jpg", img)
+    everything = np.ones(img.shape[:2], np.float32)
+    monkeypatch.setattr(M, "auto_mask", lambda im, **kw: everything)
+    with caplog.at_level(logging.WARNING):
+        ph = load_photos(d)
+    assert ph.mask_sources == ["grabcut"]
+    assert ph.warnings and all(w.startswith("whole.jpg: ") for w in ph.warnings)
+    assert len(caplog.records) == len(ph.warnings)
+    assert all("\n" not in r.getMessage() and "whole.jpg" in r.getMessage() for r in caplog.records)
+
+
+def test_rembg_is_used_only_when_present(tmp_path, monkeypatch):
+    monkeypatch.setenv("U2NET_HOME", str(tmp_path / "no_models"))
+    img, _ = synthetic_photo(h=40, w=50)
+    assert M.rembg_mask(img) is None  # no model file on disk: never downloads
+
+
+def test_alpha_and_mask_files_win_over_auto(tmp_path, monkeypatch):
+    def boom(*a, **k):
+        raise AssertionError("auto_mask must not run")
+
+    monkeypatch.setattr(M, "auto_mask", boom)
+    ph = load_photos(write_photos(tmp_path / "rgba"))
+    assert ph.mask_sources == ["alpha"] * 3 and ph.warnings == []
+    from mitexture.assets.images import save_png
+
+    d, md = tmp_path / "opaque", tmp_path / "masks"
+    d.mkdir()
+    md.mkdir()
+    img, truth = synthetic_photo(h=48, w=64)
+    save_jpg(d / "a.jpg", img)
+    save_png(md / "a.png", truth.astype(np.float32), srgb=False)
+    ph = load_photos(d, md)
+    assert ph.mask_sources == ["file"]
+    assert np.array_equal(ph.masks[0] > 0.5, truth)
+
+
+def test_mask_report(tmp_path):
+    from mitexture.assets.images import load_image
+
+    d = tmp_path / "casual"
+    d.mkdir()
+    for i in range(2):
+        save_jpg(d / f"{i:02d}.jpg", synthetic_photo(seed=i)[0])
+    ph = load_photos(d)
+    sheet = M.write_mask_report(tmp_path / "out", ph)
+    assert sheet == tmp_path / "out" / "photos_masked.png" and sheet.is_file()
+    for p in ph.paths:
+        assert (tmp_path / "out" / "masks" / f"{p.stem}.png").is_file()
+    # the mask files read back as --masks give the same masks (to 8 bits)
+    ph2 = load_photos(d, tmp_path / "out" / "masks")
+    assert ph2.mask_sources == ["file"] * 2
+    for a, b in zip(ph.masks, ph2.masks, strict=True):
+        assert np.abs(a - b).max() < 1.5 / 255
+    assert load_image(sheet).shape[2] == 4
+    # no temporary files left behind
+    assert not [p for p in (tmp_path / "out").rglob("*") if p.name.endswith(".tmp")]
+
+
+def _load_reduced(path, size=640):
+    """A shared photo at about ``size`` px (JPEG draft decoding: fast), sRGB float."""
+    from PIL import Image
+
+    with Image.open(path) as im:
+        im.draft("RGB", (size, size))
+        im = im.convert("RGB")
+        im.thumbnail((size, size))
+        return np.asarray(im, np.float32) / 255.0
+
+
+@pytest.mark.skipif(not SHARED.is_dir(), reason="shared casual photos not present")
+def test_shared_photos_get_plausible_masks():
+    """Every casual photo gets a non-empty mask; >= 80 % do not touch most of the border.
+    (auto_mask works at 512 px anyway, so the photos are decoded reduced, for speed.)"""
+    sets = sorted(p for p in SHARED.iterdir() if p.is_dir())
+    assert sets
+    n = n_ok = 0
+    for s in sets:
+        fracs, flagged = [], []
+        for f in sorted(s.glob("*.jpg")):
+            m = M.auto_mask(_load_reduced(f))
+            fracs.append(float((m > 0.5).mean()))
+            probs = M.mask_problems(m)
+            assert "mask is empty" not in probs, f
+            n += 1
+            if any("border" in p for p in probs):
+                flagged.append(f.name)
+            else:
+                n_ok += 1
+        print(f"{s.name}: foreground " + " ".join(f"{x:.2f}" for x in fracs), flagged or "")
+    assert n_ok >= 0.8 * n, (n_ok, n)

@@ -1,0 +1,126 @@
+"""The tiny backend: a pixel-space prior trained on the photos, distilled through PGSD."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+from conftest import write_photos
+
+from mitexture.assets.photos import Photos, load_photos
+from mitexture.cli import main
+from mitexture.config import GuidanceConfig, TinyConfig
+from mitexture.guidance import tiny
+from mitexture.guidance.pgsd import PGSD
+
+SMALL = TinyConfig(size=16, channels=[8, 16], steps=40, batch=8, lr=3e-3, photo_res=48)
+
+
+def two_tone_photos():
+    """One photo: a red square object on white, a green stripe inside it."""
+    img = np.ones((60, 80, 3), np.float32)
+    mask = np.zeros((60, 80), np.float32)
+    mask[10:50, 20:60] = 1.0
+    img[10:50, 20:60] = [0.8, 0.1, 0.1]
+    img[28:32, 20:60] = [0.1, 0.8, 0.1]
+    return Photos([img], [mask], [])
+
+
+def test_patches_lie_on_the_object():
+    sampler = tiny.PatchSampler(two_tone_photos(), size=16, photo_res=48, min_fg=0.95)
+    p = sampler.sample(64, torch.Generator().manual_seed(0))
+    assert p.shape == (64, 3, 16, 16)
+    white = (p > 0.9).all(1).float().mean((1, 2))  # the background is pure white
+    assert white.max() < 0.06
+
+
+def test_foreground_crops_follow_the_alpha_and_carry_gradients():
+    img = torch.rand(1, 3, 40, 40, requires_grad=True)
+    alpha = torch.zeros(40, 40)
+    alpha[5:25, 10:30] = 1.0
+    crops = tiny.foreground_crops(img, alpha, 8, 6, torch.Generator().manual_seed(1))
+    assert crops.shape == (6, 3, 8, 8)
+    crops.sum().backward()
+    assert (img.grad[0, 0][alpha == 0] == 0).all() and img.grad.sum() > 0
+
+
+def test_the_prior_learns_the_photo_patches():
+    photos = two_tone_photos()
+    unet, losses = tiny.train_tiny_prior(photos, SMALL, seed=0, progress=False)
+    assert np.mean(losses[-10:]) < 0.7 * np.mean(losses[:10])
+    assert not any(p.requires_grad for p in unet.parameters())
+
+
+def test_phi_copy_starts_equal_to_psi_so_the_first_gradient_is_zero():
+    unet = tiny.build_unet(16, [8, 16], seed=0).eval().requires_grad_(False)
+    models = tiny.tiny_models(unet)
+    assert models.image_size == 16 and models.vae_scale_factor == 1
+    g = PGSD(models, unet, GuidanceConfig(phi="copy", view_prompts=False), "")
+    assert g.unet_phi is not unet and all(p.requires_grad for p in g.unet_phi.parameters())
+    x = torch.rand(4, 3, 16, 16, requires_grad=True)
+    z = g.encode(x)
+    torch.testing.assert_close(z, x * 2 - 1)  # pixel space
+    feats = torch.zeros(4, 16)
+    loss, info = g.loss(z, None, feats, "plain", 0, 10, torch.Generator().manual_seed(0))
+    loss.backward()
+    assert info.grad_norm == 0.0 and torch.count_nonzero(x.grad) == 0
+    before = [p.clone() for p in g.unet_phi.parameters()]
+    g.update_phi(z, None, feats, "plain", torch.Generator().manual_seed(1))
+    assert any(not torch.equal(a, b) for a, b in zip(before, g.unet_phi.parameters(), strict=True))
+    # eps_phi moved, so the next gradient is not zero; eps_psi itself never changes
+    z2 = g.encode(x.detach().requires_grad_(True))
+    _, info2 = g.loss(z2, None, feats, "plain", 1, 10, torch.Generator().manual_seed(0))
+    assert info2.grad_norm > 0
+    assert all(not p.requires_grad for p in unet.parameters())
+
+
+def test_transfer_without_a_model_uses_the_tiny_backend(tmp_path, monkeypatch, capsys):
+    from mitexture.demo import procedural_mesh, save_obj
+
+    monkeypatch.setenv("MITEXTURE_CACHE", str(tmp_path / "cache"))
+    photos = write_photos(tmp_path / "photos", size=(72, 80))
+    mesh = save_obj(tmp_path / "vase.obj", procedural_mesh())
+    args = [
+        "transfer", "--images", photos, "--mesh", mesh, "--out", tmp_path / "r",
+        "--steps", "3", "--res", "48", "--texture-res", "32", "--quiet",
+        "--set", "tiny.size=16", "--set", "tiny.channels=[8, 16]", "--set", "tiny.steps=5",
+        "--set", "tiny.photo_res=40", "--set", "texture.levels=2",
+        "--set", "render.views_res=48", "--set", "render.views_spp=4",
+    ]  # fmt: skip
+    args = [str(a) for a in args]
+    assert main(args) == 0
+    m = json.loads((tmp_path / "r" / "metrics.json").read_text())
+    assert m["backend"] == "tiny" and m["controlnet"] is None
+    assert m["personalize"]["steps_trained"] == 5 and not m["personalize"]["cached"]
+    assert m["timings"]["steps"] == 3
+    cfg = (tmp_path / "r" / "config.yaml").read_text()
+    assert "phi: copy" in cfg and "patches: 8" in cfg  # the tiny defaults were applied
+    state = torch.load(tmp_path / "r" / "checkpoints" / "state.pt", weights_only=False)
+    assert state["guidance"]["phi"] is not None
+    capsys.readouterr()
+    args[args.index(str(tmp_path / "r"))] = str(tmp_path / "r2")
+    assert main(args) == 0
+    m2 = json.loads((tmp_path / "r2" / "metrics.json").read_text())
+    assert (
+        m2["personalize"]["cached"]
+        and m2["personalize"]["cache_key"] == m["personalize"]["cache_key"]
+    )
+
+
+def test_tiny_config_errors(capsys, tmp_path):
+    from mitexture.config import load_transfer_config
+    from mitexture.errors import MitextureError
+
+    with pytest.raises(MitextureError, match="tiny.size"):
+        load_transfer_config(None, ["tiny.size=30", "tiny.channels=[8, 16, 32]"])
+    with pytest.raises(MitextureError, match="model.controlnet=none"):
+        load_transfer_config(None, ["model.model=x", "guidance.patches=4"])
+    assert load_transfer_config(None, []).model.resolved_backend == "tiny"
+    assert load_transfer_config(None, ["model.model=x"]).guidance.patches == 0
+
+
+def test_load_photos_helper_shapes(tmp_path):
+    ph = load_photos(write_photos(tmp_path / "p", n=2))
+    assert len(ph) == 2 and ph.images[0].shape[2] == 3
