@@ -76,6 +76,9 @@ class TextureConfig:
     """Initial roughness."""
     init_metallic: float = 0.0
     """Initial metallic."""
+    init_from_photos: bool = False
+    """transfer: start the albedo at the photos' mean foreground colour instead of
+    init_albedo (bitmap textures)."""
     roughness_min: float = 0.05
     """Lower bound of roughness (near-mirror surfaces are unstable to fit)."""
     roughness_max: float = 1.0
@@ -686,8 +689,11 @@ def load_config(
 
 
 TINY_TRANSFER_DEFAULTS = {
-    "render": {"res": 128, "spp": 2, "views_res": 512},
-    "texture": {"res": 512, "levels": 5},
+    # 16 spp: with fewer the prior reads Monte Carlo noise as texture, and the cheapest way
+    # to remove it is to saturate the albedo to white (measured: 2 spp -> ratios ~3.0,
+    # 16 spp -> ~0.5 on bear_plushie -> teddy)
+    "render": {"res": 128, "spp": 16, "views_res": 512},
+    "texture": {"res": 512, "levels": 5, "init_from_photos": True},
     "guidance": {
         "phi": "copy",
         "patches": 8,
@@ -696,7 +702,7 @@ TINY_TRANSFER_DEFAULTS = {
         "camera_lr": 1e-3,
         "phi_lr": 1e-4,
     },
-    "optim": {"steps": 600, "lr": 0.02, "lr_final": 0.004, "ema": 0.9},
+    "optim": {"steps": 400, "lr": 0.01, "lr_final": 0.002, "ema": 0.9},
 }
 """What ``transfer`` changes from TransferConfig's (Stable Diffusion) defaults when the
 backend is tiny; any of it can still be set by a preset or --set."""

@@ -5,6 +5,7 @@ fallback order (alpha, --masks, automatic) and the mask report; the shared casua
 from __future__ import annotations
 
 import logging
+import os
 from pathlib import Path
 
 import numpy as np
@@ -139,9 +140,34 @@ def test_bad_automatic_masks_are_reported(tmp_path, caplog, monkeypatch):
 
 
 def test_rembg_is_used_only_when_present(tmp_path, monkeypatch):
-    monkeypatch.setenv("U2NET_HOME", str(tmp_path / "no_models"))
-    img, _ = synthetic_photo(h=40, w=50)
-    assert M.rembg_mask(img) is None  # no model file on disk: never downloads
+    import importlib.machinery
+    import sys
+    import types
+
+    monkeypatch.setenv("U2NET_HOME", str(tmp_path / "u2net"))
+    img, truth = synthetic_photo(h=40, w=50)
+    assert M.rembg_mask(img) is None  # no model file on disk (or no rembg): never downloads
+
+    # a stand-in rembg with its model file on disk is preferred over GrabCut
+    from PIL import Image
+
+    calls = []
+    fake = types.ModuleType("rembg")
+    fake.__spec__ = importlib.machinery.ModuleSpec("rembg", None)
+    fake.new_session = lambda name: calls.append(name) or name
+    fake.remove = lambda im, session, only_mask: Image.fromarray(truth.astype(np.uint8) * 255)
+    monkeypatch.setitem(sys.modules, "rembg", fake)
+    M._rembg_session.cache_clear()
+    assert M.rembg_mask(img) is None  # rembg importable, but still no model file
+    (tmp_path / "u2net").mkdir()
+    (tmp_path / "u2net" / "u2net.onnx").write_bytes(b"")
+    m = M.rembg_mask(img)
+    assert calls == ["u2net"] and np.array_equal(m > 0.5, truth)
+    d = tmp_path / "p"
+    d.mkdir()
+    save_jpg(d / "a.jpg", img)
+    assert load_photos(d).mask_sources == ["rembg"]
+    M._rembg_session.cache_clear()
 
 
 def test_alpha_and_mask_files_win_over_auto(tmp_path, monkeypatch):
@@ -197,24 +223,28 @@ def _load_reduced(path, size=640):
         return np.asarray(im, np.float32) / 255.0
 
 
+def _shared_mask(path):
+    m = M.auto_mask(_load_reduced(path))
+    return float((m > 0.5).mean()), M.mask_problems(m)
+
+
 @pytest.mark.skipif(not SHARED.is_dir(), reason="shared casual photos not present")
 def test_shared_photos_get_plausible_masks():
     """Every casual photo gets a non-empty mask; >= 80 % do not touch most of the border.
-    (auto_mask works at 512 px anyway, so the photos are decoded reduced, for speed.)"""
-    sets = sorted(p for p in SHARED.iterdir() if p.is_dir())
-    assert sets
-    n = n_ok = 0
-    for s in sets:
-        fracs, flagged = [], []
-        for f in sorted(s.glob("*.jpg")):
-            m = M.auto_mask(_load_reduced(f))
-            fracs.append(float((m > 0.5).mean()))
-            probs = M.mask_problems(m)
+    (auto_mask works at 512 px anyway, so the photos are decoded reduced, for speed; OpenCV
+    releases the GIL, so a thread per core shares the ~1 s a photo.)"""
+    from concurrent.futures import ThreadPoolExecutor
+
+    files = sorted(SHARED.glob("*/*.jpg"))
+    assert files
+    with ThreadPoolExecutor(max_workers=max(1, min(4, os.cpu_count() or 1))) as pool:
+        results = dict(zip(files, pool.map(_shared_mask, files), strict=True))
+    n_ok = 0
+    for s in sorted({f.parent for f in files}):
+        mine = [(f, *results[f]) for f in files if f.parent == s]
+        flagged = [f.name for f, _, probs in mine if any("border" in p for p in probs)]
+        print(f"{s.name}: foreground " + " ".join(f"{x:.2f}" for _, x, _ in mine), flagged or "")
+        for f, _, probs in mine:
             assert "mask is empty" not in probs, f
-            n += 1
-            if any("border" in p for p in probs):
-                flagged.append(f.name)
-            else:
-                n_ok += 1
-        print(f"{s.name}: foreground " + " ".join(f"{x:.2f}" for x in fracs), flagged or "")
-    assert n_ok >= 0.8 * n, (n_ok, n)
+        n_ok += len(mine) - len(flagged)
+    assert n_ok >= 0.8 * len(files), (n_ok, len(files))

@@ -6,8 +6,9 @@ they have no alpha channel and no ``--masks DIR``, the foreground is found here,
 * :func:`rembg_mask` when the optional ``rembg`` package *and* one of its model files are
   already on disk (``$U2NET_HOME`` or ``~/.u2net/*.onnx``); nothing is ever downloaded.
 * :func:`auto_mask` otherwise: GrabCut seeded with a definite-background border band and a
-  probable-foreground centre, morphological clean-up, the largest connected component with its
-  holes filled, upsampled and feathered by about a pixel.
+  probable-foreground centre, morphological clean-up, one connected component (the largest,
+  weighted towards the centre) with its holes filled, re-cut along its edge, upsampled and
+  feathered by about a pixel.
 
 :func:`mask_problems` flags masks that look wrong (empty, tiny, touching most of the border,
 covering almost everything) and :func:`write_mask_report` writes the masks and a contact sheet
@@ -15,8 +16,23 @@ so a user can check them before a long run.
 
 OpenCV (``cv2``) is imported inside the functions: ``import mitexture`` stays fast.
 
-Tuning (the shared DreamBooth photo sets: backpack, bear_plushie, berry_bowl, colorful_sneaker,
-teapot, 27 photos): see :data:`SEEDINGS` and the notes in ``tests/test_masks.py``.
+Tuning, on the 27 shared casual photos (DreamBooth sets backpack, bear_plushie, berry_bowl,
+colorful_sneaker, teapot; judged by eye on overlay sheets, no ground truth):
+
+* Seeding: a 2 % definite-background frame and a probable-foreground box x 0.25-0.75,
+  y 0.2-0.85 (objects sit a little low). A smaller box (0.35-0.65) lost half of the shaded
+  backpack and the bear's ice pack; a wide one (0.1-0.9) pulled in hair, a bench, a brick wall
+  and the teapots' tables. Both stay as fallbacks for a tiny/empty/border-filling mask.
+* One component, the largest weighted towards the centre (:func:`_clean`): the plain largest
+  picked a strip of lawn between bench slats (colorful_sneaker/03) and a lit table edge
+  (teapot/03) over the object.
+* 384 px for the seeded cut, refined along its edge at 512 px: 256 px lost the shaded lower
+  half of backpack/03, a full cut at 512 px cost 1-8 s a photo.
+* Known misses: a white bowl on white cloth (berry_bowl: the cut follows the bowl's grid lines,
+  half the bowl is lost; 03, cut by the frame, keeps only the berries), and supports of similar
+  colour join the object (teapot stands and plates, the brick wall behind bear_plushie/04, the
+  person's back and jeans under the worn backpack). :func:`mask_problems` does not catch these:
+  check ``photos_masked.png`` and pass corrected masks with ``--masks``.
 """
 
 from __future__ import annotations
@@ -45,10 +61,12 @@ __all__ = [
 
 WORK_SIZE = 512
 """The mask's edge is cut with the longest side at this many pixels (the seeded GrabCut runs
-at half of it); the full-size mask is upsampled from there."""
+at :data:`COARSE` of it); the full-size mask is upsampled from there."""
 
-COARSE = 0.5
-"""The seeded GrabCut runs at this fraction of ``work_size`` (its max-flow dominates the cost)."""
+COARSE = 0.75
+"""The seeded GrabCut runs at this fraction of ``work_size`` (384 px): its max-flow dominates
+the cost (a full GrabCut at 512 px took 1-8 s a photo, at 384 px 0.6-2.8 s). At 256 px the
+cut was cheaper still but lost the shaded half of the forest backpack (backpack/03)."""
 
 TINY_FRACTION = 0.02
 BORDER_FRACTION = 0.5
@@ -77,7 +95,7 @@ SEEDINGS: tuple[Seeding, ...] = (
     Seeding(band=0.02, centre=(0.35, 0.35, 0.65, 0.7)),
     # a wide box for objects that fill the frame
     Seeding(band=0.02, centre=(0.1, 0.08, 0.9, 0.95)),
-)
+)  # tuned on the shared photos: see the module docstring
 """Tried in order; the first mask without :func:`mask_problems` wins, else the one with the
 fewest (ties: the earlier seeding)."""
 
@@ -216,8 +234,8 @@ def _refine(work_bgr: np.ndarray, coarse: np.ndarray, iterations: int = 2) -> np
     """Re-cut at the working size in a narrow band around the coarse edge (bool mask).
 
     Inside the eroded coarse mask is definite foreground, outside the dilated one definite
-    background, so the max-flow only works along the edge: 512 px edges for about the cost
-    of the 256 px cut (full GrabCut at 512 px took 1-8 s a photo, mostly max-flow).
+    background, so the max-flow only works along the edge: ``work_size`` edges for a
+    fraction of the cost of a full cut at that size.
     """
     import cv2
 
@@ -271,7 +289,7 @@ def auto_mask(
 ) -> np.ndarray:
     """Foreground mask of a casual photo: (H, W, 3) sRGB float in [0, 1] -> (H, W) float32.
 
-    GrabCut at half of ``work_size`` on the longest side, seeded by each of ``seedings`` in
+    GrabCut at :data:`COARSE` x ``work_size`` on the longest side, seeded by each of ``seedings`` in
     turn until one gives a mask without :func:`mask_problems` (else the one with the fewest),
     cleaned up (open/close, one component - the largest, weighted towards the centre - with
     its holes filled), re-cut along its edge at ``work_size``, then upsampled to the full size

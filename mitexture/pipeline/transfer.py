@@ -217,11 +217,36 @@ class Distiller:
         self.curve.append({k: rec[k] for k in ("step", "t", "grad_norm", "loss_phi")})
         return rec
 
+    def init_albedo(self, rgb_linear) -> None:
+        """Start a bitmap texture's albedo at one colour (its coarsest level holds it)."""
+        import torch
+
+        if not hasattr(self.texture, "pyramid"):
+            return  # the hash-grid field starts at texture.init_albedo
+        with torch.no_grad():
+            level = self.texture.pyramid[-1]
+            level[:3] = torch.as_tensor(np.asarray(rgb_linear, np.float32), device=level.device)[
+                :, None, None
+            ]
+        if self.ema is not None:  # the average starts from the same point
+            self.ema.shadow = [p.detach().clone() for p in self.texture.parameters()]
+
     def final_texture(self):
         """The texture that becomes the result (the averaged parameters with optim.ema)."""
         if self.ema is not None:
             self.ema.copy_to(self.texture)
         return self.texture
+
+
+def mean_photo_colour(photos) -> np.ndarray:
+    """Linear RGB of the photos' mean foreground colour (each photo weighted equally)."""
+    from ..assets.images import srgb_to_linear
+
+    means = []
+    for img, m in zip(photos.images, photos.masks, strict=True):
+        w = (m > 0.5).astype(np.float64)
+        means.append((img * w[..., None]).reshape(-1, 3).sum(0) / max(w.sum(), 1.0))
+    return srgb_to_linear(np.clip(np.mean(means, 0), 0, 1)).astype(np.float32)
 
 
 def load_models(cfg: TransferConfig, *, controlnet: bool = True):
@@ -322,6 +347,10 @@ def run_transfer(
         ckpt_dir.mkdir(parents=True, exist_ok=True)
         save_config(cfg, ckpt_dir / "config.yaml")
         R.save_mesh(ckpt_dir / "mesh.npz", mesh)
+        # the masks as used, for the user to check (automatic ones above all)
+        from ..assets.masks import write_mask_report
+
+        write_mask_report(out / "inputs", photos)
         if envmap_path is None:
             envmap_path = ckpt_dir / "envmap.exr"
             save_envmap_exr(envmap_path, envmap)
@@ -352,6 +381,8 @@ def run_transfer(
         )
         prompt = cfg.guidance.prompt or psi.prompt
         dist = Distiller(cfg, renderer, mesh, models, psi.unet, prompt)
+        if cfg.texture.init_from_photos:
+            dist.init_albedo(mean_photo_colour(photos))
         if resume:
             dist.load_state_dict(torch.load(ckpt_dir / "state.pt", weights_only=False))
 
