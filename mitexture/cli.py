@@ -131,9 +131,11 @@ def build_parser() -> argparse.ArgumentParser:
         help="re-sample (bitmap) or re-bake (hash-grid field) the maps at this resolution",
     )
 
-    p = sub.add_parser("demo", help="generate a sample (mesh, textures, sky, views) and fit it")
+    p = sub.add_parser(
+        "demo", help="generate a sample (photos, a mesh, a sky), transfer it, write a report"
+    )
     p.add_argument("--out", default="demo_out", help="output folder (default: demo_out)")
-    p.add_argument("--steps", type=int, help="optimisation steps")
+    p.add_argument("--steps", type=int, help="distillation steps")
     p.add_argument("--overwrite", action="store_true", help="replace an existing demo result")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     return parser

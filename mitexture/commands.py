@@ -192,35 +192,50 @@ def cmd_export(args) -> int:
     return 0
 
 
-# the demo's sample is small (128 px views, 512 textures): a fit of about a minute
-DEMO_FIT = {"texture": {"res": 512, "levels": 4}, "optim": {"steps": 400, "batch": 1}}
-
-
 def cmd_demo(args) -> int:
-    from .config import FitConfig, load_config
-    from .demo import write_sample
-    from .pipeline.fit import run_fit
-    from .pipeline.relight import relight
-    from .pipeline.result import prepare_out
+    """Generate a sample (photos of a textured vase, a pebble to texture, a sky), transfer
+    it with the defaults (the tiny backend), relight it and write ``OUT/report.html``."""
+    import time
 
+    from .config import load_transfer_config
+    from .demo import write_transfer_sample
+    from .pipeline.relight import relight
+    from .pipeline.report import write_report
+    from .pipeline.result import prepare_out
+    from .pipeline.transfer import run_transfer
+
+    t0 = time.perf_counter()
     out = Path(args.out)
-    previous_demo = out.is_dir() and {p.name for p in out.iterdir()} <= {"inputs", "result"}
+    previous_demo = out.is_dir() and {p.name for p in out.iterdir()} <= {
+        "inputs",
+        "result",
+        "report.html",
+    }
     # running the demo again replaces its own earlier output; anything else needs --overwrite
     prepare_out(out, resume=False, overwrite=args.overwrite or previous_demo)
     _positive_flag("--steps", args.steps)
-    print("generating the sample (procedural mesh, PBR texture, HDR sky, calibrated views)...")
-    sample = write_sample(out / "inputs")
+    print("generating the sample (photos of a textured vase, a pebble mesh, an HDR sky)...")
+    sample = write_transfer_sample(out / "inputs")
     overrides = [f"optim.steps={args.steps}"] if args.steps else []
-    cfg = load_config(FitConfig, None, overrides, base=DEMO_FIT)
+    cfg = load_transfer_config(None, overrides)
     res = out / "result"
-    metrics = run_fit(
-        sample["views"], sample["mesh"], sample["envmap"], res, cfg, progress=not args.quiet
+    metrics = run_transfer(
+        sample["photos"], sample["mesh"], sample["envmap"], res, cfg, progress=not args.quiet
     )
-    relit = relight(
-        res, [sample["envmap"]], rotation_deg=120.0, res=256, spp=32, progress=not args.quiet
-    )
-    print(
-        f"demo done: {res} (train PSNR {metrics['train_psnr_db']:.2f} dB); "
-        f"relit under a rotated sky: {relit}"
-    )
+    relit = relight(res, [sample["relight_envmap"]], res=256, spp=32, progress=not args.quiet)
+    scores = None
+    try:
+        from .evaluate.appearance import evaluate_result
+
+        scores = evaluate_result(res, sample["photos"], res=192, spp=16)
+    except Exception as exc:  # the report is still useful without the metric
+        print(f"(appearance metric skipped: {exc})")
+    report = write_report(out, res, sample["photos"], relit, metrics, scores)
+    msg = f"demo done in {time.perf_counter() - t0:.0f} s: {report}"
+    if scores:
+        msg += (
+            f" (appearance vs mean colour: colour {scores['colour_ratio']:.2f}, "
+            f"patch {scores['patch_ratio']:.2f})"
+        )
+    print(msg)
     return 0

@@ -416,3 +416,62 @@ def write_sample(
         "ground_truth": ground_truth,
         "maps": maps,
     }
+
+
+# --------------------------------------------------------------------------- transfer demo
+def target_mesh(subdivisions: int = 4) -> trimesh.Trimesh:
+    """The transfer demo's target: a lumpy pebble (an icosphere squashed and bumped by a few
+    low-frequency waves), about unit size, Y-up, without UVs (load_mesh unwraps it)."""
+    import trimesh
+
+    tm = trimesh.creation.icosphere(subdivisions=subdivisions, radius=0.5)
+    v = np.asarray(tm.vertices, np.float64)
+    d = v / np.linalg.norm(v, axis=1, keepdims=True)
+    bump = (
+        1.0
+        + 0.08 * np.sin(3 * d[:, 0] + 1.0) * np.cos(2 * d[:, 1])
+        + 0.05 * np.sin(4 * d[:, 2] + 2 * d[:, 1])
+    )
+    v = d * 0.5 * bump[:, None] * np.array([1.0, 0.72, 0.85])
+    return trimesh.Trimesh(vertices=v, faces=np.asarray(tm.faces), process=False)
+
+
+def write_transfer_sample(
+    folder: Path,
+    *,
+    n_photos: int = 5,
+    res: int = 256,
+    texture_res: int = 512,
+    spp: int = 64,
+    sky_width: int = 256,
+    seed: int = 0,
+) -> dict[str, Any]:
+    """The transfer demo's inputs in ``folder``: ``photos/`` (``n_photos`` RGBA renders of
+    the procedurally textured vase under the sky), ``target.obj`` (the pebble, a different
+    shape, no UVs), ``envmap.exr`` (the procedural sky) and ``studio.exr`` (a second envmap
+    for relighting). Returns their paths."""
+    from .assets.envmap import save_envmap_exr, studio_envmap
+    from .pipeline.synthetic import write_fit_case
+
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    src = to_meshdata(procedural_mesh())
+    sky = procedural_sky(sky_width)
+    env_path = folder / "envmap.exr"
+    save_envmap_exr(env_path, sky)
+    studio_path = folder / "studio.exr"
+    save_envmap_exr(studio_path, studio_envmap(sky_width))
+    photos = write_fit_case(
+        folder / "photos",
+        src,
+        procedural_maps(texture_res),
+        sky,
+        n_views=n_photos,
+        res=res,
+        spp=spp,
+        seed=seed,
+        fmt="png",
+    )
+    target = folder / "target.obj"
+    target_mesh().export(target)
+    return {"photos": photos, "mesh": target, "envmap": env_path, "relight_envmap": studio_path}

@@ -171,3 +171,48 @@ def test_contact_sheet_grid(small_sample):
     imgs = np.zeros((5, 8, 8, 4), np.float32)  # transparent -> white
     grid = demo.contact_sheet(imgs, cols=5, pad=0)
     assert grid.shape == (8, 40, 3) and np.all(grid == 255)
+
+
+def test_transfer_demo_sample_and_report(tmp_path, monkeypatch):
+    """The demo's pieces at a small size: the sample, a transfer with the tiny backend, a
+    relight, the offline report (every image it references exists)."""
+    import re
+
+    from mitexture.config import load_transfer_config
+    from mitexture.pipeline.relight import relight
+    from mitexture.pipeline.report import write_report
+    from mitexture.pipeline.transfer import run_transfer
+
+    monkeypatch.setenv("MITEXTURE_CACHE", str(tmp_path / "cache"))
+    sample = demo.write_transfer_sample(
+        tmp_path / "inputs", n_photos=3, res=64, texture_res=64, spp=8, sky_width=32
+    )
+    assert len(list(sample["photos"].glob("*.png"))) == 3
+    cfg = load_transfer_config(
+        None,
+        [
+            "optim.steps=3",
+            "render.res=48",
+            "texture.res=32",
+            "texture.levels=2",
+            "tiny.size=16",
+            "tiny.channels=[8, 16]",
+            "tiny.steps=4",
+            "tiny.photo_res=40",
+            "render.views_res=48",
+            "render.views_spp=4",
+        ],
+    )
+    res = tmp_path / "result"
+    metrics = run_transfer(
+        sample["photos"], sample["mesh"], sample["envmap"], res, cfg, progress=False
+    )
+    assert (res / "inputs" / "photos_masked.png").is_file()
+    relit = relight(res, [sample["relight_envmap"]], res=32, spp=4, progress=False)
+    report = write_report(tmp_path, res, sample["photos"], relit, metrics, None)
+    page = report.read_text()
+    srcs = re.findall(r'src="([^"]+)"', page)
+    assert len(srcs) >= 3 + 4 + 1
+    for s in srcs:
+        assert (tmp_path / s).is_file(), s
+    assert "<svg" in page and "Timings" in page
