@@ -124,3 +124,45 @@ def test_tiny_config_errors(capsys, tmp_path):
 def test_load_photos_helper_shapes(tmp_path):
     ph = load_photos(write_photos(tmp_path / "p", n=2))
     assert len(ph) == 2 and ph.images[0].shape[2] == 3
+
+
+def test_tiny_transfer_resumes_exactly(tmp_path, monkeypatch):
+    """A killed tiny-backend run resumes to the uninterrupted result (eps_phi's copy and its
+    optimiser are part of the checkpoint)."""
+    from mitexture.demo import procedural_mesh, save_obj
+    from mitexture.pipeline import transfer as T
+
+    monkeypatch.setenv("MITEXTURE_CACHE", str(tmp_path / "cache"))
+    photos = write_photos(tmp_path / "photos", size=(72, 80))
+    mesh = save_obj(tmp_path / "vase.obj", procedural_mesh())
+
+    def args(out, *extra):
+        a = [
+            "transfer", "--images", photos, "--mesh", mesh, "--out", out,
+            "--steps", "4", "--res", "48", "--texture-res", "32", "--quiet",
+            "--set", "tiny.size=16", "--set", "tiny.channels=[8, 16]", "--set", "tiny.steps=3",
+            "--set", "tiny.photo_res=40", "--set", "texture.levels=2",
+            "--set", "render.views_res=32", "--set", "render.views_spp=2",
+            "--set", "optim.checkpoint_every=2", *extra,
+        ]  # fmt: skip
+        return [str(x) for x in a]
+
+    assert main(args(tmp_path / "full")) == 0
+    orig = T.Distiller.run_step
+
+    def dying(self):
+        if self.step == 3:
+            raise KeyboardInterrupt
+        return orig(self)
+
+    monkeypatch.setattr(T.Distiller, "run_step", dying)
+    assert main(args(tmp_path / "cut")) == 130
+    monkeypatch.setattr(T.Distiller, "run_step", orig)
+    assert main(args(tmp_path / "cut", "--resume")) == 0
+    a = torch.load(tmp_path / "full" / "checkpoints" / "state.pt", weights_only=False)
+    b = torch.load(tmp_path / "cut" / "checkpoints" / "state.pt", weights_only=False)
+    for k in a["texture"]:
+        diff = float((a["texture"][k] - b["texture"][k]).abs().max())
+        assert diff < 1e-3, k  # up to the summation order of Dr.Jit's gradient scatter
+    for k in a["guidance"]["phi"]:
+        torch.testing.assert_close(a["guidance"]["phi"][k], b["guidance"]["phi"][k])
