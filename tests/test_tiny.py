@@ -164,5 +164,7 @@ def test_tiny_transfer_resumes_exactly(tmp_path, monkeypatch):
     for k in a["texture"]:
         diff = float((a["texture"][k] - b["texture"][k]).abs().max())
         assert diff < 1e-3, k  # up to the summation order of Dr.Jit's gradient scatter
-    for k in a["guidance"]["phi"]:
-        torch.testing.assert_close(a["guidance"]["phi"][k], b["guidance"]["phi"][k])
+    for k in a["guidance"]["phi"]:  # the renders it trains on carry the same tiny noise
+        torch.testing.assert_close(
+            a["guidance"]["phi"][k], b["guidance"]["phi"][k], rtol=1e-2, atol=1e-4
+        )
