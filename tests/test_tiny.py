@@ -109,7 +109,7 @@ def test_transfer_without_a_model_uses_the_tiny_backend(tmp_path, monkeypatch, c
     )
 
 
-def test_tiny_config_errors(capsys, tmp_path):
+def test_tiny_config_errors():
     from mitexture.config import load_transfer_config
     from mitexture.errors import MitextureError
 

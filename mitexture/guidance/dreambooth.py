@@ -274,7 +274,9 @@ def load_personalized(models, path: Path):
     with quiet_libraries():  # diffusers warns on any dtype cast after loading
         unet.to(models.device, models.dtype).eval().requires_grad_(False)
     if getattr(models, "channels_last", False):
-        unet.to(memory_format=__import__("torch").channels_last)
+        import torch
+
+        unet.to(memory_format=torch.channels_last)
     return unet
 
 

@@ -158,6 +158,25 @@ def make_texture(cfg: FitConfig, device: str = "cpu", mesh=None):
     )
 
 
+def make_renderer(mesh, envmap, cfg):
+    """The Renderer a run's ``render``, ``texture`` and ``envmap`` sections describe (fit
+    and transfer alike)."""
+    from ..render.bridge import Renderer
+
+    rc = cfg.render
+    return Renderer(
+        mesh,
+        envmap,
+        texture_res=cfg.texture.res,
+        envmap_scale=cfg.envmap.scale,
+        envmap_rotation_deg=cfg.envmap.rotation_deg,
+        max_depth=rc.max_depth,
+        variant=rc.variant,
+        threads=rc.threads,
+        rfilter=rc.rfilter,
+    )
+
+
 def make_optimizer(texture, cfg: FitConfig):
     """Adam over the texture parameters; the fused kernel is ~5x faster on big maps.
 
@@ -341,7 +360,6 @@ def run_fit(
     from ..assets.mesh import load_mesh
     from ..assets.views import load_views
     from ..config import load_config
-    from ..render.bridge import Renderer
     from ..render.camera import Camera
 
     t_start = time.perf_counter()
@@ -374,17 +392,7 @@ def run_fit(
                 "envmap": str(Path(envmap_path).resolve()),
             },
         )
-        renderer = Renderer(
-            mesh,
-            envmap,
-            texture_res=cfg.texture.res,
-            envmap_scale=cfg.envmap.scale,
-            envmap_rotation_deg=cfg.envmap.rotation_deg,
-            max_depth=cfg.render.max_depth,
-            variant=cfg.render.variant,
-            threads=cfg.render.threads,
-            rfilter=cfg.render.rfilter,
-        )
+        renderer = make_renderer(mesh, envmap, cfg)
         targets = resample_targets(premultiplied_targets(views.images), cfg.render.res)
         h, w = targets.shape[1:3]
         cameras = [Camera(m, views.fov_x_deg, w, h) for m in views.to_world]

@@ -321,8 +321,7 @@ def run_transfer(
     from ..assets.mesh import load_mesh
     from ..assets.photos import load_photos
     from ..config import load_config
-    from ..render.bridge import Renderer
-    from .fit import finalize_result
+    from .fit import finalize_result, make_renderer
 
     t_start = time.perf_counter()
     out = Path(out)
@@ -367,18 +366,7 @@ def run_transfer(
         t0 = time.perf_counter()
         psi, models = personalize_stage(cfg, photos, models, progress=progress)
         t_personalize = time.perf_counter() - t0
-        rc = cfg.render
-        renderer = Renderer(
-            mesh,
-            envmap,
-            texture_res=cfg.texture.res,
-            envmap_scale=cfg.envmap.scale,
-            envmap_rotation_deg=cfg.envmap.rotation_deg,
-            max_depth=rc.max_depth,
-            variant=rc.variant,
-            threads=rc.threads,
-            rfilter=rc.rfilter,
-        )
+        renderer = make_renderer(mesh, envmap, cfg)
         prompt = cfg.guidance.prompt or psi.prompt
         dist = Distiller(cfg, renderer, mesh, models, psi.unet, prompt)
         if cfg.texture.init_from_photos:
