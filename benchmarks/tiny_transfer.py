@@ -8,7 +8,7 @@ texture (< 1 is better), next to the naive block-copy baseline. Writes a markdow
 contact sheet (photo, then the 4 standard views, per row).
 
     .venv/bin/python benchmarks/tiny_transfer.py [--sets a,b] [--meshes teddy,spot]
-        [--work DIR] [--set key=value ...]
+        [--work DIR] [--config configs/tiny_sds.yaml] [--set key=value ...]
 """
 
 from __future__ import annotations
@@ -34,6 +34,7 @@ def main() -> int:
     ap.add_argument("--sets", default="", help="photo sets (default: all)")
     ap.add_argument("--meshes", default="teddy,spot")
     ap.add_argument("--work", default="/tmp/mitexture_tiny_bench")
+    ap.add_argument("--config", default=None, help="a preset, e.g. configs/tiny_sds.yaml")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     args = ap.parse_args()
 
@@ -58,7 +59,7 @@ def main() -> int:
     for s in sets:
         for m in meshes:
             out = work / f"{s}__{m}"
-            cfg = load_transfer_config(None, list(args.set))
+            cfg = load_transfer_config(args.config, list(args.set))
             t0 = time.perf_counter()
             metrics = run_transfer(
                 root / s, MESHES[m], None, out, cfg, overwrite=True, progress=False

@@ -132,6 +132,52 @@ def build_parser() -> argparse.ArgumentParser:
     )
 
     p = sub.add_parser(
+        "evaluate",
+        help="score a result against its photos: appearance SWD, CLIP similarity, relighting",
+    )
+    p.add_argument("result", help="result folder (from transfer, fit or a sweep)")
+    p.add_argument("--images", required=True, help="folder of the photos to compare with")
+    p.add_argument("--masks", help="folder of foreground masks named like the photos")
+    p.add_argument(
+        "--envmap",
+        action="append",
+        default=[],
+        help="also render and score under this envmap (repeatable): relighting evaluation",
+    )
+    p.add_argument(
+        "--clip",
+        default=None,
+        help="CLIP model, hub id or folder (default: openai/clip-vit-base-patch32 when its "
+        "weights are on disk); none to skip",
+    )
+    p.add_argument("--out", help="JSON file for the scores (default RESULT/evaluation.json)")
+    p.add_argument("--res", type=int, default=256, help="render size of the standard views")
+    p.add_argument("--spp", type=int, default=64, help="samples per pixel of the standard views")
+
+    p = sub.add_parser(
+        "sweep",
+        help="run a grid of transfers (photo sets x meshes x envmaps x presets x seeds)",
+        description="Run every combination of a GRID.yaml as its own transfer, evaluate it, "
+        "and collect results.csv, results.md and a contact sheet. Runs are Ray tasks (a local "
+        "cluster unless --address is given) or processes of a local pool.",
+    )
+    p.add_argument("grid", help="GRID.yaml (see configs/sweeps/)")
+    p.add_argument(
+        "--executor",
+        choices=["local", "ray"],
+        default="ray",
+        help="ray (default): one Ray task per run; local: a process pool",
+    )
+    p.add_argument("--address", help="address of an existing Ray cluster (e.g. ray://host:10001)")
+    p.add_argument("--workers", type=int, help="runs at once (default: cpus / cpus per run)")
+    p.add_argument("--out", help="sweep folder (default: the grid's out:, else sweep_out)")
+    p.add_argument(
+        "--resume", action="store_true", help="skip finished runs, continue killed ones"
+    )
+    p.add_argument("--dry-run", action="store_true", help="list the runs and exit")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+
+    p = sub.add_parser(
         "demo", help="generate a sample (photos, a mesh, a sky), transfer it, write a report"
     )
     p.add_argument("--out", default="demo_out", help="output folder (default: demo_out)")

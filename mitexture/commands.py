@@ -192,6 +192,21 @@ def cmd_export(args) -> int:
     return 0
 
 
+def cmd_evaluate(args) -> int:
+    from .evaluate.command import run_evaluate
+
+    _positive_flag("--res", args.res)
+    _positive_flag("--spp", args.spp)
+    return run_evaluate(args)
+
+
+def cmd_sweep(args) -> int:
+    from .sweep.command import run_sweep
+
+    _positive_flag("--workers", args.workers)
+    return run_sweep(args)
+
+
 def cmd_demo(args) -> int:
     """Generate a sample (photos of a textured vase, a pebble to texture, a sky), transfer
     it with the defaults (the tiny backend), relight it and write ``OUT/report.html``."""

@@ -657,16 +657,23 @@ def apply_override(data: dict, path: list[str], value: Any, cls: type) -> None:
 
 def load_config(
     cls: type[T],
-    yaml_path: str | Path | None = None,
+    yaml_path: str | Path | list | tuple | None = None,
     overrides: list[str] | None = None,
     base: dict | None = None,
 ) -> T:
-    """Defaults <- ``base`` dict <- YAML file <- ``key=value`` overrides, then validated."""
+    """Defaults <- ``base`` dict <- YAML file(s) <- ``key=value`` overrides, then validated."""
     import yaml
 
     data = to_dict(cls())
     _merge(data, base or {})
-    if yaml_path is not None:
+    # several presets apply in order, later ones winning (a sweep's base preset, then its
+    # ablation preset)
+    paths = (
+        []
+        if yaml_path is None
+        else (list(yaml_path) if isinstance(yaml_path, (list, tuple)) else [yaml_path])
+    )
+    for yaml_path in paths:
         p = Path(yaml_path)
         if not p.is_file():
             raise MitextureError(f"config file not found: {p}")
@@ -709,9 +716,9 @@ backend is tiny; any of it can still be set by a preset or --set."""
 
 
 def load_transfer_config(
-    yaml_path: str | Path | None = None, overrides: list[str] | None = None
+    yaml_path: str | Path | list | tuple | None = None, overrides: list[str] | None = None
 ) -> TransferConfig:
-    """TransferConfig from a preset and overrides, on top of the defaults of the backend they
+    """TransferConfig from a preset (or several, applied in order) and overrides, on top of the defaults of the backend they
     select (:data:`TINY_TRANSFER_DEFAULTS` under the tiny backend)."""
     first = load_config(TransferConfig, yaml_path, overrides)
     if first.model.resolved_backend != "tiny":

@@ -1,9 +1,12 @@
-"""Offline evaluation of results (no learned weights).
+"""Evaluation of results.
 
 ``appearance`` scores how well a textured mesh's renders match the object's photos: sliced
 Wasserstein distances between their foreground colours and between their 7x7 patches, each
-reported as a ratio to a flat mean-colour texture on the same mesh. Importing this package is
-cheap; torch and mitsuba load only when something is rendered.
+reported as a ratio to a flat mean-colour texture on the same mesh (offline, no learned
+weights). ``clip`` is the paper's CLIP image-feature similarity (when CLIP weights exist);
+``suite.evaluate_run`` runs both, under the run's envmap and any relighting envmaps, for
+``mitexture evaluate`` and the sweep. Importing this package is cheap; torch, transformers
+and mitsuba load only when something is rendered or embedded.
 """
 
 from __future__ import annotations

@@ -369,18 +369,26 @@ def block_copy_maps(photos, res, block: int = 32, seed: int = 0) -> dict[str, np
 
 
 # --------------------------------------------------------------------------- rendering
-def _make_renderer(mesh, maps, envmap, envmap_scale, envmap_rotation_deg, max_depth, variant):
+def _make_renderer(
+    mesh, texture_res, envmap, envmap_scale, envmap_rotation_deg, max_depth, variant
+):
     from ..render.bridge import Renderer
 
     return Renderer(
         mesh,
         np.asarray(envmap, np.float32),
-        texture_res=tuple(np.asarray(maps["albedo"]).shape[:2]),
+        texture_res=tuple(int(s) for s in texture_res),
         envmap_scale=envmap_scale,
         envmap_rotation_deg=envmap_rotation_deg,
         max_depth=max_depth,
         variant=variant,
     )
+
+
+def _texture_res(maps: dict) -> tuple[int, int]:
+    if "albedo" not in maps:
+        raise MitextureError("texture maps lack albedo")
+    return tuple(np.asarray(maps["albedo"]).shape[:2])
 
 
 def _render_views(renderer, mesh: MeshData, maps: dict, res: int, spp: int) -> list[Pair]:
@@ -421,13 +429,109 @@ def render_standard_views(
     under ``envmap``: [(image sRGB over white (res, res, 3), mask (res, res))] in the order
     left_front, right_front, left_back, right_back. Raises MitextureError when a view shows
     no foreground."""
-    r = _make_renderer(mesh, maps, envmap, envmap_scale, envmap_rotation_deg, max_depth, variant)
+    r = _make_renderer(
+        mesh, _texture_res(maps), envmap, envmap_scale, envmap_rotation_deg, max_depth, variant
+    )
     return _render_views(r, mesh, maps, res, spp)
 
 
 # --------------------------------------------------------------------------- the metric
 def _ratio(value: float, base: float) -> float:
     return value / base if base > 0 else float("nan")  # a zero baseline: flat-colour photos
+
+
+class AppearanceScorer:
+    """The appearance metric of maps on one mesh against one photo set, under one envmap at a
+    time (``set_envmap`` swaps it).
+
+    The photos' features (crops, patches and their sorted projections) and the renderer are
+    built once, so scoring a result under several envmaps, or several results on the same
+    mesh, pays for them once. ``render`` gives the standard views that ``score`` accepts,
+    so other metrics (CLIP) can use the very renders the appearance metric scored.
+    """
+
+    def __init__(
+        self,
+        mesh: MeshData,
+        photos,
+        envmap: np.ndarray,
+        *,
+        texture_res: int | tuple[int, int],
+        envmap_scale: float = 1.0,
+        envmap_rotation_deg: float = 0.0,
+        max_depth: int = 2,
+        variant: str = "llvm_ad_rgb",
+        n_proj: int = 256,
+        seed: int = 0,
+    ):
+        self.mesh = mesh
+        self.pairs = _pairs(photos)
+        self.n_proj, self.seed = int(n_proj), int(seed)
+        self._photo_feats = _features(self.pairs, what="photos")
+        self.renderer = _make_renderer(
+            mesh,
+            _resolution(texture_res),
+            envmap,
+            envmap_scale,
+            envmap_rotation_deg,
+            max_depth,
+            variant,
+        )
+
+    def set_envmap(
+        self, envmap: np.ndarray, *, scale: float = 1.0, rotation_deg: float = 0.0
+    ) -> None:
+        """Light every later render with ``envmap`` (H, W, 3 linear), ``scale`` and a
+        rotation about +Y, without rebuilding the scene."""
+        self.renderer.set_envmap(np.asarray(envmap, np.float32), scale, rotation_deg)
+
+    def render(self, maps: dict, *, res: int = 256, spp: int = 64) -> list[Pair]:
+        """The 4 standard views of ``maps`` under the current envmap (as
+        ``render_standard_views`` gives them)."""
+        return _render_views(self.renderer, self.mesh, maps, res, spp)
+
+    def _score_views(self, views: Sequence[Pair]) -> tuple[float, float]:
+        return _swd(self._photo_feats, _features(views, what="renders"), self.n_proj, self.seed)
+
+    def score(
+        self,
+        maps: dict,
+        *,
+        res: int = 256,
+        spp: int = 64,
+        views: Sequence[Pair] | None = None,
+        baselines: bool = True,
+    ) -> dict:
+        """The scores of ``maps`` (keys as ``evaluate_appearance`` returns them).
+
+        ``views``: the standard views of ``maps`` already rendered by ``render`` at ``res``
+        and ``spp`` under the current envmap; rendered here when None. The baselines are
+        always rendered here, at the maps' resolution, with the same seeds and projections.
+        """
+        t0 = time.perf_counter()
+        if views is None:
+            views = self.render(maps, res=res, spp=spp)
+        elif len(views) != 4:
+            raise MitextureError(f"expected the 4 standard views, got {len(views)} images")
+        colour, patch = self._score_views(views)
+        out: dict = {"colour_swd": colour, "patch_swd": patch}
+        if baselines:
+            tex_res = _texture_res(maps)
+            mean_maps = _mean_colour_from(self._photo_feats.colours, tex_res)
+            mc, mp = self._score_views(self.render(mean_maps, res=res, spp=spp))
+            block = block_copy_maps(self.pairs, tex_res, seed=self.seed)
+            bc, bp = self._score_views(self.render(block, res=res, spp=spp))
+            out["colour_ratio"], out["patch_ratio"] = _ratio(colour, mc), _ratio(patch, mp)
+            out["baseline_mean_colour"] = {"colour_swd": mc, "patch_swd": mp}
+            out["baseline_block_copy"] = {
+                "colour_swd": bc,
+                "patch_swd": bp,
+                "colour_ratio": _ratio(bc, mc),
+                "patch_ratio": _ratio(bp, mp),
+            }
+        out.update(n_photos=len(self.pairs), res=int(res), spp=int(spp))
+        out["seconds"] = time.perf_counter() - t0
+        return out
 
 
 def evaluate_appearance(
@@ -445,6 +549,7 @@ def evaluate_appearance(
     baselines: bool = True,
     n_proj: int = 256,
     seed: int = 0,
+    views: Sequence[Pair] | None = None,
 ) -> dict:
     """Score ``maps`` on ``mesh`` against ``photos`` (``Photos`` or (image, mask) pairs).
 
@@ -453,36 +558,46 @@ def evaluate_appearance(
     colour), ``baseline_mean_colour`` {colour_swd, patch_swd} and ``baseline_block_copy``
     {colour_swd, patch_swd, colour_ratio, patch_ratio}; also ``n_photos``, ``res``, ``spp``
     and ``seconds``. The baselines use the maps' resolution and the same renderer, seeds and
-    projections as the result.
+    projections as the result. ``views``: the result's standard views, when already rendered
+    (``render_standard_views`` with the same envmap, res and spp).
     """
     t0 = time.perf_counter()
-    pairs = _pairs(photos)
-    photo_feats = _features(pairs, what="photos")
-    renderer = _make_renderer(
-        mesh, maps, envmap, envmap_scale, envmap_rotation_deg, max_depth, variant
+    scorer = AppearanceScorer(
+        mesh,
+        photos,
+        envmap,
+        texture_res=_texture_res(maps),
+        envmap_scale=envmap_scale,
+        envmap_rotation_deg=envmap_rotation_deg,
+        max_depth=max_depth,
+        variant=variant,
+        n_proj=n_proj,
+        seed=seed,
     )
-
-    def score(m: dict) -> tuple[float, float]:
-        views = _render_views(renderer, mesh, m, res, spp)
-        return _swd(photo_feats, _features(views, what="renders"), n_proj, seed)
-
-    colour, patch = score(maps)
-    out: dict = {"colour_swd": colour, "patch_swd": patch}
-    if baselines:
-        tex_res = np.asarray(maps["albedo"]).shape[:2]
-        mc, mp = score(_mean_colour_from(photo_feats.colours, tex_res))
-        bc, bp = score(block_copy_maps(pairs, tex_res, seed=seed))
-        out["colour_ratio"], out["patch_ratio"] = _ratio(colour, mc), _ratio(patch, mp)
-        out["baseline_mean_colour"] = {"colour_swd": mc, "patch_swd": mp}
-        out["baseline_block_copy"] = {
-            "colour_swd": bc,
-            "patch_swd": bp,
-            "colour_ratio": _ratio(bc, mc),
-            "patch_ratio": _ratio(bp, mp),
-        }
-    out.update(n_photos=len(pairs), res=int(res), spp=int(spp))
-    out["seconds"] = time.perf_counter() - t0
+    out = scorer.score(maps, res=res, spp=spp, views=views, baselines=baselines)
+    out["seconds"] = time.perf_counter() - t0  # with the scene build and the photos' features
     return out
+
+
+def own_envmap(result_dir) -> Path:
+    """The envmap a result folder carries (``envmap.hdr`` / ``envmap.exr``, the run's copy).
+    Raises MitextureError when it has none."""
+    result_dir = Path(result_dir)
+    own = [p for p in sorted(result_dir.glob("envmap.*")) if p.suffix.lower() in (".hdr", ".exr")]
+    if not own:
+        raise MitextureError(f"{result_dir} holds no envmap.hdr/.exr: pass the envmap to use")
+    return own[0]
+
+
+def run_lighting(cfg: dict) -> dict:
+    """The envmap scale, rotation and render depth a run used, from its config dict:
+    ``{"envmap_scale", "envmap_rotation_deg", "max_depth"}`` (defaults 1, 0, 2)."""
+    env_cfg = cfg.get("envmap") or {}
+    return {
+        "envmap_scale": float(env_cfg.get("scale", 1.0)),
+        "envmap_rotation_deg": float(env_cfg.get("rotation_deg", 0.0)),
+        "max_depth": int((cfg.get("render") or {}).get("max_depth", 2)),
+    }
 
 
 def evaluate_result(
@@ -515,29 +630,24 @@ def evaluate_result(
     mesh, maps, cfg = load_result(result_dir)
     photos = load_photos(images_dir, masks_dir)
     if envmap is None:
-        own = [
-            p for p in sorted(result_dir.glob("envmap.*")) if p.suffix.lower() in (".hdr", ".exr")
-        ]
-        if not own:
-            raise MitextureError(f"{result_dir} holds no envmap.hdr/.exr: pass the envmap to use")
-        envmap = own[0]
-    env_cfg = cfg.get("envmap") or {}
+        envmap = own_envmap(result_dir)
+    light = run_lighting(cfg)
+    if envmap_scale is not None:
+        light["envmap_scale"] = float(envmap_scale)
+    if envmap_rotation_deg is not None:
+        light["envmap_rotation_deg"] = float(envmap_rotation_deg)
     scores = evaluate_appearance(
         mesh,
         maps,
         photos,
         load_envmap(envmap),
-        envmap_scale=float(env_cfg.get("scale", 1.0) if envmap_scale is None else envmap_scale),
-        envmap_rotation_deg=float(
-            env_cfg.get("rotation_deg", 0.0) if envmap_rotation_deg is None else envmap_rotation_deg
-        ),
         res=res,
         spp=spp,
-        max_depth=int((cfg.get("render") or {}).get("max_depth", 2)),
         variant=variant,
         baselines=baselines,
         n_proj=n_proj,
         seed=seed,
+        **light,
     )
     scores.update(result=str(result_dir), images=str(images_dir), envmap=str(envmap))
     return scores

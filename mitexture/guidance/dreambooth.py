@@ -13,6 +13,7 @@ training again.
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import hashlib
 import json
@@ -119,6 +120,27 @@ def augment(photos: list, size: int, cfg: PersonalizeConfig, gen, batch: int):
     return torch.stack(out) * 2.0 - 1.0
 
 
+@contextlib.contextmanager
+def cache_lock(path: Path):
+    """Hold an exclusive lock on the cache entry ``path`` (a ``.lock`` file beside it) while
+    it is looked up and, on a miss, trained and saved. Runs of a sweep that share photos then
+    train the model once: the second waits, then finds it cached. A no-op where ``fcntl``
+    does not exist (Windows)."""
+    try:
+        import fcntl
+    except ImportError:  # pragma: no cover - not on POSIX
+        yield
+        return
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path.parent / f"{path.name}.lock", "w") as fh:
+        fcntl.flock(fh, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(fh, fcntl.LOCK_UN)
+
+
 def personalize(
     models,
     photos,
@@ -138,15 +160,15 @@ def personalize(
     if cfg.steps == 0:  # no personalisation: eps_psi is the base model itself
         return PersonalizeResult(models.unet, key, None, cached=False, prompt=prompt)
     path = cache_root(cfg) / "dreambooth" / key
-    if not force and (path / "done.json").is_file():
-        t0 = time.perf_counter()
-        unet = load_personalized(models, path)
-        return PersonalizeResult(
-            unet, key, path, cached=True, prompt=prompt, seconds=time.perf_counter() - t0
-        )
     t0 = time.perf_counter()
-    unet, losses = train_dreambooth(models, photos, cfg, prompt, seed=seed, progress=progress)
-    _save(unet, path, {"prompt": prompt, "steps": cfg.steps, "losses": losses, "key": key})
+    with cache_lock(path):
+        if not force and (path / "done.json").is_file():
+            unet = load_personalized(models, path)
+            return PersonalizeResult(
+                unet, key, path, cached=True, prompt=prompt, seconds=time.perf_counter() - t0
+            )
+        unet, losses = train_dreambooth(models, photos, cfg, prompt, seed=seed, progress=progress)
+        _save(unet, path, {"prompt": prompt, "steps": cfg.steps, "losses": losses, "key": key})
     from .models import quiet_libraries
 
     with quiet_libraries():
@@ -167,13 +189,14 @@ def personalize_tiny(
     key = tiny.tiny_cache_key(photos.digest(), tiny_cfg, seed)
     path = Path(cache) / "tiny" / key
     t0 = time.perf_counter()
-    if not force and (path / "done.json").is_file():
-        unet = tiny.load_tiny(path)
-        return PersonalizeResult(
-            unet, key, path, cached=True, prompt="", seconds=time.perf_counter() - t0
-        )
-    unet, losses = tiny.train_tiny_prior(photos, tiny_cfg, seed=seed, progress=progress)
-    _save(unet, path, {"steps": tiny_cfg.steps, "losses": losses, "key": key})
+    with cache_lock(path):
+        if not force and (path / "done.json").is_file():
+            unet = tiny.load_tiny(path)
+            return PersonalizeResult(
+                unet, key, path, cached=True, prompt="", seconds=time.perf_counter() - t0
+            )
+        unet, losses = tiny.train_tiny_prior(photos, tiny_cfg, seed=seed, progress=progress)
+        _save(unet, path, {"steps": tiny_cfg.steps, "losses": losses, "key": key})
     return PersonalizeResult(
         unet, key, path, cached=False, prompt="", losses=losses, seconds=time.perf_counter() - t0
     )

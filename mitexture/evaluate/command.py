@@ -1,0 +1,91 @@
+"""``mitexture evaluate RESULT --images DIR [--envmap E ...] [--clip MODEL] [--out FILE]``.
+
+Runs :func:`mitexture.evaluate.suite.evaluate_run`, prints one table row per envmap (the
+run's own first, then each relight envmap) and writes every number to a JSON file
+(``RESULT/evaluation.json`` unless ``--out``), atomically and only once everything is scored.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+from ..errors import MitextureError
+
+LEGEND = (
+    "ratios: sliced Wasserstein distance to the photos (colours; 7x7 patches) divided by that "
+    "of a flat mean-colour texture under the same light: < 1 beats one colour; 'block copy' "
+    "tiles blocks of a photo into the texture (a naive copy). "
+    "CLIP: mean cosine similarity of the photos' and the 4 views' CLIP image features."
+)
+
+
+def _out_path(args) -> Path:
+    out = Path(args.out) if args.out else Path(args.result) / "evaluation.json"
+    if out.is_dir():
+        raise MitextureError(f"--out {out} is a folder; give a file name such as {out}/eval.json")
+    return out
+
+
+def _fmt(value, digits: int = 3) -> str:
+    if value is None:
+        return "-"
+    value = float(value)
+    return "nan" if math.isnan(value) else f"{value:.{digits}f}"
+
+
+def format_table(ev: dict) -> str:
+    """The evaluation ``ev`` (``evaluate_run``'s dict) as a small fixed-width text table."""
+    app = ev["appearance"]
+    rows = [(f"{Path(app['envmap']).name} (own)", app, ev.get("clip"))]
+    rows += [
+        (Path(r["envmap"]).name, r["appearance"], r.get("clip")) for r in ev["relight"].values()
+    ]
+    width = max(12, *(len(name) for name, _, _ in rows))
+    head = (
+        f"{'envmap':<{width}}  {'colour':>7} {'patch':>7} {'CLIP':>7}   block copy: colour  patch"
+    )
+    lines = [head]
+    for name, a, c in rows:
+        block = a.get("baseline_block_copy") or {}
+        lines.append(
+            f"{name:<{width}}  {_fmt(a.get('colour_ratio')):>7} {_fmt(a.get('patch_ratio')):>7} "
+            f"{_fmt(c['similarity'] if c else None, 4):>7}   "
+            f"{'':>11}{_fmt(block.get('colour_ratio')):>7} {_fmt(block.get('patch_ratio')):>6}"
+        )
+    return "\n".join(lines)
+
+
+def run_evaluate(args) -> int:
+    """The ``evaluate`` command: score ``args.result`` against ``args.images`` (see the
+    module docstring); returns the exit status. Any bad input is a one-line MitextureError
+    raised before anything is written."""
+    from ..pipeline.result import atomic_write_json
+    from .suite import evaluate_run
+
+    out = _out_path(args)
+    ev = evaluate_run(
+        args.result,
+        args.images,
+        masks_dir=args.masks,
+        envmaps=list(args.envmap or []),
+        # the CLI's default (no --clip) is the default model when its weights are on disk
+        clip="auto" if args.clip is None else args.clip,
+        res=args.res,
+        spp=args.spp,
+        progress=True,
+    )
+    app = ev["appearance"]
+    print(
+        f"{args.result}: {app['n_photos']} photos vs the 4 standard views "
+        f"({app['res']} px, {app['spp']} spp)"
+    )
+    print(format_table(ev))
+    if ev.get("clip"):
+        print(f"CLIP model: {ev['clip']['model']}")
+    print(LEGEND)
+    for note in ev["notes"]:
+        print(f"note: {note}")
+    atomic_write_json(out, ev)
+    print(f"wrote {out}")
+    return 0

@@ -1,0 +1,115 @@
+"""``mitexture sweep GRID.yaml``: run a grid's transfers on Ray or a local pool, then collect
+their results."""
+
+from __future__ import annotations
+
+import shutil
+import sys
+import time
+from pathlib import Path
+
+from ..errors import MitextureError
+from .grid import Grid, load_grid
+from .run import LOGS, RECORDS, RUNS, is_finished, read_record
+
+
+def _pending(spec) -> dict:
+    return {
+        "run_id": spec.run_id,
+        "photos": spec.photos,
+        "photos_dir": spec.photos_dir,
+        "mesh": spec.mesh,
+        "envmap": spec.envmap,
+        "preset": spec.preset,
+        "seed": spec.seed,
+        "status": "pending",
+        "error": "",
+        "seconds": 0.0,
+        "out": "",
+        "scores": {},
+    }
+
+
+def all_records(grid: Grid, out: Path) -> list[dict]:
+    """Every run of the grid, in grid order: its record, or a pending placeholder."""
+    return [read_record(out, s.run_id) or _pending(s) for s in grid.runs]
+
+
+def _check_out(out: Path, resume: bool) -> None:
+    used = [d for d in (RUNS, RECORDS, LOGS) if (out / d).exists()]
+    if used and not resume:
+        raise MitextureError(
+            f"sweep folder {out} already holds runs; use --resume to continue it or pick "
+            "another --out"
+        )
+    if out.exists() and not out.is_dir():
+        raise MitextureError(f"--out {out} is a file, not a folder")
+
+
+def _line(rec: dict) -> str:
+    s = rec.get("scores") or {}
+    if rec.get("status") == "done":
+        parts = [f"colour {s['colour_ratio']:.2f}"] if "colour_ratio" in s else []
+        if "patch_ratio" in s:
+            parts.append(f"patch {s['patch_ratio']:.2f}")
+        if "clip_similarity" in s:
+            parts.append(f"clip {s['clip_similarity']:.3f}")
+        return f"done   {rec['run_id']}: {', '.join(parts)} ({rec.get('seconds', 0):.0f} s)"
+    return f"FAILED {rec['run_id']}: {rec.get('error')}"
+
+
+def run_sweep(args) -> int:
+    """The command: check the grid, run what is not finished, write the summaries. Exits 1
+    when any run failed (each failure is in results.csv and ``logs/``), else 0."""
+    from tqdm import tqdm
+
+    from .collect import collect, write_results_csv
+    from .executors import make_executor
+
+    grid = load_grid(args.grid)
+    out = Path(args.out or grid.out or "sweep_out").resolve()
+    _check_out(out, args.resume)
+    todo = [s for s in grid.runs if not (args.resume and is_finished(out, s.run_id))]
+    if args.dry_run:
+        for s in grid.runs:
+            mark = "todo" if s in todo else "finished"
+            print(f"{mark:8s} {s.run_id}")
+        print(f"{len(grid.runs)} runs, {len(todo)} to do -> {out}")
+        return 0
+    executor = make_executor(args.executor, address=args.address, workers=args.workers, runs=todo)
+    out.mkdir(parents=True, exist_ok=True)
+    for d in (RUNS, RECORDS, LOGS):
+        (out / d).mkdir(exist_ok=True)
+    shutil.copyfile(grid.path, out / "grid.yaml")  # what produced these results
+    n_done = len(grid.runs) - len(todo)
+    print(
+        f"sweep: {len(grid.runs)} runs ({len(todo)} to do, {n_done} finished) on "
+        f"{executor.describe()} -> {out}",
+        flush=True,
+    )
+    failed = 0
+    t0 = time.perf_counter()
+    bar = tqdm(total=len(todo), desc="sweep", unit="run", disable=args.quiet or not todo)
+    try:
+        if todo:
+            for rec in executor.run(todo, str(out)):
+                failed += rec.get("status") != "done"
+                bar.update(1)
+                bar.set_postfix(failed=failed)
+                bar.write(_line(rec), file=sys.stdout)
+                # the table is current after every run: a long sweep can be read while it goes
+                write_results_csv(out / "results.csv", all_records(grid, out))
+    finally:
+        bar.close()
+        records = all_records(grid, out)
+        paths = collect(out, records)
+    total_failed = sum(r.get("status") != "done" for r in records)
+    print(
+        f"{len(records) - total_failed} of {len(records)} runs done, {total_failed} failed, "
+        f"{time.perf_counter() - t0:.0f} s; wrote {paths['csv']}, {paths['md'].name}, "
+        f"{paths['sheet'].name}"
+    )
+    if total_failed:
+        print(f"failed runs: see the error column of results.csv and {out / LOGS}/")
+        return 1
+    return 0

@@ -1,0 +1,239 @@
+"""``mitexture sweep``: grid expansion and checks, layered presets, the cache lock, runs on the
+local pool and on a local Ray cluster (results.csv, --resume, a failing run, a killed run)."""
+
+from __future__ import annotations
+
+import csv
+import importlib.util
+import json
+import threading
+import time
+from pathlib import Path
+
+import pytest
+import yaml
+from conftest import write_photos
+
+from mitexture.cli import main
+from mitexture.errors import MitextureError
+from mitexture.sweep.grid import load_grid, run_config
+
+ROOT = Path(__file__).resolve().parents[1]
+
+# the quick preset made smaller still: these runs test the sweep, not the look
+TINY = [
+    "tiny.steps=3",
+    "tiny.photo_res=40",
+    "optim.steps=3",
+    "optim.checkpoint_every=2",
+    "render.res=32",
+    "render.spp=2",
+    "render.views_res=32",
+    "render.views_spp=2",
+    "texture.res=32",
+    "texture.levels=2",
+]
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    """Two photo sets, a broken one (an unreadable JPEG), and a vase mesh."""
+    from mitexture.demo import procedural_mesh, save_obj
+
+    d = tmp_path_factory.mktemp("sweep_data")
+    write_photos(d / "discs", size=(56, 64), seed=0)
+    write_photos(d / "rings", size=(56, 64), seed=3)
+    (d / "broken").mkdir()
+    (d / "broken" / "a.jpg").write_bytes(b"\xff\xd8 this is not a jpeg")
+    save_obj(d / "vase.obj", procedural_mesh())
+    return d
+
+
+def write_grid(path: Path, **kw) -> Path:
+    grid = {
+        "photos": ["discs"],
+        "meshes": ["vase.obj"],
+        "base": str(ROOT / "configs" / "quick.yaml"),
+        "set": TINY,
+        "evaluate": {"res": 48, "spp": 2, "clip": "none"},
+    }
+    grid.update(kw)
+    path.write_text(yaml.safe_dump(grid, sort_keys=False))
+    return path
+
+
+def test_grid_is_the_product_of_its_axes(data):
+    g = load_grid(
+        write_grid(
+            data / "g.yaml",
+            photos={"a": "discs", "b": "rings"},
+            envmaps=["studio"],
+            presets={"vsd": None, "sds": str(ROOT / "configs" / "tiny_sds.yaml")},
+            seeds=[0, 1, 2],
+        )
+    )
+    assert len(g.runs) == 2 * 1 * 1 * 2 * 3
+    ids = [r.run_id for r in g.runs]
+    assert len(set(ids)) == len(ids)
+    assert ids[0] == "a-vase-studio-vsd-s0" and ids[-1] == "b-vase-studio-sds-s2"
+    assert g.runs[0].photos_dir == str((data / "discs").resolve())
+    # base preset, then the run's preset, then the grid's overrides, then the seed
+    sds = next(r for r in g.runs if r.preset == "sds" and r.seed == 2)
+    cfg = run_config(sds)
+    assert cfg.guidance.mode == "sds"  # from tiny_sds.yaml
+    assert cfg.tiny.channels == [8, 16]  # from quick.yaml
+    assert cfg.optim.steps == 3 and cfg.seed == 2  # the grid's set:, the run's seed
+    assert cfg.render.threads == 1  # capped at the run's declared CPUs
+    vsd = next(r for r in g.runs if r.preset == "vsd")
+    assert run_config(vsd).guidance.mode == "vsd"
+
+
+@pytest.mark.parametrize(
+    "change, message",
+    [
+        ({"photos": ["nowhere"]}, "grid photos 'nowhere': folder not found"),
+        ({"meshes": ["missing.obj"]}, "grid meshes 'missing': file not found"),
+        ({"meshes": ["discs"]}, "grid meshes 'discs': file not found"),
+        ({"envmaps": ["sky.hdr"]}, "grid envmaps 'sky': no .hdr/.exr file"),
+        ({"seeds": [0, 0]}, "repeats a seed"),
+        ({"seeds": "one"}, "'seeds' must be a list of integers"),
+        ({"colour": 1}, "unknown grid key 'colour'"),
+        ({"evaluate": {"rez": 3}}, "unknown grid key 'evaluate.rez'"),
+        ({"resources": {"cpus": 0}}, "'resources.cpus' must be a positive integer"),
+        ({"set": ["guidance.nope=1"]}, "grid preset 'default': unknown config key 'guidance.nope'"),
+        ({"presets": {"x": "none.yaml"}}, "grid presets 'x': file not found"),
+        ({"photos": {"a": "discs", "a b": "rings", "a_b": "rings"}}, "two entries are named"),
+    ],
+)
+def test_bad_grids_are_one_line_errors(data, change, message):
+    with pytest.raises(MitextureError, match=message.replace("(", r"\(").replace(".", r"\.")):
+        load_grid(write_grid(data / "bad.yaml", **change))
+
+
+def test_bad_preset_fails_before_any_run(data, tmp_path, capsys):
+    bad = tmp_path / "bad_preset.yaml"
+    bad.write_text("guidance:\n  mode: xsd\n")
+    grid = write_grid(tmp_path / "g.yaml", root=str(data), presets={"bad": str(bad)})
+    rc = main(["sweep", str(grid), "--executor", "local", "--out", str(tmp_path / "s")])
+    err = capsys.readouterr().err
+    assert rc == 2 and "grid preset 'bad'" in err and "guidance.mode" in err
+    assert len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "s").exists()  # nothing written
+
+
+def test_cache_lock_trains_a_shared_prior_once(tmp_path, monkeypatch):
+    """Two runs with the same photos at once: one trains, the other waits and loads it."""
+    from mitexture.assets.photos import load_photos
+    from mitexture.config import TinyConfig
+    from mitexture.guidance import dreambooth, tiny
+
+    photos = load_photos(write_photos(tmp_path / "p", size=(40, 48)))
+    cfg = TinyConfig(size=16, channels=[8, 16], steps=2, batch=2, photo_res=32)
+    calls = []
+    real = tiny.train_tiny_prior
+
+    def slow_train(*a, **k):
+        calls.append(threading.get_ident())
+        time.sleep(0.5)  # long enough for the other thread to reach the cache
+        return real(*a, **k)
+
+    monkeypatch.setattr(tiny, "train_tiny_prior", slow_train)
+    results = []
+
+    def go():
+        results.append(
+            dreambooth.personalize_tiny(photos, cfg, progress=False, cache=tmp_path / "cache")
+        )
+
+    threads = [threading.Thread(target=go) for _ in range(2)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert len(calls) == 1
+    assert sorted(r.cached for r in results) == [False, True]
+
+
+def read_csv(path: Path) -> list[dict]:
+    with open(path, newline="") as fh:
+        return list(csv.DictReader(fh))
+
+
+@pytest.mark.skipif(importlib.util.find_spec("ray") is None, reason="Ray not installed")
+def test_ray_sweep_records_failures_and_resumes(data, tmp_path, monkeypatch):
+    """2 x 1 runs as Ray tasks on a local cluster; one photo set is unreadable. The good run
+    is scored, the bad one recorded with its error, and --resume skips the finished run."""
+    monkeypatch.setenv("MITEXTURE_CACHE", str(tmp_path / "cache"))
+    grid = write_grid(tmp_path / "g.yaml", root=str(data), photos=["discs", "broken"])
+    out = tmp_path / "sweep"
+    args = ["sweep", str(grid), "--executor", "ray", "--workers", "2", "--out", str(out)]
+    assert main([*args, "--quiet"]) == 1  # a run failed: the sweep says so, after all runs
+
+    rows = {r["run_id"]: r for r in read_csv(out / "results.csv")}
+    assert set(rows) == {"discs-vase-studio-default-s0", "broken-vase-studio-default-s0"}
+    good, bad = rows["discs-vase-studio-default-s0"], rows["broken-vase-studio-default-s0"]
+    assert good["status"] == "done" and good["error"] == ""
+    for k in ("colour_ratio", "patch_ratio", "block_colour_ratio", "seconds"):
+        assert float(good[k]) > 0, k
+    assert (Path(good["out"]) / "metrics.json").is_file()
+    assert bad["status"] == "failed" and "a.jpg" in bad["error"] and bad["colour_ratio"] == ""
+    assert "Traceback" in (out / "logs" / "broken-vase-studio-default-s0.log").read_text()
+    md = (out / "results.md").read_text()
+    assert "| default | 2 | 1 |" in md  # the per-preset summary counts the failure
+    assert (out / "contact_sheet.png").stat().st_size > 0
+
+    # without --resume the folder is refused; with it, the finished run is skipped
+    assert main([*args, "--quiet"]) == 2
+    rec_good = out / "records" / "discs-vase-studio-default-s0.json"
+    before = rec_good.read_text()
+    stamp = rec_good.stat().st_mtime_ns
+    assert main([*args, "--quiet", "--resume"]) == 1  # the broken run is retried, fails again
+    assert rec_good.stat().st_mtime_ns == stamp and rec_good.read_text() == before
+    rows = {r["run_id"]: r for r in read_csv(out / "results.csv")}
+    assert rows["discs-vase-studio-default-s0"]["status"] == "done"
+    assert rows["broken-vase-studio-default-s0"]["status"] == "failed"
+
+
+def test_killed_run_resumes_from_its_checkpoint(data, tmp_path, monkeypatch):
+    """A worker killed mid-run leaves a checkpoint; the next execution continues from it."""
+    from mitexture.pipeline import transfer as T
+    from mitexture.sweep.run import execute_run, read_record
+
+    monkeypatch.setenv("MITEXTURE_CACHE", str(tmp_path / "cache"))
+    grid = load_grid(write_grid(tmp_path / "g.yaml", root=str(data), set=[*TINY, "optim.steps=4"]))
+    spec = grid.runs[0].as_dict()
+    orig = T.Distiller.run_step
+    started, kill = [], [True]
+
+    def dying(self):
+        started.append(self.step)
+        if self.step == 3 and kill[0]:
+            raise KeyboardInterrupt  # as a kill: nothing catches it
+        return orig(self)
+
+    monkeypatch.setattr(T.Distiller, "run_step", dying)
+    with pytest.raises(KeyboardInterrupt):
+        execute_run(spec, str(tmp_path / "s"))
+    assert read_record(tmp_path / "s", spec["run_id"]) is None  # no record: not finished
+    started.clear()
+    kill[0] = False
+    rec = execute_run(spec, str(tmp_path / "s"))
+    assert rec["status"] == "done" and rec["resumed"]
+    assert started and min(started) == 2  # continued after the checkpoint at step 2
+    metrics = json.loads((Path(rec["out"]) / "metrics.json").read_text())
+    assert metrics["timings"]["steps"] == 4
+
+
+def test_local_pool_matches_the_ray_record_format(data, tmp_path, monkeypatch, capsys):
+    monkeypatch.setenv("MITEXTURE_CACHE", str(tmp_path / "cache"))
+    grid = write_grid(tmp_path / "g.yaml", root=str(data), photos=["rings"])
+    out = tmp_path / "s"
+    assert main(["sweep", str(grid), "--executor", "local", "--out", str(out), "--quiet"]) == 0
+    assert "1 of 1 runs done, 0 failed" in capsys.readouterr().out
+    (row,) = read_csv(out / "results.csv")
+    assert row["status"] == "done" and float(row["patch_ratio"]) > 0
+    rec = json.loads((out / "records" / f"{row['run_id']}.json").read_text())
+    assert rec["scores"]["colour_ratio"] == pytest.approx(float(row["colour_ratio"]), rel=1e-5)
+    # the scores in the table are the evaluation's, written beside the result
+    ev = json.loads((Path(row["out"]) / "evaluation.json").read_text())
+    assert ev["appearance"]["colour_ratio"] == pytest.approx(float(row["colour_ratio"]), rel=1e-5)
