@@ -237,3 +237,16 @@ def test_local_pool_matches_the_ray_record_format(data, tmp_path, monkeypatch, c
     # the scores in the table are the evaluation's, written beside the result
     ev = json.loads((Path(row["out"]) / "evaluation.json").read_text())
     assert ev["appearance"]["colour_ratio"] == pytest.approx(float(row["colour_ratio"]), rel=1e-5)
+
+
+def test_records_are_strict_json(tmp_path):
+    """A NaN score (a ratio to a zero baseline) is written as null, not as bare NaN, which
+    strict JSON readers reject."""
+    import math
+
+    from mitexture.pipeline.result import atomic_write_json
+
+    atomic_write_json(tmp_path / "r.json", {"a": math.nan, "b": [1.5, math.inf], "c": 2})
+    text = (tmp_path / "r.json").read_text()
+    assert "NaN" not in text and "Infinity" not in text
+    assert json.loads(text) == {"a": None, "b": [1.5, None], "c": 2}
