@@ -171,9 +171,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--address", help="address of an existing Ray cluster (e.g. ray://host:10001)")
     p.add_argument("--workers", type=int, help="runs at once (default: cpus / cpus per run)")
     p.add_argument("--out", help="sweep folder (default: the grid's out:, else sweep_out)")
-    p.add_argument(
-        "--resume", action="store_true", help="skip finished runs, continue killed ones"
-    )
+    p.add_argument("--resume", action="store_true", help="skip finished runs, continue killed ones")
     p.add_argument("--dry-run", action="store_true", help="list the runs and exit")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 

@@ -132,7 +132,7 @@ def _tile(path: Path | None, size: int):
                 bg = Image.new("RGB", im.size, "white")
                 bg.paste(im, mask=im.split()[3])
                 im = bg
-            return im.convert("RGB").resize((size, size))
+            return _square(im.convert("RGB"), size)
         except OSError:
             pass
     return None
@@ -143,7 +143,7 @@ def contact_sheet(records: list[dict], path: Path, size: int = 128) -> Path:
     red with its error, so a grid of hundreds of runs can be scanned at a glance."""
     from PIL import Image, ImageDraw
 
-    label_w = 3 * size
+    label_w = 2 * size
     sheet = Image.new("RGB", (label_w + 5 * size, max(1, len(records)) * size), "white")
     draw = ImageDraw.Draw(sheet)
     for i, r in enumerate(records):
@@ -184,9 +184,17 @@ def _first_photo(record: dict, size: int = 128):
         if mask_path.is_file():
             mask = Image.open(mask_path).convert("L").resize(im.size)
             im = Image.composite(im, Image.new("RGB", im.size, "white"), mask)
-        return im.resize((size, size))
+        return _square(im, size)
     except OSError:
         return None
+
+
+def _square(im, size: int):
+    """``im`` scaled to fit a white ``size`` square, its aspect kept (photos are rarely
+    square; squashing them would misrepresent the input)."""
+    from PIL import ImageOps
+
+    return ImageOps.pad(im, (size, size), color="white")
 
 
 def collect(sweep_dir: Path, records: list[dict]) -> dict[str, Path]:
