@@ -91,6 +91,15 @@ def constant_maps(t: int, albedo=0.5, roughness=0.5, metallic=0.0) -> dict[str, 
 
 
 # --------------------------------------------------------------------------- diffusion models
+@pytest.fixture
+def hub_offline(monkeypatch, tmp_path):
+    """No Hugging Face hub, and an empty hub cache so the user's own cache cannot leak into
+    a test (use with ``pytestmark = pytest.mark.usefixtures("hub_offline")``)."""
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+    monkeypatch.setenv("HF_HUB_CACHE", str(tmp_path / "empty-hub"))
+    monkeypatch.delenv("HF_HOME", raising=False)
+
+
 @pytest.fixture(scope="session")
 def tiny_sd_dirs(tmp_path_factory) -> dict:
     """Tiny random SD 1.5-style pipeline + ControlNet + TAESD folders (diffusers layout)."""

@@ -19,12 +19,8 @@ RES, SPP = 64, 4
 VIEWS = ["left_front", "right_front", "left_back", "right_back"]
 
 
-@pytest.fixture(autouse=True)
-def offline(monkeypatch, tmp_path):
-    """No hub, and an empty cache so the user's own HF cache cannot leak into a test."""
-    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
-    monkeypatch.setenv("HF_HUB_CACHE", str(tmp_path / "empty-hub"))
-    monkeypatch.delenv("HF_HOME", raising=False)
+# no hub, and an empty cache so the user's own HF cache cannot leak into a test
+pytestmark = pytest.mark.usefixtures("hub_offline")
 
 
 @pytest.fixture(scope="module")

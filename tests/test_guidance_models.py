@@ -32,12 +32,8 @@ from mitexture.guidance.random_models import (
 FAKE_COMMIT = "0123456789abcdef0123456789abcdef01234567"
 
 
-@pytest.fixture(autouse=True)
-def offline(monkeypatch, tmp_path):
-    """No hub, and an empty cache so the user's own HF cache cannot leak into a test."""
-    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
-    monkeypatch.setenv("HF_HUB_CACHE", str(tmp_path / "empty-hub"))
-    monkeypatch.delenv("HF_HOME", raising=False)
+# no hub, and an empty cache so the user's own HF cache cannot leak into a test
+pytestmark = pytest.mark.usefixtures("hub_offline")
 
 
 @pytest.fixture(scope="module")

@@ -250,3 +250,32 @@ def test_records_are_strict_json(tmp_path):
     text = (tmp_path / "r.json").read_text()
     assert "NaN" not in text and "Infinity" not in text
     assert json.loads(text) == {"a": None, "b": [1.5, None], "c": 2}
+
+
+def test_thread_cap_covers_the_prior_training(data, tmp_path, monkeypatch):
+    """render.threads caps torch before the prior trains, not only once the renderer exists:
+    runs of a sweep share the cores from their first step."""
+    import drjit as dr
+    import torch
+
+    from mitexture.config import load_transfer_config
+    from mitexture.guidance import tiny
+    from mitexture.pipeline.transfer import run_transfer
+
+    monkeypatch.setenv("MITEXTURE_CACHE", str(tmp_path / "cache"))
+    before = torch.get_num_threads(), dr.thread_count()
+    seen = []
+    real = tiny.train_tiny_prior
+
+    def spy(*a, **k):
+        seen.append(torch.get_num_threads())
+        return real(*a, **k)
+
+    monkeypatch.setattr(tiny, "train_tiny_prior", spy)
+    cfg = load_transfer_config(ROOT / "configs" / "quick.yaml", [*TINY, "render.threads=1"])
+    try:
+        run_transfer(data / "discs", data / "vase.obj", None, tmp_path / "out", cfg, progress=False)
+    finally:
+        torch.set_num_threads(before[0])
+        dr.set_thread_count(before[1])
+    assert seen == [1]

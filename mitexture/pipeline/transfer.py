@@ -331,6 +331,11 @@ def run_transfer(
         saved = ckpt_dir / "config.yaml"
         if saved.is_file():  # a resumed run continues with its own configuration
             cfg = load_config(TransferConfig, saved)
+    from ..render import init as render_init
+
+    # the variant and the thread cap now, not when the renderer is built: the prior's
+    # training comes first and must keep to render.threads too (a sweep's runs share cores)
+    render_init(cfg.render.variant, cfg.render.threads)
     # every input is read and checked, and the models found, before anything is written
     photos = load_photos(images_dir, masks_dir)
     mesh = load_mesh(mesh_path)

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from .camera import Camera, look_at, orbit_camera, standard_views
 
-__all__ = ["Camera", "look_at", "orbit_camera", "standard_views", "init"]
+__all__ = ["Camera", "look_at", "orbit_camera", "standard_views", "init", "cap_threads"]
 
 _variant: str | None = None
 
@@ -24,7 +24,6 @@ def init(variant: str = "llvm_ad_rgb", threads: int = 0):
     from ..errors import MitextureError
 
     _llvm.check(variant)
-    import drjit as dr
     import mitsuba as mi
 
     if _variant != variant:
@@ -37,9 +36,16 @@ def init(variant: str = "llvm_ad_rgb", threads: int = 0):
         except Exception as exc:  # e.g. cuda variant on a machine without a GPU
             raise MitextureError(f"cannot use Mitsuba variant {variant!r}: {exc}") from None
         _variant = variant
+    cap_threads(threads)
+    return mi
+
+
+def cap_threads(threads: int) -> None:
+    """Cap Dr.Jit's pool and torch's intra-op threads together at ``threads`` (> 0; 0 leaves
+    them as they are). Left uncapped the two pools oversubscribe the cores."""
     if threads > 0:
+        import drjit as dr
         import torch
 
         dr.set_thread_count(threads)
         torch.set_num_threads(threads)
-    return mi

@@ -10,29 +10,12 @@ from pathlib import Path
 
 from ..errors import MitextureError
 from .grid import Grid, load_grid
-from .run import LOGS, RECORDS, RUNS, is_finished, read_record
-
-
-def _pending(spec) -> dict:
-    return {
-        "run_id": spec.run_id,
-        "photos": spec.photos,
-        "photos_dir": spec.photos_dir,
-        "mesh": spec.mesh,
-        "envmap": spec.envmap,
-        "preset": spec.preset,
-        "seed": spec.seed,
-        "status": "pending",
-        "error": "",
-        "seconds": 0.0,
-        "out": "",
-        "scores": {},
-    }
+from .run import LOGS, RECORDS, RUNS, is_finished, new_record, read_record
 
 
 def all_records(grid: Grid, out: Path) -> list[dict]:
     """Every run of the grid, in grid order: its record, or a pending placeholder."""
-    return [read_record(out, s.run_id) or _pending(s) for s in grid.runs]
+    return [read_record(out, s.run_id) or new_record(s, "pending", out="") for s in grid.runs]
 
 
 def _check_out(out: Path, resume: bool) -> None:

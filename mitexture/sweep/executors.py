@@ -9,7 +9,7 @@ from collections.abc import Iterator
 
 from ..errors import MitextureError
 from .grid import RunSpec
-from .run import execute_run
+from .run import execute_run, one_line
 
 
 def available_cpus() -> int:
@@ -30,23 +30,15 @@ def _crashed(spec: RunSpec, sweep_dir: str, why: str) -> dict:
     """The record of a run whose worker died without reporting (killed, out of memory,
     crashed in native code); written so that results.csv and --resume see it."""
     from ..pipeline.result import atomic_write_json
-    from .run import record_path, run_dir
+    from .run import new_record, record_path, run_dir
 
-    rec = {
-        "run_id": spec.run_id,
-        "photos": spec.photos,
-        "photos_dir": spec.photos_dir,
-        "mesh": spec.mesh,
-        "envmap": spec.envmap,
-        "preset": spec.preset,
-        "seed": spec.seed,
-        "status": "failed",
-        "error": f"worker died: {why}",
-        "stage": "worker",
-        "seconds": 0.0,
-        "out": str(run_dir(sweep_dir, spec.run_id)),
-        "scores": {},
-    }
+    rec = new_record(
+        spec,
+        "failed",
+        f"worker died: {why}",
+        stage="worker",
+        out=str(run_dir(sweep_dir, spec.run_id)),
+    )
     atomic_write_json(record_path(sweep_dir, spec.run_id), rec)
     return rec
 
@@ -130,8 +122,7 @@ class RayExecutor:
                 )
         except Exception as exc:
             where = self.address or "a local cluster"
-            first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-            raise MitextureError(f"could not start Ray ({where}): {first}") from None
+            raise MitextureError(f"could not start Ray ({where}): {one_line(exc)}") from None
         self._started = True
         return ray
 
@@ -153,8 +144,7 @@ class RayExecutor:
                     try:
                         yield ray.get(ref)
                     except Exception as exc:  # the worker died (RayTaskError, WorkerCrashed)
-                        first = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
-                        yield _crashed(spec, sweep_dir, f"{type(exc).__name__}: {first}")
+                        yield _crashed(spec, sweep_dir, one_line(exc))
         finally:
             if self._started:
                 ray.shutdown()

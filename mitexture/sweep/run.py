@@ -47,7 +47,7 @@ def is_finished(sweep_dir: Path, run_id: str) -> bool:
     return bool(rec and rec.get("status") == "done" and is_complete(run_dir(sweep_dir, run_id)))
 
 
-def _one_line(exc: BaseException) -> str:
+def one_line(exc: BaseException) -> str:
     from ..errors import MitextureError
 
     text = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
@@ -56,19 +56,23 @@ def _one_line(exc: BaseException) -> str:
     return f"{type(exc).__name__}: {text}" if text else type(exc).__name__
 
 
-def _cap_threads(cpus: int) -> None:
-    """A run uses the CPUs it declared: torch and Dr.Jit pools capped before any work (the
-    prior's training runs before the renderer would cap them)."""
-    os.environ.setdefault("OMP_NUM_THREADS", str(cpus))
-    import torch
-
-    torch.set_num_threads(cpus)
-    try:
-        import drjit as dr
-
-        dr.set_thread_count(cpus)
-    except Exception:  # pragma: no cover - Dr.Jit without a thread pool API
-        pass
+def new_record(spec: RunSpec, status: str, error: str = "", **extra) -> dict:
+    """A run's record with its identifying fields; the one shape every writer and reader of
+    ``records/`` and results.csv shares."""
+    return {
+        "run_id": spec.run_id,
+        "photos": spec.photos,
+        "photos_dir": spec.photos_dir,
+        "mesh": spec.mesh,
+        "envmap": spec.envmap,
+        "preset": spec.preset,
+        "seed": spec.seed,
+        "status": status,
+        "error": error,
+        "seconds": 0.0,
+        "scores": {},
+        **extra,
+    }
 
 
 def execute_run(spec: dict, sweep_dir: str) -> dict:
@@ -85,30 +89,20 @@ def execute_run(spec: dict, sweep_dir: str) -> dict:
     out = run_dir(sweep_dir, s.run_id)
     log = sweep_dir / LOGS / f"{s.run_id}.log"
     log.parent.mkdir(parents=True, exist_ok=True)
-    rec = {
-        "run_id": s.run_id,
-        "photos": s.photos,
-        "photos_dir": s.photos_dir,
-        "mesh": s.mesh,
-        "envmap": s.envmap,
-        "preset": s.preset,
-        "seed": s.seed,
-        "status": "failed",
-        "error": "",
-        "stage": "transfer",
-        "seconds": 0.0,
-        "transfer_s": 0.0,
-        "evaluate_s": 0.0,
-        "resumed": False,
-        "out": str(out),
-        "host": os.uname().nodename if hasattr(os, "uname") else "",
-        "scores": {},
-    }
+    rec = new_record(
+        s,
+        "failed",
+        stage="transfer",
+        transfer_s=0.0,
+        evaluate_s=0.0,
+        resumed=False,
+        out=str(out),
+        host=os.uname().nodename if hasattr(os, "uname") else "",
+    )
     t0 = time.perf_counter()
     with open(log, "a") as fh, contextlib.redirect_stdout(fh), contextlib.redirect_stderr(fh):
         print(f"== {s.run_id} ({time.strftime('%Y-%m-%d %H:%M:%S')})", flush=True)
         try:
-            _cap_threads(s.cpus)
             from ..pipeline.transfer import run_transfer
             from .grid import run_config
 
@@ -149,7 +143,7 @@ def execute_run(spec: dict, sweep_dir: str) -> dict:
             rec["notes"] = list(ev.get("notes") or [])
             rec["status"], rec["stage"] = "done", ""
         except Exception as exc:  # the run failed; the sweep goes on
-            rec["error"] = _one_line(exc)
+            rec["error"] = one_line(exc)
             traceback.print_exc()
         rec["seconds"] = rec["transfer_s"] + rec["evaluate_s"] or time.perf_counter() - t0
         print(f"== {rec['status']} {rec['error']}", flush=True)
