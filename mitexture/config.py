@@ -157,12 +157,22 @@ class OptimConfig:
     batch: int = 1
     """Views rendered per step."""
     lr: float = 0.03
-    """Adam learning rate (on every level of the texture pyramid)."""
+    """Adam learning rate (of the coarsest level of the texture pyramid)."""
+    level_lr: float = 1.0
+    """Each finer pyramid level's rate is this times the next coarser one's (1 = the same
+    rate everywhere). Adam moves every texel by about lr per step whatever its gradient's
+    size, so texels that few pixels observe random-walk into speckle at the full rate."""
     lr_final: float = 0.003
     """Learning rate reached at the last step (cosine decay)."""
     loss: str = "srgb_mse"
     """Photometric loss on coverage-premultiplied colours: srgb_mse (squared error weighted by
     the sRGB slope at the photo; unbiased under render noise), or l1 / l2 on sRGB values."""
+    tv_albedo: float = 0.0
+    """Total-variation smoothness weight on albedo."""
+    colour_anchor: float = 0.0
+    """Weight of a loss tying each render's mean foreground colour (sRGB) to the photos'
+    (0 = off). A small prior's colour calibration is biased, and distillation follows the
+    bias into a global cast; the photos give the mean exactly."""
     tv_roughness: float = 0.03
     """Total-variation smoothness weight on roughness."""
     tv_metallic: float = 0.03
@@ -184,7 +194,9 @@ class OptimConfig:
             raise MitextureError(f"optim.loss must be srgb_mse, l1 or l2, not {self.loss!r}")
         if not 0.0 <= self.ema < 1.0:
             raise MitextureError("optim.ema must be in [0, 1)")
-        if self.tv_roughness < 0 or self.tv_metallic < 0 or self.metallic_prior < 0:
+        if not 0.0 < self.level_lr <= 1.0:
+            raise MitextureError("optim.level_lr must be in (0, 1]")
+        if min(self.tv_albedo, self.tv_roughness, self.tv_metallic, self.metallic_prior) < 0:
             raise MitextureError("optim.tv_* and optim.metallic_prior weights must be >= 0")
 
 
@@ -471,11 +483,22 @@ class TransferOptimConfig:
     steps: int = 2000
     """Distillation steps."""
     lr: float = 0.01
-    """Texture learning rate (bitmaps; the hash-grid field uses its own rates)."""
+    """Texture learning rate (bitmaps: of the coarsest pyramid level; the hash-grid field
+    uses its own rates)."""
+    level_lr: float = 1.0
+    """Each finer pyramid level's rate is this times the next coarser one's (1 = the same
+    rate everywhere). Adam moves every texel by about lr per step whatever its gradient's
+    size, so texels that few pixels observe random-walk into speckle at the full rate."""
     lr_final: float = 0.003
     """Learning rate at the last step (cosine decay)."""
     ema: float = 0.0
     """Moving average of the texture parameters that becomes the result (0 = last iterate)."""
+    tv_albedo: float = 0.0
+    """Total-variation smoothness weight on albedo."""
+    colour_anchor: float = 0.0
+    """Weight of a loss tying each render's mean foreground colour (sRGB) to the photos'
+    (0 = off). A small prior's colour calibration is biased, and distillation follows the
+    bias into a global cast; the photos give the mean exactly."""
     tv_roughness: float = 0.0
     """Total-variation smoothness weight on roughness."""
     tv_metallic: float = 0.0
@@ -487,8 +510,10 @@ class TransferOptimConfig:
         _positive(self, "steps", "lr", "lr_final", "checkpoint_every")
         if not 0.0 <= self.ema < 1.0:
             raise MitextureError("optim.ema must be in [0, 1)")
-        if self.tv_roughness < 0 or self.tv_metallic < 0:
-            raise MitextureError("optim.tv_* weights must be >= 0")
+        if not 0.0 < self.level_lr <= 1.0:
+            raise MitextureError("optim.level_lr must be in (0, 1]")
+        if min(self.tv_albedo, self.tv_roughness, self.tv_metallic, self.colour_anchor) < 0:
+            raise MitextureError("optim.tv_* and optim.colour_anchor weights must be >= 0")
 
 
 @dataclass

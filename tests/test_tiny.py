@@ -168,3 +168,45 @@ def test_tiny_transfer_resumes_exactly(tmp_path, monkeypatch):
         torch.testing.assert_close(
             a["guidance"]["phi"][k], b["guidance"]["phi"][k], rtol=1e-2, atol=1e-4
         )
+
+
+def test_colour_anchor_gradient_is_the_mean_error_on_every_foreground_pixel():
+    from mitexture.pipeline.transfer import colour_anchor_loss
+
+    g = torch.Generator().manual_seed(0)
+    image = torch.rand(1, 3, 12, 10, generator=g, dtype=torch.float64, requires_grad=True)
+    alpha = torch.zeros(12, 10, dtype=torch.float64)
+    alpha[2:9, 3:8] = 1.0
+    target = torch.tensor([0.2, 0.5, 0.9], dtype=torch.float64)
+    loss = colour_anchor_loss(image, alpha, target)
+    loss.backward()
+    fg = alpha > 0.5
+    mean = image.detach()[0][:, fg].mean(1)
+    assert torch.isclose(loss, fg.sum() * ((mean - target) ** 2).sum())
+    expect = 2 * (mean - target)
+    assert torch.allclose(image.grad[0][:, fg], expect[:, None].expand(-1, int(fg.sum())))
+    assert (image.grad[0][:, ~fg] == 0).all()
+    # against central finite differences at one foreground pixel
+    h = 1e-6
+    for c in range(3):
+        p = image.detach().clone()
+        p[0, c, 4, 5] += h
+        m = image.detach().clone()
+        m[0, c, 4, 5] -= h
+        fd = (colour_anchor_loss(p, alpha, target) - colour_anchor_loss(m, alpha, target)) / (2 * h)
+        assert abs(float(fd) - float(image.grad[0, c, 4, 5])) < 1e-6
+
+
+def test_level_lr_slows_the_fine_levels_of_the_pyramid():
+    from mitexture.config import load_transfer_config
+    from mitexture.pipeline.fit import make_optimizer
+    from mitexture.texture.bitmap import BitmapTexture
+
+    cfg = load_transfer_config(None, ["optim.lr=0.02", "optim.level_lr=0.5"])
+    tex = BitmapTexture(32, levels=3)
+    opt = make_optimizer(tex, cfg)
+    lrs = [g["lr"] for g in opt.param_groups]
+    assert [g["params"][0].shape[-1] for g in opt.param_groups] == [32, 16, 8]
+    assert np.allclose(lrs, [0.005, 0.01, 0.02])
+    with pytest.raises(Exception, match="level_lr"):
+        load_transfer_config(None, ["optim.level_lr=0"])

@@ -187,6 +187,12 @@ def make_optimizer(texture, cfg: FitConfig):
 
     if hasattr(texture, "param_groups"):
         groups = texture.param_groups(cfg.hashgrid.lr_encoding, cfg.hashgrid.lr_mlp)
+    elif hasattr(texture, "pyramid") and cfg.optim.level_lr != 1.0:
+        n = len(texture.pyramid)  # level 0 is the finest; the coarsest gets optim.lr
+        groups = []
+        for lvl, p in enumerate(texture.pyramid):
+            lr = cfg.optim.lr * cfg.optim.level_lr ** (n - 1 - lvl)
+            groups.append({"params": [p], "lr": lr, "base_lr": lr})
     else:
         groups = [
             {"params": list(texture.parameters()), "lr": cfg.optim.lr, "base_lr": cfg.optim.lr}
@@ -299,6 +305,8 @@ def fit_textures(
                 seed=(cfg.seed * 1_000_003 + step * oc.batch + b),
             )
             loss = photometric_loss(img, targets[i], oc.loss)
+            if oc.tv_albedo > 0:
+                loss = loss + oc.tv_albedo * total_variation(maps["albedo"])
             if oc.tv_roughness > 0:
                 loss = loss + oc.tv_roughness * total_variation(maps["roughness"])
             if oc.tv_metallic > 0:

@@ -16,7 +16,8 @@ VIEWS = ("left_front", "right_front", "left_back", "right_back")
 
 def _svg_curve(values, *, width=520, height=160, label="", color="#1f77b4") -> str:
     """A polyline of ``values`` (smoothed with a running mean) as an inline SVG."""
-    v = np.asarray([x for x in values if np.isfinite(x)], np.float64)
+    # NaN is written to JSON as null: both mean "no value at this step"
+    v = np.asarray([x for x in values if x is not None and np.isfinite(x)], np.float64)
     if v.size < 2:
         return "<p>(no curve)</p>"
     k = max(1, v.size // 50)
@@ -89,6 +90,11 @@ def write_report(
         "<h2>Distillation</h2>",
         _svg_curve([c["grad_norm"] for c in curve], label="|PGSD gradient|"),
         _svg_curve([c["loss_phi"] for c in curve], label="eps_phi denoising loss", color="#d62728"),
+        _svg_curve(
+            [c.get("colour_err", float("nan")) for c in curve],
+            label="|mean render colour - mean photo colour| (sRGB)",
+            color="#2ca02c",
+        ),
     ]
     if scores:
         parts += [

@@ -111,6 +111,7 @@ class Distiller:
         self.timings = StepTimings()
         self.step = 0
         self.curve: list[dict] = []
+        self.colour_target = None  # (3,) sRGB, for optim.colour_anchor
         self._torch = torch
 
     def state_dict(self) -> dict:
@@ -168,6 +169,13 @@ class Distiller:
             )
         t2 = time.perf_counter()
         tm.add("condition", t2 - t1)
+        anchor, colour_err = None, float("nan")
+        if self.colour_target is not None:
+            a = colour_anchor_loss(image, rgba[..., 3], self.colour_target)
+            n = float((rgba[..., 3].detach() > 0.99).sum())
+            colour_err = math.sqrt(float(a.detach()) / max(n, 1.0))  # |mean - target|
+            if oc.colour_anchor > 0:
+                anchor = oc.colour_anchor * a
         gc = cfg.guidance
         if gc.patches > 0:  # the tiny prior models patches of the object, not whole views
             from ..guidance.tiny import foreground_crops
@@ -188,6 +196,10 @@ class Distiller:
         tm.add("eps_phi", inner.get("eps_phi", 0.0))
         t4 = time.perf_counter()
         total = loss
+        if anchor is not None:
+            total = total + anchor
+        if oc.tv_albedo > 0:
+            total = total + oc.tv_albedo * total_variation(maps["albedo"])
         if oc.tv_roughness > 0:
             total = total + oc.tv_roughness * total_variation(maps["roughness"])
         if oc.tv_metallic > 0:
@@ -210,12 +222,19 @@ class Distiller:
             "t": info.t,
             "grad_norm": info.grad_norm,
             "loss_phi": loss_phi,
+            "colour_err": colour_err,
             "view": view,
         }
         if not math.isfinite(info.grad_norm):
             raise MitextureError(f"distillation diverged at step {step}")
-        self.curve.append({k: rec[k] for k in ("step", "t", "grad_norm", "loss_phi")})
+        self.curve.append(
+            {k: rec[k] for k in ("step", "t", "grad_norm", "loss_phi", "colour_err")}
+        )
         return rec
+
+    def set_colour_target(self, rgb_srgb) -> None:
+        """The mean foreground sRGB colour ``optim.colour_anchor`` ties the renders to."""
+        self.colour_target = self._torch.as_tensor(np.asarray(rgb_srgb, np.float32))
 
     def init_albedo(self, rgb_linear) -> None:
         """Start a bitmap texture's albedo at one colour (its coarsest level holds it)."""
@@ -238,15 +257,29 @@ class Distiller:
         return self.texture
 
 
-def mean_photo_colour(photos) -> np.ndarray:
-    """Linear RGB of the photos' mean foreground colour (each photo weighted equally)."""
+def mean_photo_colour(photos, *, linear: bool = True) -> np.ndarray:
+    """The photos' mean foreground colour (each photo weighted equally): linear RGB, or
+    sRGB with ``linear=False``."""
     from ..assets.images import srgb_to_linear
 
     means = []
     for img, m in zip(photos.images, photos.masks, strict=True):
         w = (m > 0.5).astype(np.float64)
         means.append((img * w[..., None]).reshape(-1, 3).sum(0) / max(w.sum(), 1.0))
-    return srgb_to_linear(np.clip(np.mean(means, 0), 0, 1)).astype(np.float32)
+    srgb = np.clip(np.mean(means, 0), 0, 1)
+    return (srgb_to_linear(srgb) if linear else srgb).astype(np.float32)
+
+
+def colour_anchor_loss(image, alpha, target):
+    """n * |mean - target|^2 over the n foreground pixels of ``image`` ((1, 3, H, W) sRGB;
+    ``alpha`` (H, W) coverage): its gradient pulls every foreground pixel by 2 (mean - target),
+    whatever the object's size in the view, and leaves the pattern around the mean free."""
+    w = (alpha.detach() > 0.99).to(image.dtype)
+    n = w.sum()
+    if float(n) < 1:
+        return image.sum() * 0.0
+    mean = (image[0] * w).sum((1, 2)) / n
+    return n * ((mean - target.to(image.device, image.dtype)) ** 2).sum()
 
 
 def load_models(cfg: TransferConfig, *, controlnet: bool = True):
@@ -376,6 +409,7 @@ def run_transfer(
         dist = Distiller(cfg, renderer, mesh, models, psi.unet, prompt)
         if cfg.texture.init_from_photos:
             dist.init_albedo(mean_photo_colour(photos))
+        dist.set_colour_target(mean_photo_colour(photos, linear=False))
         if resume:
             dist.load_state_dict(torch.load(ckpt_dir / "state.pt", weights_only=False))
 
