@@ -734,7 +734,10 @@ TINY_TRANSFER_DEFAULTS = {
         "camera_lr": 1e-3,
         "phi_lr": 1e-4,
     },
-    "optim": {"steps": 400, "lr": 0.01, "lr_final": 0.002, "ema": 0.9},
+    # the small prior's colour calibration is biased (too dark on bear_plushie, too yellow on
+    # colorful_sneaker): tie each render's mean colour to the photos' (0.1 / 0.3 / 1.0
+    # measured on both: 0.3 best, benchmarks/README.md)
+    "optim": {"steps": 400, "lr": 0.01, "lr_final": 0.002, "ema": 0.9, "colour_anchor": 0.3},
 }
 """What ``transfer`` changes from TransferConfig's (Stable Diffusion) defaults when the
 backend is tiny; any of it can still be set by a preset or --set."""

@@ -210,3 +210,34 @@ def test_level_lr_slows_the_fine_levels_of_the_pyramid():
     assert np.allclose(lrs, [0.005, 0.01, 0.02])
     with pytest.raises(Exception, match="level_lr"):
         load_transfer_config(None, ["optim.level_lr=0"])
+
+
+def test_colour_anchor_pulls_the_renders_to_the_photos_mean_colour(tmp_path, monkeypatch):
+    """From a grey start, the anchored run's mean render colour ends much nearer the photos'
+    than the same run without the anchor (same seeds, same prior)."""
+    from mitexture.demo import procedural_mesh, save_obj
+
+    monkeypatch.setenv("MITEXTURE_CACHE", str(tmp_path / "cache"))
+    photos = write_photos(tmp_path / "photos", size=(72, 80))
+    mesh = save_obj(tmp_path / "vase.obj", procedural_mesh())
+
+    def run(out, anchor):
+        a = [
+            "transfer", "--images", photos, "--mesh", mesh, "--out", tmp_path / out,
+            "--steps", "30", "--res", "48", "--texture-res", "32", "--quiet",
+            "--set", "tiny.size=16", "--set", "tiny.channels=[8, 16]", "--set", "tiny.steps=3",
+            "--set", "tiny.photo_res=40", "--set", "texture.levels=2",
+            "--set", "texture.init_from_photos=false", "--set", "optim.lr=0.1",
+            "--set", "optim.lr_final=0.05",
+            "--set", "render.views_res=32", "--set", "render.views_spp=2",
+            "--set", f"optim.colour_anchor={anchor}",
+        ]  # fmt: skip
+        assert main([str(x) for x in a]) == 0
+        curve = json.loads((tmp_path / out / "metrics.json").read_text())["curve"]
+        return [c["colour_err"] for c in curve]
+
+    free, anchored = run("free", 0.0), run("anchored", 3.0)
+    assert free[0] == pytest.approx(anchored[0])  # the same first render
+    # the mean varies from view to view: compare the last 10 steps' average
+    assert np.mean(anchored[-10:]) < 0.6 * np.mean(free[-10:])
+    assert np.mean(anchored[-10:]) < 0.6 * anchored[0]

@@ -227,9 +227,7 @@ class Distiller:
         }
         if not math.isfinite(info.grad_norm):
             raise MitextureError(f"distillation diverged at step {step}")
-        self.curve.append(
-            {k: rec[k] for k in ("step", "t", "grad_norm", "loss_phi", "colour_err")}
-        )
+        self.curve.append({k: rec[k] for k in ("step", "t", "grad_norm", "loss_phi", "colour_err")})
         return rec
 
     def set_colour_target(self, rgb_srgb) -> None:
