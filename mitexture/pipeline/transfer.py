@@ -171,7 +171,8 @@ class Distiller:
         tm.add("condition", t2 - t1)
         anchor, colour_err = None, float("nan")
         if self.colour_target is not None:
-            a = colour_anchor_loss(image, rgba[..., 3], self.colour_target)
+            with torch.set_grad_enabled(oc.colour_anchor > 0):  # else only the error is logged
+                a = colour_anchor_loss(image, rgba[..., 3], self.colour_target)
             n = float((rgba[..., 3].detach() > 0.99).sum())
             colour_err = math.sqrt(float(a.detach()) / max(n, 1.0))  # |mean - target|
             if oc.colour_anchor > 0:
