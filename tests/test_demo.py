@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 
@@ -216,3 +218,10 @@ def test_transfer_demo_sample_and_report(tmp_path, monkeypatch):
     for s in srcs:
         assert (tmp_path / s).is_file(), s
     assert "<svg" in page and "Timings" in page
+    assert page.count("<svg") == 3 and "mean render colour" in page
+    # metrics read back from JSON carry null where a value was NaN (SDS has no eps_phi loss)
+    back = json.loads((res / "metrics.json").read_text())
+    for c in back["curve"][:1]:
+        c["loss_phi"] = c["colour_err"] = None
+    page = write_report(tmp_path, res, sample["photos"], relit, back, None).read_text()
+    assert page.count("<polyline") == 3
