@@ -139,6 +139,7 @@ def test_glb_trimesh_roundtrip_uv_and_channels(tmp_path):
     pbr = gltf["materials"][0]["pbrMetallicRoughness"]
     assert pbr["metallicFactor"] == 1.0 and pbr["roughnessFactor"] == 1.0
     assert pbr["baseColorFactor"] == [1.0, 1.0, 1.0, 1.0]
+    assert gltf["materials"][0]["doubleSided"] is True  # as the renderer that made the maps
     assert gltf["accessors"][0]["min"] == np.asarray(mesh.vertices.min(0), float).tolist()
 
     scene = trimesh.load(path)
@@ -274,9 +275,9 @@ def test_scene_xml_loads_and_renders_with_right_uv_and_linear_textures(tmp_path,
     params = mi.traverse(scene)
     # Linear EXR reaches the BSDF untouched (no gamma), one channel for roughness.
     np.testing.assert_allclose(
-        np.array(params["mesh.bsdf.base_color.data"]), maps["albedo"], atol=1e-6
+        np.array(params["mesh.bsdf.brdf_0.base_color.data"]), maps["albedo"], atol=1e-6
     )
-    assert np.array(params["mesh.bsdf.roughness.data"]).shape == (8, 8, 1)
+    assert np.array(params["mesh.bsdf.brdf_0.roughness.data"]).shape == (8, 8, 1)
     assert np.array(params["envmap.data"]).shape[:2] == (8, 18)  # loaded (+2 wrap columns)
     _assert_quadrants(_render(mi, out / "scene.xml"))
     # The scene's own sensor renders too (front view framing the mesh).

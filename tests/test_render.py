@@ -306,3 +306,22 @@ def test_envmap_scale_change_reuses_the_compiled_kernels(sphere, grad_env):
         dr.set_flag(dr.JitFlag.KernelHistory, False)
     jit = [k for k in history if k.get("type") == dr.KernelType.JIT]
     assert jit and all(k.get("cache_hit") for k in jit), [k.get("cache_hit") for k in jit]
+
+
+def test_an_open_surface_is_textured_from_behind_too():
+    """A single quad (an open mesh) under a uniform sky looks the same from its back as from
+    its front: the BSDF is two-sided, so inner sides seen through openings are not black."""
+    from mitexture.assets.mesh import MeshData
+
+    v = np.array([[-1, 1, 0], [1, 1, 0], [1, -1, 0], [-1, -1, 0]], np.float32)
+    uv = np.array([[0, 0], [1, 0], [1, 1], [0, 1]], np.float32)
+    f = np.array([[0, 2, 1], [0, 3, 2]], np.int32)
+    quad = MeshData(v, f, uv, np.tile(np.float32([0, 0, 1]), (4, 1)))
+    r = Renderer(quad, np.ones((8, 16, 3), np.float32), texture_res=4)
+    maps = constant_maps(4, 0.6, 0.8, 0.0)
+    front = r.render(maps, orbit_camera(0.0, 0.0, 4.0, width=24), spp=16, seed=0).numpy()
+    back = r.render(maps, orbit_camera(180.0, 0.0, 4.0, width=24), spp=16, seed=0).numpy()
+    on = (front[..., 3] > 0.999) & (back[..., 3] > 0.999)
+    assert on.sum() > 50
+    f_mean, b_mean = front[on, :3].mean(), back[on, :3].mean()
+    assert f_mean > 0.3 and abs(b_mean - f_mean) < 0.05 * f_mean

@@ -158,7 +158,7 @@ def glb_bytes(mesh: MeshData, maps: Mapping[str, np.ndarray], *, name: str = "mi
                 ],
             }
         ],
-        "materials": [{"name": name, "pbrMetallicRoughness": pbr}],
+        "materials": [{"name": name, "pbrMetallicRoughness": pbr, "doubleSided": True}],
         "samplers": [
             {
                 "magFilter": _LINEAR,

@@ -122,12 +122,14 @@ def scene_xml_text(
         em = _add(scene, "emitter", type="constant", id="envmap")
         _add(em, "rgb", "radiance", value=repr(float(envmap_scale)))
     ext = Path(mesh_file).suffix.lower().lstrip(".")
-    # Fixed ids give stable mi.traverse keys: 'mesh.bsdf.base_color.data', 'envmap.data', ...
+    # Fixed ids give stable mi.traverse keys: 'mesh.bsdf.brdf_0.base_color.data', 'envmap.data'
     shape = _add(scene, "shape", type=ext, id="mesh")
     _add(shape, "string", "filename", value=mesh_file)
     if ext == "obj":  # Mitsuba's OBJ loader flips v by default, which is the OBJ rule we write
         _add(shape, "boolean", "flip_tex_coords", value="true")
-    bsdf = _add(shape, "bsdf", type="principled")
+    # two-sided, as the renderer that made the maps: open meshes show their inner side
+    two = _add(shape, "bsdf", type="twosided", id="bsdf")
+    bsdf = _add(two, "bsdf", type="principled")
     for key, param, raw in (
         ("albedo", "base_color", False),
         ("roughness", "roughness", True),

@@ -82,14 +82,20 @@ def build_scene(
     """The Mitsuba scene of a textured mesh lit by an envmap (emitters hidden from the camera).
 
     ``max_depth`` 2 = direct lighting only, 3 = one indirect bounce (``prb`` integrator).
-    The surface is a principled BSDF over the bitmaps ``maps``, or ``bsdf`` when given (an
+    The surface is a two-sided principled BSDF over the bitmaps ``maps``, or ``bsdf`` when given (an
     already loaded BSDF, e.g. with other textures).
     """
     if bsdf is None:
+        # two-sided: Mitsuba's principled BSDF is black from behind, and open meshes (scans,
+        # shells, models with holes) show their inner side through the openings; a closed
+        # mesh with outward winding renders the same either way
         bsdf = mi.load_dict(
             {
-                "type": "principled",
-                **{BSDF_PARAM[k]: bitmap_texture(mi, maps[k]) for k in MAPS},
+                "type": "twosided",
+                "bsdf": {
+                    "type": "principled",
+                    **{BSDF_PARAM[k]: bitmap_texture(mi, maps[k]) for k in MAPS},
+                },
             }
         )
     sensor = {
