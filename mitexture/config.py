@@ -499,9 +499,6 @@ class TransferOptimConfig:
     """Weight of a loss tying each render's mean foreground colour (sRGB) to the photos'
     (0 = off). A small prior's colour calibration is biased, and distillation follows the
     bias into a global cast; the photos give the mean exactly."""
-    colour_calibrate: bool = False
-    """After distillation, scale the albedo per channel so renders from the training cameras
-    have the photos' mean foreground colour (removes what is left of a colour cast)."""
     tv_roughness: float = 0.0
     """Total-variation smoothness weight on roughness."""
     tv_metallic: float = 0.0
@@ -740,14 +737,7 @@ TINY_TRANSFER_DEFAULTS = {
     # the small prior's colour calibration is biased (too dark on bear_plushie, too yellow on
     # colorful_sneaker): tie each render's mean colour to the photos' (0.1 / 0.3 / 1.0
     # measured on both: 0.3 best, benchmarks/README.md)
-    "optim": {
-        "steps": 400,
-        "lr": 0.01,
-        "lr_final": 0.002,
-        "ema": 0.9,
-        "colour_anchor": 0.3,
-        "colour_calibrate": True,
-    },
+    "optim": {"steps": 400, "lr": 0.01, "lr_final": 0.002, "ema": 0.9, "colour_anchor": 0.3},
 }
 """What ``transfer`` changes from TransferConfig's (Stable Diffusion) defaults when the
 backend is tiny; any of it can still be set by a preset or --set."""

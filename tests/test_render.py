@@ -325,21 +325,3 @@ def test_an_open_surface_is_textured_from_behind_too():
     assert on.sum() > 50
     f_mean, b_mean = front[on, :3].mean(), back[on, :3].mean()
     assert f_mean > 0.3 and abs(b_mean - f_mean) < 0.05 * f_mean
-
-
-def test_colour_calibration_finds_the_albedo_of_a_known_render(sphere):
-    """Renders of albedo (0.3, 0.45, 0.8) give a mean colour; calibrating a grey 0.5 albedo
-    to that colour recovers the albedo's per-channel ratios and the colour itself."""
-    from mitexture.pipeline.calibrate import calibrate_albedo, mean_render_colour
-
-    r = Renderer(sphere, gradient_envmap(), texture_res=8)
-    cams = [orbit_camera(az, 10.0, DIST, width=RES) for az in (0.0, 120.0, 240.0)]
-    truth = constant_maps(8, 0.5, 0.6, 0.0)
-    truth["albedo"] = np.broadcast_to(np.float32([0.3, 0.45, 0.8]), (8, 8, 3)).copy()
-    target = mean_render_colour(r, truth, cams, spp=32)
-    start = constant_maps(8, 0.5, 0.6, 0.0)
-    out, gain = calibrate_albedo(r, start, cams, target, spp=32)
-    np.testing.assert_allclose(out["albedo"][0, 0], [0.3, 0.45, 0.8], rtol=0.03)
-    np.testing.assert_allclose(gain, np.array([0.3, 0.45, 0.8]) / 0.5, rtol=0.03)
-    np.testing.assert_allclose(mean_render_colour(r, out, cams, spp=32), target, atol=0.01)
-    assert out["roughness"] is start["roughness"]  # only the albedo changes

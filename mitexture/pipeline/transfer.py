@@ -269,21 +269,6 @@ def mean_photo_colour(photos, *, linear: bool = True) -> np.ndarray:
     return (srgb_to_linear(srgb) if linear else srgb).astype(np.float32)
 
 
-CALIBRATION_VIEWS = 8
-
-
-def calibrate_colour(cfg: TransferConfig, renderer, mesh, maps: dict, photos):
-    """``optim.colour_calibrate``: the albedo scaled so renders from 8 cameras drawn like the
-    training ones (not the evaluation's standard views) have the photos' mean colour."""
-    from .calibrate import calibrate_albedo
-
-    cams = [
-        sample_camera(cfg, mesh, 1_000_000 + i, cfg.render.res)[0] for i in range(CALIBRATION_VIEWS)
-    ]
-    target = mean_photo_colour(photos, linear=False)
-    return calibrate_albedo(renderer, maps, cams, target, spp=cfg.render.spp)
-
-
 def colour_anchor_loss(image, alpha, target):
     """n * |mean - target|^2 over the n foreground pixels of ``image`` ((1, 3, H, W) sRGB;
     ``alpha`` (H, W) coverage): its gradient pulls every foreground pixel by 2 (mean - target),
@@ -451,9 +436,6 @@ def run_transfer(
 
         texture = dist.final_texture()
         maps = texture.bake()
-        gain = None
-        if cfg.optim.colour_calibrate:
-            maps, gain = calibrate_colour(cfg, renderer, mesh, maps, photos)
         metrics = {
             "command": "transfer",
             "backend": cfg.model.resolved_backend,
@@ -462,7 +444,6 @@ def run_transfer(
             "prompt": prompt,
             "personalize": psi.info(),
             "curve": dist.curve,
-            "colour_gain": None if gain is None else [float(g) for g in gain],
             "timings": {
                 "load_s": t_load,
                 "personalize_s": t_personalize,
