@@ -169,10 +169,6 @@ class OptimConfig:
     the sRGB slope at the photo; unbiased under render noise), or l1 / l2 on sRGB values."""
     tv_albedo: float = 0.0
     """Total-variation smoothness weight on albedo."""
-    colour_anchor: float = 0.0
-    """Weight of a loss tying each render's mean foreground colour (sRGB) to the photos'
-    (0 = off). A small prior's colour calibration is biased, and distillation follows the
-    bias into a global cast; the photos give the mean exactly."""
     tv_roughness: float = 0.03
     """Total-variation smoothness weight on roughness."""
     tv_metallic: float = 0.03
