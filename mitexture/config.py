@@ -167,8 +167,6 @@ class OptimConfig:
     loss: str = "srgb_mse"
     """Photometric loss on coverage-premultiplied colours: srgb_mse (squared error weighted by
     the sRGB slope at the photo; unbiased under render noise), or l1 / l2 on sRGB values."""
-    tv_albedo: float = 0.0
-    """Total-variation smoothness weight on albedo."""
     tv_roughness: float = 0.03
     """Total-variation smoothness weight on roughness."""
     tv_metallic: float = 0.03
@@ -192,7 +190,7 @@ class OptimConfig:
             raise MitextureError("optim.ema must be in [0, 1)")
         if not 0.0 < self.level_lr <= 1.0:
             raise MitextureError("optim.level_lr must be in (0, 1]")
-        if min(self.tv_albedo, self.tv_roughness, self.tv_metallic, self.metallic_prior) < 0:
+        if min(self.tv_roughness, self.tv_metallic, self.metallic_prior) < 0:
             raise MitextureError("optim.tv_* and optim.metallic_prior weights must be >= 0")
 
 
@@ -489,8 +487,6 @@ class TransferOptimConfig:
     """Learning rate at the last step (cosine decay)."""
     ema: float = 0.0
     """Moving average of the texture parameters that becomes the result (0 = last iterate)."""
-    tv_albedo: float = 0.0
-    """Total-variation smoothness weight on albedo."""
     colour_anchor: float = 0.0
     """Weight of a loss tying each render's mean foreground colour (sRGB) to the photos'
     (0 = off). A small prior's colour calibration is biased, and distillation follows the
@@ -508,7 +504,7 @@ class TransferOptimConfig:
             raise MitextureError("optim.ema must be in [0, 1)")
         if not 0.0 < self.level_lr <= 1.0:
             raise MitextureError("optim.level_lr must be in (0, 1]")
-        if min(self.tv_albedo, self.tv_roughness, self.tv_metallic, self.colour_anchor) < 0:
+        if min(self.tv_roughness, self.tv_metallic, self.colour_anchor) < 0:
             raise MitextureError("optim.tv_* and optim.colour_anchor weights must be >= 0")
 
 

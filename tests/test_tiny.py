@@ -178,11 +178,12 @@ def test_colour_anchor_gradient_is_the_mean_error_on_every_foreground_pixel():
     alpha = torch.zeros(12, 10, dtype=torch.float64)
     alpha[2:9, 3:8] = 1.0
     target = torch.tensor([0.2, 0.5, 0.9], dtype=torch.float64)
-    loss = colour_anchor_loss(image, alpha, target)
+    loss, err = colour_anchor_loss(image, alpha, target)
     loss.backward()
     fg = alpha > 0.5
     mean = image.detach()[0][:, fg].mean(1)
     assert torch.isclose(loss, fg.sum() * ((mean - target) ** 2).sum())
+    assert err == pytest.approx(float((mean - target).norm()))
     expect = 2 * (mean - target)
     assert torch.allclose(image.grad[0][:, fg], expect[:, None].expand(-1, int(fg.sum())))
     assert (image.grad[0][:, ~fg] == 0).all()
@@ -193,12 +194,15 @@ def test_colour_anchor_gradient_is_the_mean_error_on_every_foreground_pixel():
         p[0, c, 4, 5] += h
         m = image.detach().clone()
         m[0, c, 4, 5] -= h
-        fd = (colour_anchor_loss(p, alpha, target) - colour_anchor_loss(m, alpha, target)) / (2 * h)
+        fd = (colour_anchor_loss(p, alpha, target)[0] - colour_anchor_loss(m, alpha, target)[0]) / (
+            2 * h
+        )
         assert abs(float(fd) - float(image.grad[0, c, 4, 5])) < 1e-6
 
 
 def test_level_lr_slows_the_fine_levels_of_the_pyramid():
     from mitexture.config import load_transfer_config
+    from mitexture.errors import MitextureError
     from mitexture.pipeline.fit import make_optimizer
     from mitexture.texture.bitmap import BitmapTexture
 
@@ -208,7 +212,7 @@ def test_level_lr_slows_the_fine_levels_of_the_pyramid():
     lrs = [g["lr"] for g in opt.param_groups]
     assert [g["params"][0].shape[-1] for g in opt.param_groups] == [32, 16, 8]
     assert np.allclose(lrs, [0.005, 0.01, 0.02])
-    with pytest.raises(Exception, match="level_lr"):
+    with pytest.raises(MitextureError, match="level_lr"):
         load_transfer_config(None, ["optim.level_lr=0"])
 
 

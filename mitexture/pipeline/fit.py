@@ -305,8 +305,6 @@ def fit_textures(
                 seed=(cfg.seed * 1_000_003 + step * oc.batch + b),
             )
             loss = photometric_loss(img, targets[i], oc.loss)
-            if oc.tv_albedo > 0:
-                loss = loss + oc.tv_albedo * total_variation(maps["albedo"])
             if oc.tv_roughness > 0:
                 loss = loss + oc.tv_roughness * total_variation(maps["roughness"])
             if oc.tv_metallic > 0:

@@ -172,9 +172,7 @@ class Distiller:
         anchor, colour_err = None, float("nan")
         if self.colour_target is not None:
             with torch.set_grad_enabled(oc.colour_anchor > 0):  # else only the error is logged
-                a = colour_anchor_loss(image, rgba[..., 3], self.colour_target)
-            n = float((rgba[..., 3].detach() > 0.99).sum())
-            colour_err = math.sqrt(float(a.detach()) / max(n, 1.0))  # |mean - target|
+                a, colour_err = colour_anchor_loss(image, rgba[..., 3], self.colour_target)
             if oc.colour_anchor > 0:
                 anchor = oc.colour_anchor * a
         gc = cfg.guidance
@@ -199,8 +197,6 @@ class Distiller:
         total = loss
         if anchor is not None:
             total = total + anchor
-        if oc.tv_albedo > 0:
-            total = total + oc.tv_albedo * total_variation(maps["albedo"])
         if oc.tv_roughness > 0:
             total = total + oc.tv_roughness * total_variation(maps["roughness"])
         if oc.tv_metallic > 0:
@@ -256,29 +252,26 @@ class Distiller:
         return self.texture
 
 
-def mean_photo_colour(photos, *, linear: bool = True) -> np.ndarray:
-    """The photos' mean foreground colour (each photo weighted equally): linear RGB, or
-    sRGB with ``linear=False``."""
-    from ..assets.images import srgb_to_linear
-
+def mean_photo_colour(photos) -> np.ndarray:
+    """sRGB of the photos' mean foreground colour (each photo weighted equally)."""
     means = []
     for img, m in zip(photos.images, photos.masks, strict=True):
         w = (m > 0.5).astype(np.float64)
         means.append((img * w[..., None]).reshape(-1, 3).sum(0) / max(w.sum(), 1.0))
-    srgb = np.clip(np.mean(means, 0), 0, 1)
-    return (srgb_to_linear(srgb) if linear else srgb).astype(np.float32)
+    return np.clip(np.mean(means, 0), 0, 1).astype(np.float32)
 
 
 def colour_anchor_loss(image, alpha, target):
-    """n * |mean - target|^2 over the n foreground pixels of ``image`` ((1, 3, H, W) sRGB;
-    ``alpha`` (H, W) coverage): its gradient pulls every foreground pixel by 2 (mean - target),
-    whatever the object's size in the view, and leaves the pattern around the mean free."""
+    """(n * |mean - target|^2, |mean - target|) over the n foreground pixels of ``image``
+    ((1, 3, H, W) sRGB; ``alpha`` (H, W) coverage). The loss's gradient pulls every
+    foreground pixel by 2 (mean - target), whatever the object's size in the view, and
+    leaves the pattern around the mean free. NaN error when nothing is covered."""
     w = (alpha.detach() > 0.99).to(image.dtype)
     n = w.sum()
     if float(n) < 1:
-        return image.sum() * 0.0
-    mean = (image[0] * w).sum((1, 2)) / n
-    return n * ((mean - target.to(image.device, image.dtype)) ** 2).sum()
+        return image.sum() * 0.0, float("nan")
+    diff = (image[0] * w).sum((1, 2)) / n - target.to(image.device, image.dtype)
+    return n * (diff**2).sum(), float(diff.detach().norm())
 
 
 def load_models(cfg: TransferConfig, *, controlnet: bool = True):
@@ -406,9 +399,12 @@ def run_transfer(
         renderer = make_renderer(mesh, envmap, cfg)
         prompt = cfg.guidance.prompt or psi.prompt
         dist = Distiller(cfg, renderer, mesh, models, psi.unet, prompt)
+        photo_srgb = mean_photo_colour(photos)
         if cfg.texture.init_from_photos:
-            dist.init_albedo(mean_photo_colour(photos))
-        dist.set_colour_target(mean_photo_colour(photos, linear=False))
+            from ..assets.images import srgb_to_linear
+
+            dist.init_albedo(srgb_to_linear(photo_srgb))
+        dist.set_colour_target(photo_srgb)
         if resume:
             dist.load_state_dict(torch.load(ckpt_dir / "state.pt", weights_only=False))
 

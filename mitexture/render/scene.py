@@ -82,8 +82,8 @@ def build_scene(
     """The Mitsuba scene of a textured mesh lit by an envmap (emitters hidden from the camera).
 
     ``max_depth`` 2 = direct lighting only, 3 = one indirect bounce (``prb`` integrator).
-    The surface is a two-sided principled BSDF over the bitmaps ``maps``, or ``bsdf`` when given (an
-    already loaded BSDF, e.g. with other textures).
+    The surface is a two-sided principled BSDF over the bitmaps ``maps``, or ``bsdf`` when
+    given (an already loaded BSDF, e.g. with other textures).
     """
     if bsdf is None:
         # two-sided: Mitsuba's principled BSDF is black from behind, and open meshes (scans,
