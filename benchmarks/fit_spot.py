@@ -91,7 +91,7 @@ def main(argv=None) -> int:
     from mitexture.assets.mesh import load_mesh
     from mitexture.config import FitConfig, load_config
     from mitexture.pipeline.fit import run_fit
-    from mitexture.pipeline.relight import load_result
+    from mitexture.pipeline.result import load_result
     from mitexture.pipeline.synthetic import relit_psnr
     from mitexture.render.camera import standard_views
 
@@ -109,7 +109,8 @@ def main(argv=None) -> int:
         work / "views", mesh_path, envs["train"], work / "result", cfg, overwrite=True
     )
     t_fit = time.perf_counter() - t0
-    mesh, maps, _ = load_result(work / "result")
+    loaded = load_result(work / "result")
+    mesh, maps = loaded.mesh, loaded.maps()
     cams = list(standard_views(mesh.center, mesh.radius, res=args.res).values())
     test_env = load_envmap(envs["test"])
     train_env = load_envmap(envs["train"])

@@ -37,7 +37,7 @@ def child(args) -> int:
     from mitexture.assets.mesh import load_mesh
     from mitexture.config import FitConfig, load_config
     from mitexture.pipeline.fit import run_fit
-    from mitexture.pipeline.relight import load_result
+    from mitexture.pipeline.result import load_result
     from mitexture.pipeline.synthetic import relit_psnr
     from mitexture.render.camera import standard_views
     from mitexture.texture.dilate import texel_coverage_from_uv
@@ -54,7 +54,8 @@ def child(args) -> int:
     metrics = run_fit(case["views"], case["mesh"], case["train"], out, cfg, overwrite=True)
     fit_s = time.perf_counter() - t0
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    mesh, maps, _ = load_result(out)
+    loaded = load_result(out)
+    mesh, maps = loaded.mesh, loaded.maps()
     gt = {k: np.load(case["gt"])[k] for k in ("albedo", "roughness", "metallic")}
     cams = list(standard_views(mesh.center, mesh.radius, res=256).values())
     mesh0 = load_mesh(case["mesh"])

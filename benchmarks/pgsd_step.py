@@ -159,8 +159,9 @@ def main() -> int:
     from mitexture.assets.envmap import studio_envmap
     from mitexture.assets.mesh import load_mesh
     from mitexture.config import TransferConfig, load_config
+    from mitexture.pipeline.trainer import PhaseTimings
     from mitexture.pipeline.transfer import PHASES, Distiller
-    from mitexture.render.bridge import Renderer
+    from mitexture.render.bridge import make_renderer
 
     if not Path(args.mesh).is_file():
         print(f"skipped: {args.mesh} not found")
@@ -186,13 +187,13 @@ def main() -> int:
                 *overrides,
             ],
         )
-        renderer = Renderer(mesh, studio_envmap(), texture_res=cfg.texture.res, variant=variant)
+        renderer = make_renderer(
+            mesh, studio_envmap(), cfg.render, cfg.envmap, texture_res=cfg.texture.res
+        )
         models = models_for(tiny)
         dist = Distiller(cfg, renderer, mesh, models, psi, "a photo of sks object")
         dist.run_step()  # warm-up: kernel compilation, allocator
-        from mitexture.pipeline.transfer import StepTimings
-
-        dist.timings = StepTimings()
+        dist.trainer.timings = PhaseTimings(PHASES + ("optimizer",))
         t0 = time.perf_counter()
         for _ in range(args.steps):
             dist.run_step()
@@ -206,7 +207,7 @@ def main() -> int:
             flush=True,
         )
         del dist, renderer
-    cols = [p for p in PHASES]
+    cols = [*PHASES, "optimizer"]
     print()
     print("| variant | s/step | " + " | ".join(cols) + " | outside denoisers |")
     print("|---|---|" + "---|" * len(cols) + "---|")

@@ -191,7 +191,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.command is None:
         parser.print_help()
         return 2
-    from .errors import MitextureError
+    from .errors import MitextureError, one_line
 
     try:
         from . import commands
@@ -209,10 +209,8 @@ def main(argv: list[str] | None = None) -> int:
     except Exception as exc:  # an unexpected failure: one line unless debugging
         if os.environ.get("MITEXTURE_DEBUG"):
             raise
-        msg = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         print(
-            f"mitexture: internal error: {type(exc).__name__}: {msg} "
-            "(set MITEXTURE_DEBUG=1 for a traceback)",
+            f"mitexture: internal error: {one_line(exc)} (set MITEXTURE_DEBUG=1 for a traceback)",
             file=sys.stderr,
         )
         return 1

@@ -216,7 +216,6 @@ def cmd_demo(args) -> int:
     from .demo import write_transfer_sample
     from .pipeline.relight import relight
     from .pipeline.report import write_report
-    from .pipeline.result import prepare_out
     from .pipeline.transfer import run_transfer
 
     t0 = time.perf_counter()
@@ -227,7 +226,12 @@ def cmd_demo(args) -> int:
         "report.html",
     }
     # running the demo again replaces its own earlier output; anything else needs --overwrite
-    prepare_out(out, resume=False, overwrite=args.overwrite or previous_demo)
+    if out.is_dir() and any(out.iterdir()):
+        if not (args.overwrite or previous_demo):
+            raise MitextureError(f"output folder {out} is not empty; use --overwrite to replace it")
+        import shutil
+
+        shutil.rmtree(out)
     _positive_flag("--steps", args.steps)
     print("generating the sample (photos of a textured vase, a pebble mesh, an HDR sky)...")
     sample = write_transfer_sample(out / "inputs")

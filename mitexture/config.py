@@ -15,7 +15,7 @@ import types
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import Any, Literal, TypeVar
 
 from .errors import MitextureError
 
@@ -37,7 +37,7 @@ class RenderConfig:
     """Mitsuba variant: llvm_ad_rgb (CPU) or cuda_ad_rgb (GPU)."""
     threads: int = 0
     """Threads for Dr.Jit and torch together (0 = all cores)."""
-    rfilter: str = "box"
+    rfilter: Literal["box", "gaussian", "tent"] = "box"
     """Film reconstruction filter (box integrates each pixel exactly)."""
     views_res: int = 512
     """Size of the 4 standard views written to renders/ at the end."""
@@ -48,10 +48,6 @@ class RenderConfig:
         _positive(self, "res", "spp", "views_res", "views_spp")
         if self.max_depth < 2:
             raise MitextureError("render.max_depth must be >= 2 (2 = direct lighting)")
-        if self.rfilter not in ("box", "gaussian", "tent"):
-            raise MitextureError(
-                f"render.rfilter must be box, gaussian or tent, not {self.rfilter!r}"
-            )
 
 
 @dataclass
@@ -60,7 +56,7 @@ class TextureConfig:
 
     res: int = 1024
     """Texture resolution in texels (square maps)."""
-    kind: str = "bitmap"
+    kind: Literal["bitmap", "hashgrid"] = "bitmap"
     """Parameterisation: bitmap (texels optimised directly) or hashgrid (a neural BRDF field,
     hash encoding + MLP, queried at every texel's 3D point; see the hashgrid section)."""
     levels: int = 5
@@ -88,17 +84,10 @@ class TextureConfig:
         _positive(self, "res", "levels")
         if self.material_skip < 0:
             raise MitextureError("texture.material_skip must be >= 0")
-        if self.kind not in TEXTURE_KINDS:
-            raise MitextureError(
-                f"texture.kind must be one of {', '.join(TEXTURE_KINDS)}, not {self.kind!r}"
-            )
         if not 0.0 <= self.roughness_min < self.roughness_max <= 1.0:
             raise MitextureError("texture.roughness_min/max must satisfy 0 <= min < max <= 1")
         if self.res >> (self.levels - 1) < 4:
             raise MitextureError("texture.levels too many for texture.res (coarsest level < 4)")
-
-
-TEXTURE_KINDS = ("bitmap", "hashgrid")
 
 
 @dataclass
@@ -149,49 +138,60 @@ class EnvmapConfig:
 
 
 @dataclass
-class OptimConfig:
-    """Adam on the texture maps, with a cosine-decayed learning rate."""
+class OptimBase:
+    """What every optimisation loop shares (fit and transfer): Adam on the texture with a
+    short warm-up and a cosine-decayed learning rate, an optional moving average of the
+    parameters, smoothness priors on the material maps, checkpoints."""
 
     steps: int = 600
     """Optimisation steps."""
-    batch: int = 1
-    """Views rendered per step."""
     lr: float = 0.03
-    """Adam learning rate (of the coarsest level of the texture pyramid)."""
+    """Adam learning rate (bitmaps: of the coarsest pyramid level; the hash-grid field uses
+    its own rates, hashgrid.lr_*)."""
     level_lr: float = 1.0
     """Each finer pyramid level's rate is this times the next coarser one's (1 = the same
     rate everywhere). Adam moves every texel by about lr per step whatever its gradient's
     size, so texels that few pixels observe random-walk into speckle at the full rate."""
     lr_final: float = 0.003
     """Learning rate reached at the last step (cosine decay)."""
-    loss: str = "srgb_mse"
-    """Photometric loss on coverage-premultiplied colours: srgb_mse (squared error weighted by
-    the sRGB slope at the photo; unbiased under render noise), or l1 / l2 on sRGB values."""
+    ema: float = 0.98
+    """Decay of the moving average of the texture parameters that becomes the result
+    (0 = the last iterate); averages out Monte Carlo gradient noise."""
     tv_roughness: float = 0.03
     """Total-variation smoothness weight on roughness."""
     tv_metallic: float = 0.03
     """Total-variation smoothness weight on metallic."""
-    ema: float = 0.98
-    """Decay of the moving average of the texture parameters that becomes the result
-    (0 = the last iterate); averages out Monte Carlo gradient noise."""
-    metallic_prior: float = 0.005
-    """Weight of mean(metallic): where photos cannot tell a dark metal from a dark
-    dielectric, prefer the dielectric (metallic 0)."""
     checkpoint_every: int = 100
     """Steps between checkpoints (resume points)."""
 
     def validate(self) -> None:
-        _positive(self, "steps", "batch", "checkpoint_every")
-        if not (self.lr > 0 and self.lr_final > 0):
-            raise MitextureError("optim.lr and optim.lr_final must be > 0")
-        if self.loss not in ("srgb_mse", "l1", "l2"):
-            raise MitextureError(f"optim.loss must be srgb_mse, l1 or l2, not {self.loss!r}")
+        _positive(self, "steps", "lr", "lr_final", "checkpoint_every")
         if not 0.0 <= self.ema < 1.0:
             raise MitextureError("optim.ema must be in [0, 1)")
         if not 0.0 < self.level_lr <= 1.0:
             raise MitextureError("optim.level_lr must be in (0, 1]")
-        if min(self.tv_roughness, self.tv_metallic, self.metallic_prior) < 0:
-            raise MitextureError("optim.tv_* and optim.metallic_prior weights must be >= 0")
+        if min(self.tv_roughness, self.tv_metallic) < 0:
+            raise MitextureError("optim.tv_* weights must be >= 0")
+
+
+@dataclass
+class OptimConfig(OptimBase):
+    """fit: Adam on the texture maps against the photos, with a cosine-decayed rate."""
+
+    batch: int = 1
+    """Views rendered per step."""
+    loss: Literal["srgb_mse", "l1", "l2"] = "srgb_mse"
+    """Photometric loss on coverage-premultiplied colours: srgb_mse (squared error weighted by
+    the sRGB slope at the photo; unbiased under render noise), or l1 / l2 on sRGB values."""
+    metallic_prior: float = 0.005
+    """Weight of mean(metallic): where photos cannot tell a dark metal from a dark
+    dielectric, prefer the dielectric (metallic 0)."""
+
+    def validate(self) -> None:
+        super().validate()
+        _positive(self, "batch")
+        if self.metallic_prior < 0:
+            raise MitextureError("optim.metallic_prior must be >= 0")
 
 
 @dataclass
@@ -207,10 +207,7 @@ class FitConfig:
     optim: OptimConfig = field(default_factory=OptimConfig)
 
     def validate(self) -> None:
-        for f in dataclasses.fields(self):
-            v = getattr(self, f.name)
-            if dataclasses.is_dataclass(v):
-                v.validate()
+        _validate_sections(self)
 
 
 # --------------------------------------------------------------------------- transfer (PGSD)
@@ -223,7 +220,7 @@ DEPTH_CONTROLNET = "lllyasviel/control_v11f1p_sd15_depth"
 class ModelConfig:
     """The diffusion models: a hub id or a local folder in the diffusers layout."""
 
-    backend: str = "auto"
+    backend: Literal["auto", "tiny", "diffusers"] = "auto"
     """Denoiser backend: tiny (a small prior trained on the photos, no pretrained weights),
     diffusers (Stable Diffusion + ControlNet), or auto (diffusers when model.model is set,
     else tiny)."""
@@ -232,13 +229,13 @@ class ModelConfig:
     model_index.json ("" = stable-diffusion-v1-5/stable-diffusion-v1-5)."""
     controlnet: str = DEFAULT_CONTROLNET
     """ControlNet fed the rendered geometry (hub id, folder, or none)."""
-    condition: str = "normal"
+    condition: Literal["normal", "depth"] = "normal"
     """What the ControlNet sees: normal (camera-space normal map) or depth (inverse depth)."""
     tiny_vae: str = ""
     """Optional TAESD (AutoencoderTiny) used instead of the VAE's encoder ("" = the VAE)."""
     device: str = "cpu"
     """Torch device of the denoisers: cpu or cuda."""
-    dtype: str = "float32"
+    dtype: Literal["float32", "float16", "bfloat16"] = "float32"
     """Denoiser precision: float32, float16 (GPU) or bfloat16 (GPU, or CPUs with AMX/
     AVX512-BF16, where it is ~4x faster: benchmarks/README.md)."""
     channels_last: bool = False
@@ -248,18 +245,8 @@ class ModelConfig:
     """Strength of the ControlNet residuals."""
 
     def validate(self) -> None:
-        if self.backend not in BACKENDS:
-            raise MitextureError(
-                f"model.backend must be one of {', '.join(BACKENDS)}, not {self.backend!r}"
-            )
-        if self.condition not in ("normal", "depth"):
-            raise MitextureError(f"model.condition must be normal or depth, not {self.condition!r}")
         if self.device not in ("cpu", "cuda") and not self.device.startswith("cuda:"):
             raise MitextureError(f"model.device must be cpu or cuda, not {self.device!r}")
-        if self.dtype not in ("float32", "float16", "bfloat16"):
-            raise MitextureError(
-                f"model.dtype must be float32, float16 or bfloat16, not {self.dtype!r}"
-            )
         if self.dtype == "float16" and self.device == "cpu":
             raise MitextureError("model.dtype float16 needs model.device cuda (use bfloat16)")
         if self.controlnet_scale < 0:
@@ -284,9 +271,6 @@ class ModelConfig:
             "",
             "none",
         )
-
-
-BACKENDS = ("auto", "tiny", "diffusers")
 
 
 @dataclass
@@ -371,9 +355,9 @@ class PersonalizeConfig:
 class GuidanceConfig:
     """Personalised geometry-aware score distillation (PGSD = VSD without LoRA)."""
 
-    mode: str = "vsd"
+    mode: Literal["vsd", "sds"] = "vsd"
     """vsd: w(t) (eps_psi - eps_phi); sds: w(t) (eps_psi - noise)."""
-    phi: str = "base"
+    phi: Literal["base", "personalized", "copy"] = "base"
     """eps_phi's UNet: base (the original model, the paper's choice), personalized, or copy
     (a copy of eps_psi fine-tuned on the renders at phi_lr: the tiny backend's VSD)."""
     phi_lr: float = 1e-4
@@ -381,7 +365,7 @@ class GuidanceConfig:
     patches: int = 0
     """0: the whole render goes to the denoiser (resized to its resolution, as SD); N > 0:
     N random crops of the denoiser's size lying on the object (the tiny backend)."""
-    camera_encoder: str = "train"
+    camera_encoder: Literal["train", "frozen", "none"] = "train"
     """The camera encoder rho added to eps_phi's time embedding: train (lr camera_lr),
     frozen (stays at its zero output) or none."""
     camera_lr: float = 1e-4
@@ -410,7 +394,7 @@ class GuidanceConfig:
     """Highest diffusion time at the start."""
     t_max_final: float = 0.0
     """Highest diffusion time at the end (0 = no annealing); linear in between."""
-    weighting: str = "1-alpha_bar"
+    weighting: Literal["1-alpha_bar", "sqrt-alpha_bar-1-alpha_bar", "uniform"] = "1-alpha_bar"
     """w(t): 1-alpha_bar (the paper's), sqrt-alpha_bar-1-alpha_bar or uniform."""
     grad_clip: float = 0.0
     """Clip the latent gradient's magnitude element-wise (0 = off)."""
@@ -419,21 +403,8 @@ class GuidanceConfig:
 
     def validate(self) -> None:
         _positive(self, "camera_lr", "lora_rank", "phi_updates", "cfg")
-        if self.mode not in ("vsd", "sds"):
-            raise MitextureError(f"guidance.mode must be vsd or sds, not {self.mode!r}")
-        if self.phi not in ("base", "personalized", "copy"):
-            raise MitextureError(
-                f"guidance.phi must be base, personalized or copy, not {self.phi!r}"
-            )
         if self.phi_lr <= 0 or self.patches < 0:
             raise MitextureError("guidance.phi_lr must be > 0 and guidance.patches >= 0")
-        if self.camera_encoder not in ("train", "frozen", "none"):
-            raise MitextureError(
-                f"guidance.camera_encoder must be train, frozen or none, not "
-                f"{self.camera_encoder!r}"
-            )
-        if self.weighting not in ("1-alpha_bar", "sqrt-alpha_bar-1-alpha_bar", "uniform"):
-            raise MitextureError(f"guidance.weighting {self.weighting!r} is not known")
         if not 0.0 < self.t_min < self.t_max <= 1.0:
             raise MitextureError("guidance.t_min/t_max must satisfy 0 < t_min < t_max <= 1")
         if self.t_max_final and not self.t_min < self.t_max_final <= 1.0:
@@ -471,41 +442,31 @@ class CameraSamplingConfig:
 
 
 @dataclass
-class TransferOptimConfig:
-    """Adam on the texture during distillation."""
+class TransferOptimConfig(OptimBase):
+    """transfer: Adam on the texture during distillation."""
 
     steps: int = 2000
     """Distillation steps."""
     lr: float = 0.01
     """Texture learning rate (bitmaps: of the coarsest pyramid level; the hash-grid field
-    uses its own rates)."""
-    level_lr: float = 1.0
-    """Each finer pyramid level's rate is this times the next coarser one's (1 = the same
-    rate everywhere). Adam moves every texel by about lr per step whatever its gradient's
-    size, so texels that few pixels observe random-walk into speckle at the full rate."""
-    lr_final: float = 0.003
-    """Learning rate at the last step (cosine decay)."""
+    uses its own rates, hashgrid.lr_*)."""
     ema: float = 0.0
     """Moving average of the texture parameters that becomes the result (0 = last iterate)."""
-    colour_anchor: float = 0.0
-    """Weight of a loss tying each render's mean foreground colour (sRGB) to the photos'
-    (0 = off). A small prior's colour calibration is biased, and distillation follows the
-    bias into a global cast; the photos give the mean exactly."""
     tv_roughness: float = 0.0
     """Total-variation smoothness weight on roughness."""
     tv_metallic: float = 0.0
     """Total-variation smoothness weight on metallic."""
     checkpoint_every: int = 50
     """Steps between checkpoints (resume points)."""
+    colour_anchor: float = 0.0
+    """Weight of a loss tying each render's mean foreground colour (sRGB) to the photos'
+    (0 = off). A small prior's colour calibration is biased, and distillation follows the
+    bias into a global cast; the photos give the mean exactly."""
 
     def validate(self) -> None:
-        _positive(self, "steps", "lr", "lr_final", "checkpoint_every")
-        if not 0.0 <= self.ema < 1.0:
-            raise MitextureError("optim.ema must be in [0, 1)")
-        if not 0.0 < self.level_lr <= 1.0:
-            raise MitextureError("optim.level_lr must be in (0, 1]")
-        if min(self.tv_roughness, self.tv_metallic, self.colour_anchor) < 0:
-            raise MitextureError("optim.tv_* and optim.colour_anchor weights must be >= 0")
+        super().validate()
+        if self.colour_anchor < 0:
+            raise MitextureError("optim.colour_anchor must be >= 0")
 
 
 @dataclass
@@ -526,10 +487,7 @@ class TransferConfig:
     optim: TransferOptimConfig = field(default_factory=TransferOptimConfig)
 
     def validate(self) -> None:
-        for f in dataclasses.fields(self):
-            v = getattr(self, f.name)
-            if dataclasses.is_dataclass(v):
-                v.validate()
+        _validate_sections(self)
         if self.guidance.lora and self.guidance.mode != "vsd":
             raise MitextureError("guidance.lora needs guidance.mode vsd")
         if self.guidance.patches > 0 and self.model.use_controlnet:
@@ -537,6 +495,13 @@ class TransferConfig:
                 "guidance.patches crops the render, which a ControlNet cannot follow: "
                 "set model.controlnet=none"
             )
+
+
+def _validate_sections(cfg) -> None:
+    for f in dataclasses.fields(cfg):
+        v = getattr(cfg, f.name)
+        if dataclasses.is_dataclass(v):
+            v.validate()
 
 
 def _positive(obj, *names: str) -> None:
@@ -551,6 +516,7 @@ _SECTION = {
     TextureConfig: "texture",
     HashGridConfig: "hashgrid",
     EnvmapConfig: "envmap",
+    OptimBase: "optim",
     OptimConfig: "optim",
     ModelConfig: "model",
     TinyConfig: "tiny",
@@ -590,6 +556,13 @@ def from_dict(cls: type[T], data: dict, prefix: str = "") -> T:
 
 def _coerce(value: Any, tp: Any, key: str) -> Any:
     origin = typing.get_origin(tp)
+    if origin is Literal:  # a choice: validated here, for every choice field at once
+        choices = typing.get_args(tp)
+        if value not in choices:
+            raise MitextureError(
+                f"config key {key!r} must be one of {', '.join(map(str, choices))}, not {value!r}"
+            )
+        return value
     if origin in (typing.Union, types.UnionType):
         args = typing.get_args(tp)
         if value is None and type(None) in args:
@@ -758,7 +731,9 @@ def save_config(cfg: Any, path: str | Path) -> None:
     """Write the fully resolved config as YAML."""
     import yaml
 
-    Path(path).write_text(yaml.safe_dump(to_dict(cfg), sort_keys=False))
+    from .files import write_text
+
+    write_text(path, yaml.safe_dump(to_dict(cfg), sort_keys=False))
 
 
 def field_docs(cls: type, prefix: str = "") -> list[tuple[str, Any, str]]:
@@ -777,12 +752,16 @@ def field_docs(cls: type, prefix: str = "") -> list[tuple[str, Any, str]]:
 
 
 def _attribute_docstrings(cls: type) -> dict[str, str]:
+    """Attribute docstrings of ``cls`` and its dataclass bases (a subclass's own win)."""
+    docs: dict[str, str] = {}
+    for base in reversed(cls.__mro__):
+        if base is not cls and dataclasses.is_dataclass(base):
+            docs.update(_attribute_docstrings(base))
     try:
         tree = ast.parse(textwrap.dedent(inspect.getsource(cls)))
     except (OSError, TypeError):
-        return {}
+        return docs
     body = tree.body[0].body
-    docs = {}
     for node, nxt in zip(body, body[1:], strict=False):
         if (
             isinstance(node, ast.AnnAssign)

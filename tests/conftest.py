@@ -132,3 +132,46 @@ def write_photos(folder, n: int = 3, size=(40, 48), seed: int = 0):
         rgb = np.stack([0.7 * stripes + 0.1, 0.2 + 0.0 * xx, 0.6 * (1 - stripes) + 0.1], -1)
         save_png(folder / f"{i:02d}.png", np.dstack([rgb, alpha]).astype(np.float32))
     return folder
+
+
+# --------------------------------------------------------------------------- killed runs
+@pytest.fixture
+def kill_at(monkeypatch):
+    """``kill_at(step)``: every optimisation loop run afterwards is interrupted (Ctrl-C) just
+    before it takes ``step``; ``kill_at(None)`` lets runs go on again."""
+    from mitexture.pipeline.trainer import Trainer
+
+    real = Trainer.run_step
+
+    def arm(step):
+        if step is None:
+            monkeypatch.setattr(Trainer, "run_step", real)
+            return
+
+        def dying(self, objective):
+            if self.step == step:
+                raise KeyboardInterrupt
+            return real(self, objective)
+
+        monkeypatch.setattr(Trainer, "run_step", dying)
+
+    return arm
+
+
+def state_maps(result_dir) -> dict:
+    """The maps held by a result folder's checkpoint (the averaged parameters, baked)."""
+    from mitexture.pipeline.result import load_result
+
+    return load_result(result_dir).maps_from_checkpoint()
+
+
+def assert_resumed_like_whole(resumed: dict, whole: dict, at_kill: dict, rel: float = 1e-3):
+    """A resumed run's maps equal the uninterrupted run's, to a tolerance far below how far
+    the maps moved after the kill (so the check means something)."""
+    for k in whole:
+        moved = float(np.abs(whole[k] - at_kill[k]).max())
+        diff = float(np.abs(resumed[k] - whole[k]).max())
+        print(f"resume {k}: diff {diff:.2e}, moved after the kill {moved:.2e}")
+        if k == "albedo":  # the albedo must move for the comparison to mean anything
+            assert moved > 1e-3, "the maps did not move after the kill: the test proves nothing"
+        assert diff <= rel * max(moved, 1e-4), k

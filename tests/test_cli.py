@@ -230,34 +230,28 @@ def test_fit_end_to_end_then_refuse_overwrite_resume_export_relight(sample, tmp_
 
 
 @pytest.mark.parametrize("kind", ["bitmap", "hashgrid"])
-def test_resume_continues_a_killed_run(sample, tmp_path, capsys, kind):
-    """A run killed after its first checkpoint resumes and finishes with the full step count."""
-    import torch
+def test_resume_continues_a_killed_run(sample, tmp_path, capsys, kind, kill_at):
+    """A run killed after a checkpoint past the warm-up resumes, finishes with the full step
+    count and lands where an uninterrupted run lands, to a tolerance far below how far the
+    maps moved after the kill."""
+    from conftest import assert_resumed_like_whole, state_maps
+
+    from mitexture.export.textures import read_textures
+    from mitexture.pipeline.run_folder import load_state
+
+    every = ["--set", "optim.checkpoint_every=25", "--steps", "45", "--texture", kind]
+    whole = tmp_path / "whole"
+    code, err = run_cli(fit_args(sample, whole, *every), capsys)
+    assert code == 0, err
 
     out = tmp_path / "killed"
-    every = ["--set", "optim.checkpoint_every=3", "--steps", "9", "--texture", kind]
-    args = fit_args(sample, out, *every)
-    from mitexture.pipeline import fit as fitmod
-
-    real = fitmod.fit_textures
-
-    def dies_after_first_checkpoint(*a, on_checkpoint=None, **kw):
-        def cb(step, tex, opt, ema):
-            on_checkpoint(step, tex, opt, ema)
-            if step == 3:
-                raise KeyboardInterrupt
-
-        return real(*a, on_checkpoint=cb, **kw)
-
-    fitmod.fit_textures = dies_after_first_checkpoint
-    try:
-        code, err = run_cli(args, capsys)
-    finally:
-        fitmod.fit_textures = real
+    kill_at(30)  # 10 steps past the warm-up, 5 past the checkpoint at 25
+    code, err = run_cli(fit_args(sample, out, *every), capsys)
+    kill_at(None)
     assert code == 130 and "--resume" in err
     assert not (out / "metrics.json").exists(), "a killed run must not look complete"
-    state = torch.load(out / "checkpoints" / "state.pt", weights_only=False)
-    assert state["step"] == 3
+    assert load_state(out / "checkpoints" / "state.pt")["step"] == 25
+    at_kill = state_maps(out)
     code, err = run_cli(
         [
             "fit",
@@ -276,20 +270,11 @@ def test_resume_continues_a_killed_run(sample, tmp_path, capsys, kind):
     )
     assert code == 0, err
     m = json.loads((out / "metrics.json").read_text())
-    assert m["timings"]["steps"] == 9  # 3 before the kill + 6 after, none repeated
-
-    # and it lands where an uninterrupted run lands (same views, samples, optimiser state)
-    whole = tmp_path / "whole"
-    code, err = run_cli(fit_args(sample, whole, *every), capsys)
-    assert code == 0, err
-    from mitexture.export.textures import read_textures
-
-    a, b = read_textures(out / "textures"), read_textures(whole / "textures")
-    for k in a:
-        np.testing.assert_allclose(a[k], b[k], atol=2e-3, err_msg=k)
-    # the albedo moved away from its 0.5 start, so the match is not between two no-ops (the
-    # field starts slower: its encoding's features begin near zero)
-    assert np.abs(b["albedo"] - 0.5).max() > (0.01 if kind == "bitmap" else 0.002)
+    assert m["timings"]["steps"] == 45  # 25 before the kill + 20 after, none repeated
+    assert [c["step"] for c in m["curve"]] == list(range(45))
+    assert_resumed_like_whole(
+        read_textures(out / "textures"), read_textures(whole / "textures"), at_kill
+    )
     assert yaml.safe_load((out / "config.yaml").read_text())["texture"]["kind"] == kind
 
 
@@ -300,7 +285,7 @@ def test_hashgrid_export_rebakes_the_field_at_any_resolution(sample, tmp_path, c
     import torch.nn.functional as F
 
     from mitexture.export.textures import read_textures
-    from mitexture.pipeline.result import load_mesh_npz
+    from mitexture.pipeline.run_folder import load_mesh
     from mitexture.texture.bake import bake_texels
 
     out = tmp_path / "field"
@@ -313,7 +298,7 @@ def test_hashgrid_export_rebakes_the_field_at_any_resolution(sample, tmp_path, c
     assert fine.shape == (128, 128, 3)
     t = torch.from_numpy(fine).permute(2, 0, 1)[None]
     boxed = F.interpolate(t, size=(32, 32), mode="area")[0].permute(1, 2, 0).numpy()
-    inner = bake_texels(load_mesh_npz(out / "checkpoints" / "mesh.npz"), 32).coverage
+    inner = bake_texels(load_mesh(out / "checkpoints" / "mesh.npz"), 32).coverage
     err_box = np.abs(boxed - coarse["albedo"])[inner].mean()
     moved = np.abs(coarse["albedo"] - 0.5)[inner].mean()
     # the field was trained at the 32x32 texel points only: between them its finest levels

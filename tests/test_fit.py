@@ -62,7 +62,7 @@ def spot_small(tmp_path_factory):
 )
 def test_spot_fit_recovers_maps_and_relights(spot_small, kind, extra):
     from mitexture.assets.envmap import load_envmap
-    from mitexture.pipeline.relight import load_result
+    from mitexture.pipeline.result import load_result
     from mitexture.pipeline.synthetic import relit_psnr
     from mitexture.render.camera import standard_views
     from mitexture.texture.bake import bake_texels
@@ -75,7 +75,7 @@ def test_spot_fit_recovers_maps_and_relights(spot_small, kind, extra):
         s["work"] / f"out_{kind}",
         ["optim.steps=150", "texture.res=128", "render.spp=2", *extra],
     )
-    _, maps, _ = load_result(s["work"] / f"out_{kind}")
+    maps = load_result(s["work"] / f"out_{kind}").maps()
     cams = list(standard_views(s["mesh"].center, s["mesh"].radius, res=64).values())
     test_env = load_envmap(s["envs"]["test"])
     grey = {
@@ -103,7 +103,7 @@ def test_fit_separates_roughness_stripes(spot_small):
     """Roughness is identifiable under a light with highlights: glossy and matte stripes come
     out ordered the right way (under the soft training sky they hardly differ in the photos)."""
     from mitexture.assets.envmap import load_envmap
-    from mitexture.pipeline.relight import load_result
+    from mitexture.pipeline.result import load_result
     from mitexture.pipeline.synthetic import write_fit_case
     from mitexture.texture.bake import bake_texels
 
@@ -126,7 +126,7 @@ def test_fit_separates_roughness_stripes(spot_small):
         s["work"] / "out_studio",
         ["optim.steps=150", "texture.res=128", "texture.levels=4", "render.spp=2"],
     )
-    _, maps, _ = load_result(s["work"] / "out_studio")
+    maps = load_result(s["work"] / "out_studio").maps()
     cov = bake_texels(s["mesh"], 128).coverage
     gt_r = s["gt"]["roughness"][..., 0]
     fit_r = maps["roughness"][..., 0]

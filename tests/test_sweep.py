@@ -196,22 +196,22 @@ def test_ray_sweep_records_failures_and_resumes(data, tmp_path, monkeypatch):
 
 def test_killed_run_resumes_from_its_checkpoint(data, tmp_path, monkeypatch):
     """A worker killed mid-run leaves a checkpoint; the next execution continues from it."""
-    from mitexture.pipeline import transfer as T
+    from mitexture.pipeline.trainer import Trainer
     from mitexture.sweep.run import execute_run, read_record
 
     monkeypatch.setenv("MITEXTURE_CACHE", str(tmp_path / "cache"))
     grid = load_grid(write_grid(tmp_path / "g.yaml", root=str(data), set=[*TINY, "optim.steps=4"]))
     spec = grid.runs[0].as_dict()
-    orig = T.Distiller.run_step
+    orig = Trainer.run_step
     started, kill = [], [True]
 
-    def dying(self):
+    def dying(self, objective):
         started.append(self.step)
         if self.step == 3 and kill[0]:
             raise KeyboardInterrupt  # as a kill: nothing catches it
-        return orig(self)
+        return orig(self, objective)
 
-    monkeypatch.setattr(T.Distiller, "run_step", dying)
+    monkeypatch.setattr(Trainer, "run_step", dying)
     with pytest.raises(KeyboardInterrupt):
         execute_run(spec, str(tmp_path / "s"))
     assert read_record(tmp_path / "s", spec["run_id"]) is None  # no record: not finished

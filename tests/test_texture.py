@@ -51,7 +51,7 @@ def test_set_maps_round_trip():
 
 def test_parameter_average_removes_jitter():
     """Polyak averaging of noisy iterates lands nearer the optimum than the last iterate."""
-    from mitexture.pipeline.fit import ParamEMA
+    from mitexture.pipeline.trainer import ParamEMA
 
     torch.manual_seed(0)
     tex = BitmapTexture(8, 1)

@@ -12,8 +12,10 @@ from conftest import write_photos
 from mitexture.assets.photos import Photos, load_photos
 from mitexture.cli import main
 from mitexture.config import GuidanceConfig, TinyConfig
+from mitexture.demo import procedural_mesh, save_obj
 from mitexture.guidance import tiny
 from mitexture.guidance.pgsd import PGSD
+from mitexture.pipeline.run_folder import load_state
 
 SMALL = TinyConfig(size=16, channels=[8, 16], steps=40, batch=8, lr=3e-3, photo_res=48)
 
@@ -77,7 +79,6 @@ def test_phi_copy_starts_equal_to_psi_so_the_first_gradient_is_zero():
 
 
 def test_transfer_without_a_model_uses_the_tiny_backend(tmp_path, monkeypatch, capsys):
-    from mitexture.demo import procedural_mesh, save_obj
 
     monkeypatch.setenv("MITEXTURE_CACHE", str(tmp_path / "cache"))
     photos = write_photos(tmp_path / "photos", size=(72, 80))
@@ -97,7 +98,7 @@ def test_transfer_without_a_model_uses_the_tiny_backend(tmp_path, monkeypatch, c
     assert m["timings"]["steps"] == 3
     cfg = (tmp_path / "r" / "config.yaml").read_text()
     assert "phi: copy" in cfg and "patches: 8" in cfg  # the tiny defaults were applied
-    state = torch.load(tmp_path / "r" / "checkpoints" / "state.pt", weights_only=False)
+    state = load_state(tmp_path / "r" / "checkpoints" / "state.pt")
     assert state["guidance"]["phi"] is not None
     capsys.readouterr()
     args[args.index(str(tmp_path / "r"))] = str(tmp_path / "r2")
@@ -126,11 +127,12 @@ def test_load_photos_helper_shapes(tmp_path):
     assert len(ph) == 2 and ph.images[0].shape[2] == 3
 
 
-def test_tiny_transfer_resumes_exactly(tmp_path, monkeypatch):
-    """A killed tiny-backend run resumes to the uninterrupted result (eps_phi's copy and its
-    optimiser are part of the checkpoint)."""
-    from mitexture.demo import procedural_mesh, save_obj
-    from mitexture.pipeline import transfer as T
+def test_tiny_transfer_resumes_exactly(tmp_path, monkeypatch, kill_at):
+    """A tiny-backend run killed past the warm-up resumes to the uninterrupted result
+    (eps_phi's copy and its optimiser are part of the checkpoint), to a tolerance far below
+    how far the texture moved after the kill."""
+    from conftest import assert_resumed_like_whole, state_maps
+
 
     monkeypatch.setenv("MITEXTURE_CACHE", str(tmp_path / "cache"))
     photos = write_photos(tmp_path / "photos", size=(72, 80))
@@ -139,34 +141,29 @@ def test_tiny_transfer_resumes_exactly(tmp_path, monkeypatch):
     def args(out, *extra):
         a = [
             "transfer", "--images", photos, "--mesh", mesh, "--out", out,
-            "--steps", "4", "--res", "48", "--texture-res", "32", "--quiet",
+            "--steps", "34", "--res", "48", "--texture-res", "32", "--quiet",
             "--set", "tiny.size=16", "--set", "tiny.channels=[8, 16]", "--set", "tiny.steps=3",
             "--set", "tiny.photo_res=40", "--set", "texture.levels=2",
             "--set", "render.views_res=32", "--set", "render.views_spp=2",
-            "--set", "optim.checkpoint_every=2", *extra,
+            "--set", "optim.checkpoint_every=24", *extra,
         ]  # fmt: skip
         return [str(x) for x in a]
 
     assert main(args(tmp_path / "full")) == 0
-    orig = T.Distiller.run_step
-
-    def dying(self):
-        if self.step == 3:
-            raise KeyboardInterrupt
-        return orig(self)
-
-    monkeypatch.setattr(T.Distiller, "run_step", dying)
+    kill_at(27)  # past the 20-step warm-up and the checkpoint at 24
     assert main(args(tmp_path / "cut")) == 130
-    monkeypatch.setattr(T.Distiller, "run_step", orig)
+    kill_at(None)
+    at_kill = state_maps(tmp_path / "cut")
     assert main(args(tmp_path / "cut", "--resume")) == 0
-    a = torch.load(tmp_path / "full" / "checkpoints" / "state.pt", weights_only=False)
-    b = torch.load(tmp_path / "cut" / "checkpoints" / "state.pt", weights_only=False)
-    for k in a["texture"]:
-        diff = float((a["texture"][k] - b["texture"][k]).abs().max())
-        assert diff < 1e-3, k  # up to the summation order of Dr.Jit's gradient scatter
+    assert_resumed_like_whole(
+        state_maps(tmp_path / "cut"), state_maps(tmp_path / "full"), at_kill, rel=1e-2
+    )
+    a = load_state(tmp_path / "full" / "checkpoints" / "state.pt")
+    b = load_state(tmp_path / "cut" / "checkpoints" / "state.pt")
+    assert b["step"] == 34 and [c["t"] for c in b["curve"]] == [c["t"] for c in a["curve"]]
     for k in a["guidance"]["phi"]:  # the renders it trains on carry the same tiny noise
         torch.testing.assert_close(
-            a["guidance"]["phi"][k], b["guidance"]["phi"][k], rtol=1e-2, atol=1e-4
+            a["guidance"]["phi"][k], b["guidance"]["phi"][k], rtol=1e-3, atol=1e-6
         )
 
 
@@ -203,12 +200,12 @@ def test_colour_anchor_gradient_is_the_mean_error_on_every_foreground_pixel():
 def test_level_lr_slows_the_fine_levels_of_the_pyramid():
     from mitexture.config import load_transfer_config
     from mitexture.errors import MitextureError
-    from mitexture.pipeline.fit import make_optimizer
+    from mitexture.pipeline.trainer import make_optimizer
     from mitexture.texture.bitmap import BitmapTexture
 
     cfg = load_transfer_config(None, ["optim.lr=0.02", "optim.level_lr=0.5"])
     tex = BitmapTexture(32, levels=3)
-    opt = make_optimizer(tex, cfg)
+    opt = make_optimizer(tex, cfg.optim)
     lrs = [g["lr"] for g in opt.param_groups]
     assert [g["params"][0].shape[-1] for g in opt.param_groups] == [32, 16, 8]
     assert np.allclose(lrs, [0.005, 0.01, 0.02])
@@ -219,7 +216,6 @@ def test_level_lr_slows_the_fine_levels_of_the_pyramid():
 def test_colour_anchor_pulls_the_renders_to_the_photos_mean_colour(tmp_path, monkeypatch):
     """From a grey start, the anchored run's mean render colour ends much nearer the photos'
     than the same run without the anchor (same seeds, same prior)."""
-    from mitexture.demo import procedural_mesh, save_obj
 
     monkeypatch.setenv("MITEXTURE_CACHE", str(tmp_path / "cache"))
     photos = write_photos(tmp_path / "photos", size=(72, 80))

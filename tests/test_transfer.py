@@ -12,6 +12,7 @@ import torch
 from conftest import write_photos
 
 from mitexture.cli import main
+from mitexture.pipeline.run_folder import load_state
 
 ABLATIONS = Path(__file__).resolve().parents[1] / "configs" / "ablations"
 FAST = ["--steps", "3", "--res", "32", "--texture-res", "32", "--personalize-steps", "4"]
@@ -121,7 +122,7 @@ def test_the_texture_moves_and_only_it_and_rho_train(inputs, tiny_sd_dirs, cache
     for name, sd in before.items():
         for k, v in getattr(models, name).state_dict().items():
             assert torch.equal(v, sd[k]), f"{name}.{k}"
-    state = torch.load(tmp_path / "r" / "checkpoints" / "state.pt", weights_only=False)
+    state = load_state(tmp_path / "r" / "checkpoints" / "state.pt")
     assert state["guidance"]["rho"]["fc2.weight"].abs().sum() > 0  # rho left its zero start
     from mitexture.export.textures import read_textures
 
@@ -129,40 +130,34 @@ def test_the_texture_moves_and_only_it_and_rho_train(inputs, tiny_sd_dirs, cache
     assert np.abs(albedo - 0.5).max() > 1e-3  # the texture moved from its grey start
 
 
-def test_resume_continues_exactly(inputs, tiny_sd_dirs, cache, tmp_path, monkeypatch):
-    from mitexture.pipeline import transfer as T
+def test_resume_continues_exactly(inputs, tiny_sd_dirs, cache, tmp_path, kill_at):
+    """Killed past the warm-up, resumed: the texture and rho land where the uninterrupted
+    run's do, to a tolerance far below how far they moved after the kill."""
+    from conftest import assert_resumed_like_whole, state_maps
+
 
     full = tmp_path / "full"
-    args = ["--set", "optim.steps=4"]
+    args = ["--set", "optim.steps=30", "--set", "optim.checkpoint_every=22"]
     assert main(transfer_args(inputs, tiny_sd_dirs, full, *args)) == 0
 
     cut = tmp_path / "cut"
-    orig = T.Distiller.run_step
-
-    def dying(self):
-        if self.step == 3:
-            raise KeyboardInterrupt
-        return orig(self)
-
-    monkeypatch.setattr(T.Distiller, "run_step", dying)
+    kill_at(25)
     assert main(transfer_args(inputs, tiny_sd_dirs, cut, *args)) == 130
+    kill_at(None)
     assert not (cut / "metrics.json").exists()
-    assert torch.load(cut / "checkpoints" / "state.pt", weights_only=False)["step"] == 2
-    monkeypatch.setattr(T.Distiller, "run_step", orig)
+    at_kill = load_state(cut / "checkpoints" / "state.pt")
+    assert at_kill["step"] == 22
+    at_kill_maps = state_maps(cut)
     assert main(transfer_args(inputs, tiny_sd_dirs, cut, *args, "--resume")) == 0
-    a = torch.load(full / "checkpoints" / "state.pt", weights_only=False)
-    b = torch.load(cut / "checkpoints" / "state.pt", weights_only=False)
-    # equal up to the float summation order of Dr.Jit's threaded gradient scatter
-    moved = max(float((v - v.mean()).abs().max()) for v in a["texture"].values())
-    for k in a["texture"]:
-        diff = float((a["texture"][k] - b["texture"][k]).abs().max())
-        print("texture", k, diff, moved)
-        assert diff < 1e-3 * max(moved, 1.0), k
+    assert_resumed_like_whole(state_maps(cut), state_maps(full), at_kill_maps)
+    a = load_state(full / "checkpoints" / "state.pt")
+    b = load_state(cut / "checkpoints" / "state.pt")
     for k in a["guidance"]["rho"]:
-        ra, rb = a["guidance"]["rho"][k], b["guidance"]["rho"][k]
-        print("rho", k, float((ra - rb).abs().max()), float(ra.abs().max()))
-        torch.testing.assert_close(ra, rb, rtol=1e-3, atol=1e-6)
-    assert b["step"] == 4 and len(b["curve"]) == 4
+        ra, rb, r0 = (s["guidance"]["rho"][k] for s in (a, b, at_kill))
+        moved, diff = float((ra - r0).abs().max()), float((ra - rb).abs().max())
+        print("rho", k, diff, moved)
+        assert diff <= 1e-3 * moved, k
+    assert b["step"] == 30 and len(b["curve"]) == 30
     assert [r["t"] for r in a["curve"]] == [r["t"] for r in b["curve"]]
 
 

@@ -372,16 +372,15 @@ def block_copy_maps(photos, res, block: int = 32, seed: int = 0) -> dict[str, np
 def _make_renderer(
     mesh, texture_res, envmap, envmap_scale, envmap_rotation_deg, max_depth, variant
 ):
-    from ..render.bridge import Renderer
+    from ..config import EnvmapConfig, RenderConfig
+    from ..render.bridge import make_renderer
 
-    return Renderer(
+    return make_renderer(
         mesh,
-        np.asarray(envmap, np.float32),
-        texture_res=tuple(int(s) for s in texture_res),
-        envmap_scale=envmap_scale,
-        envmap_rotation_deg=envmap_rotation_deg,
-        max_depth=max_depth,
-        variant=variant,
+        envmap,
+        RenderConfig(max_depth=max_depth, variant=variant),
+        EnvmapConfig(scale=envmap_scale, rotation_deg=envmap_rotation_deg),
+        texture_res=texture_res,
     )
 
 
@@ -392,7 +391,6 @@ def _texture_res(maps: dict) -> tuple[int, int]:
 
 
 def _render_views(renderer, mesh: MeshData, maps: dict, res: int, spp: int) -> list[Pair]:
-    import torch
 
     from ..pipeline.render_io import to_display
     from ..render.camera import standard_views
@@ -403,9 +401,8 @@ def _render_views(renderer, mesh: MeshData, maps: dict, res: int, spp: int) -> l
     maps = {k: maps[k] for k in MAPS}
     out = []
     for i, (name, cam) in enumerate(standard_views(mesh.center, mesh.radius, res=res).items()):
-        with torch.no_grad():
-            # a fixed seed per view: a result and its baselines see the same sample pattern
-            rgba = renderer.render(maps, cam, spp=spp, seed=i).detach().cpu().numpy()
+        # a fixed seed per view: a result and its baselines see the same sample pattern
+        rgba = renderer.render_image(maps, cam, spp=spp, seed=i)
         mask = np.clip(rgba[..., 3], 0.0, 1.0).astype(np.float32)
         if not (mask > 0.5).any():
             raise MitextureError(f"the {name} render shows no foreground: the mesh is not in view")
@@ -463,12 +460,16 @@ class AppearanceScorer:
         variant: str = "llvm_ad_rgb",
         n_proj: int = 256,
         seed: int = 0,
+        renderer=None,
     ):
+        """``renderer``: a Renderer of ``mesh`` lit as wanted (e.g. a result's own,
+        :meth:`~mitexture.pipeline.result.Result.renderer`); built from ``envmap`` and the
+        lighting arguments when None."""
         self.mesh = mesh
         self.pairs = _pairs(photos)
         self.n_proj, self.seed = int(n_proj), int(seed)
         self._photo_feats = _features(self.pairs, what="photos")
-        self.renderer = _make_renderer(
+        self.renderer = renderer or _make_renderer(
             mesh,
             _resolution(texture_res),
             envmap,
@@ -579,27 +580,6 @@ def evaluate_appearance(
     return out
 
 
-def own_envmap(result_dir) -> Path:
-    """The envmap a result folder carries (``envmap.hdr`` / ``envmap.exr``, the run's copy).
-    Raises MitextureError when it has none."""
-    result_dir = Path(result_dir)
-    own = [p for p in sorted(result_dir.glob("envmap.*")) if p.suffix.lower() in (".hdr", ".exr")]
-    if not own:
-        raise MitextureError(f"{result_dir} holds no envmap.hdr/.exr: pass the envmap to use")
-    return own[0]
-
-
-def run_lighting(cfg: dict) -> dict:
-    """The envmap scale, rotation and render depth a run used, from its config dict:
-    ``{"envmap_scale", "envmap_rotation_deg", "max_depth"}`` (defaults 1, 0, 2)."""
-    env_cfg = cfg.get("envmap") or {}
-    return {
-        "envmap_scale": float(env_cfg.get("scale", 1.0)),
-        "envmap_rotation_deg": float(env_cfg.get("rotation_deg", 0.0)),
-        "max_depth": int((cfg.get("render") or {}).get("max_depth", 2)),
-    }
-
-
 def evaluate_result(
     result_dir,
     images_dir,
@@ -624,21 +604,17 @@ def evaluate_result(
     """
     from ..assets.envmap import load_envmap
     from ..assets.photos import load_photos
-    from ..pipeline.relight import load_result
+    from ..pipeline.result import load_result
 
     result_dir = Path(result_dir)
-    mesh, maps, cfg = load_result(result_dir)
+    result = load_result(result_dir)
     photos = load_photos(images_dir, masks_dir)
     if envmap is None:
-        envmap = own_envmap(result_dir)
-    light = run_lighting(cfg)
-    if envmap_scale is not None:
-        light["envmap_scale"] = float(envmap_scale)
-    if envmap_rotation_deg is not None:
-        light["envmap_rotation_deg"] = float(envmap_rotation_deg)
+        envmap = result.envmap_path
+    lighting = result.config.envmap
     scores = evaluate_appearance(
-        mesh,
-        maps,
+        result.mesh,
+        result.maps(),
         photos,
         load_envmap(envmap),
         res=res,
@@ -647,7 +623,11 @@ def evaluate_result(
         baselines=baselines,
         n_proj=n_proj,
         seed=seed,
-        **light,
+        envmap_scale=lighting.scale if envmap_scale is None else float(envmap_scale),
+        envmap_rotation_deg=(
+            lighting.rotation_deg if envmap_rotation_deg is None else float(envmap_rotation_deg)
+        ),
+        max_depth=result.config.render.max_depth,
     )
     scores.update(result=str(result_dir), images=str(images_dir), envmap=str(envmap))
     return scores

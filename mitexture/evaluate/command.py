@@ -60,7 +60,7 @@ def run_evaluate(args) -> int:
     """The ``evaluate`` command: score ``args.result`` against ``args.images`` (see the
     module docstring); returns the exit status. Any bad input is a one-line MitextureError
     raised before anything is written."""
-    from ..pipeline.result import atomic_write_json
+    from ..files import write_json
     from .suite import evaluate_run
 
     out = _out_path(args)
@@ -86,6 +86,6 @@ def run_evaluate(args) -> int:
     print(LEGEND)
     for note in ev["notes"]:
         print(f"note: {note}")
-    atomic_write_json(out, ev)
+    write_json(out, ev)
     print(f"wrote {out}")
     return 0

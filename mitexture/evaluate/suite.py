@@ -122,22 +122,29 @@ def evaluate_run(
 
     from ..assets.envmap import load_envmap
     from ..assets.photos import load_photos
-    from ..pipeline.relight import load_result
-    from .appearance import AppearanceScorer, own_envmap, run_lighting
+    from ..pipeline.result import load_result
+    from .appearance import AppearanceScorer
 
     result_dir = Path(result_dir)
     notes: list[str] = []
-    mesh, maps, cfg = load_result(result_dir)
-    own = own_envmap(result_dir)
+    result = load_result(result_dir)
+    maps = result.maps()
+    own = result.envmap_path
     own_env = load_envmap(own)
     photos = load_photos(images_dir, masks_dir)
     notes.extend(f"mask: {w}" for w in photos.warnings)
     extra = _relight_envmaps(envmaps)
     emb = _clip_model(clip, notes)
 
-    light = run_lighting(cfg)
     bar = tqdm(total=1 + len(extra), desc="evaluate", unit="envmap", disable=not progress)
-    scorer = AppearanceScorer(mesh, photos, own_env, texture_res=maps["albedo"].shape[:2], **light)
+    tex_res = maps["albedo"].shape[:2]
+    scorer = AppearanceScorer(
+        result.mesh,
+        photos,
+        own_env,
+        texture_res=tex_res,
+        renderer=result.renderer(own_env, texture_res=tex_res),
+    )
 
     def score(envmap_path: Path) -> tuple[dict, dict | None]:
         t0 = time.perf_counter()

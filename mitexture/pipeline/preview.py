@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import MitextureError
+from .result import load_result
 
 __all__ = ["ResultPreview", "envmap_choices", "own_envmap", "render_result"]
 
@@ -26,26 +27,19 @@ or None for the result's own copy."""
 
 def own_envmap(result_dir: str | Path) -> Path:
     """The envmap a result folder carries (``envmap.hdr`` or ``envmap.exr``)."""
-    own = [p for p in sorted(Path(result_dir).glob("envmap.*")) if p.suffix.lower() in ENVMAP_EXTS]
-    if not own:
-        raise MitextureError(f"{result_dir} holds no envmap.hdr/.exr: pass the envmap to use")
-    return own[0]
+    return load_result(result_dir).envmap_path
 
 
 class ResultPreview:
     """A result folder (from ``transfer`` or ``fit``) loaded once and rendered on demand."""
 
     def __init__(self, result_dir: str | Path, *, variant: str | None = None):
-        """``variant`` defaults to the run's ``render.variant`` (``llvm_ad_rgb`` if unset)."""
-        from .relight import load_result
-
+        """``variant`` defaults to the run's ``render.variant``."""
         self.result_dir = Path(result_dir)
-        self.mesh, self.maps, self.config = load_result(self.result_dir)
-        render_cfg = self.config.get("render") or {}
-        env_cfg = self.config.get("envmap") or {}
-        self.variant = variant or render_cfg.get("variant", "llvm_ad_rgb")
-        self.max_depth = int(render_cfg.get("max_depth", 2))
-        self.default_scale = float(env_cfg.get("scale", 1.0))
+        self.result = load_result(self.result_dir)
+        self.mesh, self.maps = self.result.mesh, self.result.maps()
+        self.variant = variant or self.result.config.render.variant
+        self.default_scale = float(self.result.config.envmap.scale)
         self._envmaps: dict[str, np.ndarray] = {}
         self._renderer = None
         self._current_env: np.ndarray | None = None  # the image the renderer holds now
@@ -58,26 +52,19 @@ class ResultPreview:
 
         if isinstance(envmap, np.ndarray):
             return envmap
-        path = own_envmap(self.result_dir) if envmap is None else Path(envmap)
+        path = self.result.envmap_path if envmap is None else Path(envmap)
         key = str(path.resolve())
         if key not in self._envmaps:
             self._envmaps[key] = load_envmap(path)
         return self._envmaps[key]
 
     def _renderer_for(self, envmap: EnvmapLike, scale: float, rotation_deg: float):
-        from ..render.bridge import Renderer
-
         env = self._envmap(envmap)
         if self._renderer is None:
-            self._renderer = Renderer(
-                self.mesh,
-                env,
-                texture_res=tuple(self.maps["albedo"].shape[:2]),
-                envmap_scale=scale,
-                envmap_rotation_deg=rotation_deg,
-                max_depth=self.max_depth,
-                variant=self.variant,
+            self._renderer = self.result.renderer(
+                env, texture_res=tuple(self.maps["albedo"].shape[:2]), variant=self.variant
             )
+            self._renderer.set_envmap(scale=scale, rotation_deg=rotation_deg)
         else:
             # the image is uploaded (and its sampling distribution rebuilt) only when the
             # envmap is another one; scale and rotation are cheap parameter updates. Holding
@@ -116,13 +103,9 @@ class ResultPreview:
         seed: int = 3,
     ) -> np.ndarray:
         """Premultiplied linear RGBA (res, res, 4) float32 render (see :meth:`render`)."""
-        import torch
-
         scale = self.default_scale if scale is None else float(scale)
         r = self._renderer_for(envmap, scale, float(rotation_deg))
-        with torch.no_grad():
-            img = r.render(self.maps, self.camera(view, res=res), spp=int(spp), seed=int(seed))
-        return np.asarray(img.detach().cpu().numpy(), np.float32)
+        return r.render_image(self.maps, self.camera(view, res=res), spp=int(spp), seed=int(seed))
 
     def render(
         self,

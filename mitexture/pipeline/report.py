@@ -119,7 +119,7 @@ def write_report(
     )
     parts += ["<h2>Timings (seconds)</h2><table>", rows, "</table></body></html>"]
     path = out / "report.html"
-    from .result import atomic_write_bytes
+    from ..files import write_bytes
 
-    atomic_write_bytes(path, "\n".join(parts).encode())
+    write_bytes(path, "\n".join(parts).encode())
     return path

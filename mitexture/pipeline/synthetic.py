@@ -46,17 +46,23 @@ def striped_roughness(res: int, stripes: int = 8, lo: float = 0.25, hi: float = 
     return np.broadcast_to(row[None, :, None], (res, res, 1)).copy()
 
 
+def _renderer(mesh: MeshData, envmap: np.ndarray, maps: dict, max_depth: int):
+    from ..config import RenderConfig
+    from ..render.bridge import make_renderer
+
+    return make_renderer(
+        mesh, envmap, RenderConfig(max_depth=max_depth), texture_res=maps["albedo"].shape[:2]
+    )
+
+
 def render_views(renderer, maps: dict, cameras, *, spp: int = 64, seed: int = 12345) -> np.ndarray:
     """(N, H, W, 4) straight-alpha linear images of ``maps`` from ``cameras``."""
-    import torch
-
     out = []
-    with torch.no_grad():
-        for i, cam in enumerate(cameras):
-            img = renderer.render(maps, cam, spp=spp, seed=seed + i).numpy().copy()
-            a = img[..., 3:4]
-            img[..., :3] = np.where(a > 1e-6, img[..., :3] / np.maximum(a, 1e-6), 0.0)
-            out.append(img)
+    for i, cam in enumerate(cameras):
+        img = renderer.render_image(maps, cam, spp=spp, seed=seed + i).copy()
+        a = img[..., 3:4]
+        img[..., :3] = np.where(a > 1e-6, img[..., :3] / np.maximum(a, 1e-6), 0.0)
+        out.append(img)
     return np.stack(out).astype(np.float32)
 
 
@@ -75,10 +81,8 @@ def write_fit_case(
 ) -> Path:
     """Render ``n_views`` calibrated views of ``mesh`` with ``maps`` into ``folder``."""
     from ..assets.views import save_views
-    from ..render.bridge import Renderer
 
-    tex_res = maps["albedo"].shape[0]
-    r = Renderer(mesh, envmap, texture_res=tex_res, max_depth=max_depth)
+    r = _renderer(mesh, envmap, maps, max_depth)
     cams = fibonacci_views(n_views, mesh.center, mesh.radius, res=res, seed=seed)
     images = render_views(r, maps, cams, spp=spp, seed=seed * 7919 + 1)
     save_views(folder, images, np.stack([c.to_world for c in cams]), cams[0].fov_x_deg, fmt=fmt)
@@ -100,13 +104,12 @@ def relit_psnr(
     The two are rendered with different seeds, so Monte Carlo noise counts against the
     fit exactly as it would against a re-render of the ground truth.
     """
-    from ..render.bridge import Renderer
     from .fit import psnr_foreground
 
-    gt_r = Renderer(mesh, envmap, texture_res=gt_maps["albedo"].shape[:2], max_depth=max_depth)
-    gt = render_views(gt_r, gt_maps, cameras, spp=spp, seed=1000)
-    fit_r = Renderer(mesh, envmap, texture_res=maps["albedo"].shape[:2], max_depth=max_depth)
-    fit = render_views(fit_r, maps, cameras, spp=spp, seed=2000)
+    gt = render_views(
+        _renderer(mesh, envmap, gt_maps, max_depth), gt_maps, cameras, spp=spp, seed=1000
+    )
+    fit = render_views(_renderer(mesh, envmap, maps, max_depth), maps, cameras, spp=spp, seed=2000)
     vals = []
     for a, b in zip(fit, gt, strict=False):
         a = a.copy()

@@ -13,16 +13,13 @@ Everything a step draws (camera, timestep, noise, Monte Carlo seed) is a functio
 
 from __future__ import annotations
 
-import math
 import time
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from ..config import TransferConfig, save_config, to_dict
+from ..config import TransferConfig, to_dict
 from ..errors import MitextureError
-from . import result as R
 
 PHASES = (
     "render",
@@ -32,31 +29,10 @@ PHASES = (
     "eps_psi",
     "eps_phi",
     "backward",
-    "optimizer",
     "rho",
 )
-"""Where a step's time goes (seconds summed over steps in metrics.json)."""
-
-
-@dataclass
-class StepTimings:
-    """Per-phase seconds summed over the run's steps."""
-
-    seconds: dict = field(default_factory=lambda: dict.fromkeys(PHASES, 0.0))
-    steps: int = 0
-
-    def add(self, phase: str, dt: float) -> None:
-        self.seconds[phase] = self.seconds.get(phase, 0.0) + dt
-
-    def as_dict(self) -> dict:
-        n = max(self.steps, 1)
-        total = sum(self.seconds.values())
-        return {
-            "steps": self.steps,
-            **{f"{k}_s": v for k, v in self.seconds.items()},
-            "ms_per_step": 1000 * total / n,
-            "share": {k: (v / total if total else 0.0) for k, v in self.seconds.items()},
-        }
+"""Where a distillation step's time goes besides Adam (seconds summed over steps in
+metrics.json, with ``optimizer``)."""
 
 
 def sample_camera(cfg: TransferConfig, mesh, step: int, res: int):
@@ -86,19 +62,25 @@ def condition_map(renderer, camera, kind: str) -> np.ndarray:
 
 
 class Distiller:
-    """The PGSD loop's state: texture, optimisers, guidance, timings (one object so that
-    tests and notebooks can step it by hand)."""
+    """The PGSD objective: what a distillation step computes for the
+    :class:`~mitexture.pipeline.trainer.Trainer` (render, condition, encode, the guidance
+    loss with the colour anchor and material priors, backward), then the update of eps_phi's
+    camera encoder (and LoRA, or copy) on the same render. It holds its Trainer, so tests
+    and notebooks can step it by hand (``run_step``)."""
+
+    phases = PHASES
+    watch = ("loss", "grad_norm")
 
     def __init__(self, cfg: TransferConfig, renderer, mesh, models, unet_psi, prompt: str):
-        import torch
-
         from ..guidance.pgsd import PGSD
-        from .fit import ParamEMA, make_optimizer, make_texture
+        from ..texture import make_texture
+        from .trainer import Trainer
 
         self.cfg, self.renderer, self.mesh = cfg, renderer, mesh
         self.texture = make_texture(cfg, renderer.device, mesh=mesh)
-        self.optimizer = make_optimizer(self.texture, cfg)
-        self.ema = ParamEMA(self.texture, cfg.optim.ema) if cfg.optim.ema > 0 else None
+        self.trainer = Trainer(
+            self.texture, cfg.optim, hashgrid=cfg.hashgrid, phases=PHASES, name="distillation"
+        )
         self.guidance = PGSD(
             models,
             unet_psi,
@@ -108,81 +90,82 @@ class Distiller:
             seed=cfg.seed,
         )
         self.use_condition = models.controlnet is not None
-        self.timings = StepTimings()
-        self.step = 0
-        self.curve: list[dict] = []
         self.colour_target = None  # (3,) sRGB, for optim.colour_anchor
-        self._torch = torch
+
+    @property
+    def step(self) -> int:
+        return self.trainer.step
+
+    @property
+    def curve(self) -> list[dict]:
+        return self.trainer.curve
+
+    @property
+    def timings(self):
+        return self.trainer.timings
 
     def state_dict(self) -> dict:
         return {
+            **self.trainer.state_dict(),
             "command": "transfer",
-            "step": self.step,
-            "texture": self.texture.state_dict(),
-            "optimizer": self.optimizer.state_dict(),
-            "ema": self.ema.state_dict() if self.ema is not None else None,
             "guidance": self.guidance.state_dict(),
-            "timings": {"seconds": self.timings.seconds, "steps": self.timings.steps},
-            "curve": self.curve,
             "config": to_dict(self.cfg),
         }
 
     def load_state_dict(self, state: dict) -> None:
-        self.texture.load_state_dict(state["texture"])
-        self.optimizer.load_state_dict(state["optimizer"])
-        if self.ema is not None and state.get("ema"):
-            self.ema.load_state_dict(state["ema"])
+        self.trainer.load_state_dict(state)
         self.guidance.load_state_dict(state["guidance"])
-        self.timings = StepTimings(dict(state["timings"]["seconds"]), state["timings"]["steps"])
-        self.curve = list(state.get("curve", []))
-        self.step = int(state["step"])
 
     def run_step(self) -> dict:
-        """One PGSD step (texture update + rho update); returns its numbers."""
+        """One whole step (texture update + rho update); returns its record."""
+        return self.trainer.run_step(self)
+
+    # -- the objective ----------------------------------------------------------------------
+    def _generator(self, step: int):
+        import torch
+
+        return torch.Generator().manual_seed(self.cfg.seed * 1_000_003 + step)
+
+    def compute(self, step: int, timings) -> dict:
+        """Forward and backward of the texture's loss at ``step``."""
         import torch
 
         from ..guidance.camera_encoder import camera_features
         from ..guidance.pgsd import srgb_over_white
         from ..guidance.prompts import view_name
         from ..texture.bitmap import total_variation
-        from .fit import lr_at
 
-        cfg, oc, tm = self.cfg, self.cfg.optim, self.timings
-        step = self.step
-        gen = torch.Generator().manual_seed(cfg.seed * 1_000_003 + step)
-        scale = lr_at(step, oc.steps, 1.0, oc.lr_final / oc.lr)
-        for g in self.optimizer.param_groups:
-            g["lr"] = g.get("base_lr", oc.lr) * scale
-
-        t0 = time.perf_counter()
-        camera, az, el = sample_camera(cfg, self.mesh, step, cfg.render.res)
-        maps = self.texture.maps()
-        rgba = self.renderer.render(maps, camera, spp=cfg.render.spp, seed=cfg.seed * 7_919 + step)
-        image = srgb_over_white(rgba)
-        t1 = time.perf_counter()
-        tm.add("render", t1 - t0)
-        cond = None
-        if self.use_condition:
-            k = condition_map(self.renderer, camera, cfg.model.condition)
-            cond = self.guidance.condition_image(
-                torch.from_numpy(np.ascontiguousarray(k.transpose(2, 0, 1)))[None]
+        cfg, oc = self.cfg, self.cfg.optim
+        gen = self._generator(step)
+        with timings.phase("render"):
+            camera, az, el = sample_camera(cfg, self.mesh, step, cfg.render.res)
+            maps = self.texture.maps()
+            rgba = self.renderer.render(
+                maps, camera, spp=cfg.render.spp, seed=cfg.seed * 7_919 + step
             )
-        t2 = time.perf_counter()
-        tm.add("condition", t2 - t1)
-        anchor, colour_err = None, float("nan")
-        if self.colour_target is not None:
-            with torch.set_grad_enabled(oc.colour_anchor > 0):  # else only the error is logged
-                a, colour_err = colour_anchor_loss(image, rgba[..., 3], self.colour_target)
-            if oc.colour_anchor > 0:
-                anchor = oc.colour_anchor * a
-        gc = cfg.guidance
-        if gc.patches > 0:  # the tiny prior models patches of the object, not whole views
-            from ..guidance.tiny import foreground_crops
+            image = srgb_over_white(rgba)
+        cond = None
+        with timings.phase("condition"):
+            if self.use_condition:
+                k = condition_map(self.renderer, camera, cfg.model.condition)
+                cond = self.guidance.condition_image(
+                    torch.from_numpy(np.ascontiguousarray(k.transpose(2, 0, 1)))[None]
+                )
+        with timings.phase("encode"):
+            anchor, colour_err = None, float("nan")
+            if self.colour_target is not None:
+                with torch.set_grad_enabled(oc.colour_anchor > 0):  # else only logged
+                    a, colour_err = colour_anchor_loss(image, rgba[..., 3], self.colour_target)
+                if oc.colour_anchor > 0:
+                    anchor = oc.colour_anchor * a
+            gc = cfg.guidance
+            if gc.patches > 0:  # the tiny prior models patches of the object, not whole views
+                from ..guidance.tiny import foreground_crops
 
-            image = foreground_crops(image, rgba[..., 3], self.guidance.encode_res, gc.patches, gen)
-        latents = self.guidance.encode(image)
-        t3 = time.perf_counter()
-        tm.add("encode", t3 - t2)
+                image = foreground_crops(
+                    image, rgba[..., 3], self.guidance.encode_res, gc.patches, gen
+                )
+            latents = self.guidance.encode(image)
         cam = torch.from_numpy(camera_features(camera.to_world, self.mesh.center, self.mesh.radius))
         cam = cam[None].expand(latents.shape[0], -1).to(self.guidance.device)
         view = view_name(az, el)
@@ -190,46 +173,45 @@ class Distiller:
         loss, info = self.guidance.loss(
             latents, cond, cam, view, step, oc.steps, gen, timings=inner
         )
-        tm.add("controlnet", inner.get("controlnet", 0.0))
-        tm.add("eps_psi", inner.get("eps_psi", 0.0))
-        tm.add("eps_phi", inner.get("eps_phi", 0.0))
-        t4 = time.perf_counter()
-        total = loss
-        if anchor is not None:
-            total = total + anchor
-        if oc.tv_roughness > 0:
-            total = total + oc.tv_roughness * total_variation(maps["roughness"])
-        if oc.tv_metallic > 0:
-            total = total + oc.tv_metallic * total_variation(maps["metallic"])
-        self.optimizer.zero_grad(set_to_none=True)
-        total.backward()
-        t5 = time.perf_counter()
-        tm.add("backward", t5 - t4)
-        self.optimizer.step()
-        if self.ema is not None:
-            self.ema.update(self.texture)
-        t6 = time.perf_counter()
-        tm.add("optimizer", t6 - t5)
-        loss_phi = self.guidance.update_phi(latents, cond, cam, view, gen)
-        tm.add("rho", time.perf_counter() - t6)
-        tm.steps += 1
-        self.step += 1
-        rec = {
+        for phase in ("controlnet", "eps_psi", "eps_phi"):
+            timings.add(phase, inner.get(phase, 0.0))
+        with timings.phase("backward"):
+            total = loss
+            if anchor is not None:
+                total = total + anchor
+            if oc.tv_roughness > 0:
+                total = total + oc.tv_roughness * total_variation(maps["roughness"])
+            if oc.tv_metallic > 0:
+                total = total + oc.tv_metallic * total_variation(maps["metallic"])
+            total.backward()
+        return {
             "step": step,
             "t": info.t,
             "grad_norm": info.grad_norm,
-            "loss_phi": loss_phi,
+            "loss": float(total.detach()),
             "colour_err": colour_err,
             "view": view,
+            # what update_phi trains on: the same render's latents and condition
+            "_phi_inputs": (latents, cond, cam, view, gen),
         }
-        if not math.isfinite(info.grad_norm):
-            raise MitextureError(f"distillation diverged at step {step}")
-        self.curve.append({k: rec[k] for k in ("step", "t", "grad_norm", "loss_phi", "colour_err")})
-        return rec
 
+    def after_step(self, step: int, timings, record: dict) -> None:
+        """Train eps_phi's extras (rho, LoRA, the copy) on this step's render."""
+        with timings.phase("rho"):
+            record["loss_phi"] = self.guidance.update_phi(*record.pop("_phi_inputs"))
+
+    def curve_entry(self, record: dict) -> dict:
+        return {k: record.get(k) for k in ("step", "t", "grad_norm", "loss_phi", "colour_err")}
+
+    def postfix(self, record: dict) -> dict:
+        return {"t": record["t"], "g": f"{record['grad_norm']:.3g}"}
+
+    # -- set-up -----------------------------------------------------------------------------
     def set_colour_target(self, rgb_srgb) -> None:
         """The mean foreground sRGB colour ``optim.colour_anchor`` ties the renders to."""
-        self.colour_target = self._torch.as_tensor(np.asarray(rgb_srgb, np.float32))
+        import torch
+
+        self.colour_target = torch.as_tensor(np.asarray(rgb_srgb, np.float32))
 
     def init_albedo(self, rgb_linear) -> None:
         """Start a bitmap texture's albedo at one colour (its coarsest level holds it)."""
@@ -242,14 +224,12 @@ class Distiller:
             level[:3] = torch.as_tensor(np.asarray(rgb_linear, np.float32), device=level.device)[
                 :, None, None
             ]
-        if self.ema is not None:  # the average starts from the same point
-            self.ema.shadow = [p.detach().clone() for p in self.texture.parameters()]
+        if self.trainer.ema is not None:  # the average starts from the same point
+            self.trainer.ema.reset(self.texture)
 
     def final_texture(self):
         """The texture that becomes the result (the averaged parameters with optim.ema)."""
-        if self.ema is not None:
-            self.ema.copy_to(self.texture)
-        return self.texture
+        return self.trainer.final_texture()
 
 
 def mean_photo_colour(photos) -> np.ndarray:
@@ -339,25 +319,18 @@ def run_transfer(
     models=None,
 ) -> dict:
     """The whole ``mitexture transfer`` command; returns the metrics written to metrics.json."""
-    import torch
-    from tqdm import tqdm
-
     from ..assets.envmap import load_envmap, save_envmap_exr, studio_envmap
     from ..assets.mesh import load_mesh
     from ..assets.photos import load_photos
-    from ..config import load_config
-    from .fit import finalize_result, make_renderer
+    from ..render import init as render_init
+    from ..render.bridge import make_renderer
+    from .run_folder import RunFolder
 
     t_start = time.perf_counter()
-    out = Path(out)
-    ckpt_dir = out / R.CKPT
-    if resume:
-        R.prepare_out(out, resume=True, overwrite=False)
-        saved = ckpt_dir / "config.yaml"
-        if saved.is_file():  # a resumed run continues with its own configuration
-            cfg = load_config(TransferConfig, saved)
-    from ..render import init as render_init
-
+    run = RunFolder(out, "transfer")
+    run.check(resume=resume, overwrite=overwrite)
+    if resume:  # a resumed run continues with its own configuration
+        cfg = run.saved_config(TransferConfig) or cfg
     # the variant and the thread cap now, not when the renderer is built: the prior's
     # training comes first and must keep to render.threads too (a sweep's runs share cores)
     render_init(cfg.render.variant, cfg.render.threads)
@@ -367,36 +340,31 @@ def run_transfer(
     envmap = load_envmap(envmap_path) if envmap_path else studio_envmap()
     if models is None and cfg.model.resolved_backend == "diffusers":
         models = load_models(cfg)
-    if not resume:
-        R.prepare_out(out, resume=False, overwrite=overwrite)
+    state = run.load_state() if resume else None
     t_load = time.perf_counter() - t_start
 
-    created = not out.exists()
-    try:
-        ckpt_dir.mkdir(parents=True, exist_ok=True)
-        save_config(cfg, ckpt_dir / "config.yaml")
-        R.save_mesh(ckpt_dir / "mesh.npz", mesh)
-        # the masks as used, for the user to check (automatic ones above all)
-        from ..assets.masks import write_mask_report
-
-        write_mask_report(out / "inputs", photos)
+    with run.writing(overwrite=overwrite and not resume):
         if envmap_path is None:
-            envmap_path = ckpt_dir / "envmap.exr"
+            envmap_path = run.ckpt / "envmap.exr"
             save_envmap_exr(envmap_path, envmap)
-        R.atomic_write_json(
-            ckpt_dir / "run.json",
+        run.record_inputs(
+            cfg,
+            mesh,
             {
-                "command": "transfer",
                 "images": str(Path(images_dir).resolve()),
                 "masks": str(Path(masks_dir).resolve()) if masks_dir else None,
                 "mesh": str(Path(mesh_path).resolve()),
                 "envmap": str(Path(envmap_path).resolve()),
             },
         )
+        # the masks as used, for the user to check (automatic ones above all)
+        from ..assets.masks import write_mask_report
+
+        write_mask_report(run.path / "inputs", photos)
         t0 = time.perf_counter()
         psi, models = personalize_stage(cfg, photos, models, progress=progress)
         t_personalize = time.perf_counter() - t0
-        renderer = make_renderer(mesh, envmap, cfg)
+        renderer = make_renderer(mesh, envmap, cfg.render, cfg.envmap, texture_res=cfg.texture.res)
         prompt = cfg.guidance.prompt or psi.prompt
         dist = Distiller(cfg, renderer, mesh, models, psi.unet, prompt)
         photo_srgb = mean_photo_colour(photos)
@@ -405,33 +373,17 @@ def run_transfer(
 
             dist.init_albedo(srgb_to_linear(photo_srgb))
         dist.set_colour_target(photo_srgb)
-        if resume:
-            dist.load_state_dict(torch.load(ckpt_dir / "state.pt", weights_only=False))
+        if state is not None:
+            dist.load_state_dict(state)
 
         def checkpoint():
-            R.save_torch(ckpt_dir / "state.pt", {**dist.state_dict(), "personalize": psi.key})
+            run.save_state({**dist.state_dict(), "personalize": psi.key})
 
         t_opt = time.perf_counter()
-        steps = cfg.optim.steps
-        bar = tqdm(
-            total=steps,
-            initial=dist.step,
-            disable=not progress,
-            desc="distil",
-            unit="step",
-            dynamic_ncols=True,
-        )
-        while dist.step < steps:
-            rec = dist.run_step()
-            bar.update(1)
-            bar.set_postfix(t=rec["t"], g=f"{rec['grad_norm']:.3g}")
-            if dist.step % cfg.optim.checkpoint_every == 0 or dist.step == steps:
-                checkpoint()
-        bar.close()
+        dist.trainer.run(dist, on_checkpoint=checkpoint, progress=progress, desc="distil")
         t_opt = time.perf_counter() - t_opt
 
-        texture = dist.final_texture()
-        maps = texture.bake()
+        maps = dist.final_texture().bake()
         metrics = {
             "command": "transfer",
             "backend": cfg.model.resolved_backend,
@@ -447,14 +399,5 @@ def run_transfer(
                 **dist.timings.as_dict(),
             },
         }
-        finalize_result(
-            out, renderer, mesh, maps, cfg, metrics, envmap_path=envmap_path, t_start=t_start
-        )
+        run.finalize(renderer, mesh, maps, cfg, metrics, envmap_path=envmap_path, t_start=t_start)
         return metrics
-    except BaseException:
-        # keep resumable state; remove a folder that holds nothing of value
-        if created and not (ckpt_dir / "state.pt").exists():
-            import shutil
-
-            shutil.rmtree(out, ignore_errors=True)
-        raise

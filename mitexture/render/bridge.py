@@ -126,6 +126,16 @@ class Renderer:
         tensors = [self._as_map(maps[k], k) for k in MAPS]
         return self._render_fn(*tensors, int(spp), int(seed) % 2**31)
 
+    def render_image(self, maps: dict, camera: Camera, *, spp: int = 64, seed: int = 0):
+        """:meth:`render` without gradients, as a host numpy (H, W, 4) float32 array (the
+        one way renders leave the device)."""
+        import torch
+
+        from ..tensors import to_numpy
+
+        with torch.no_grad():
+            return to_numpy(self.render(maps, camera, spp=spp, seed=seed))
+
     def _as_map(self, t, name):
         import torch
 
@@ -180,3 +190,34 @@ class Renderer:
             "normal_world": (n * (mask[..., None] > 1e-6)).astype(np.float32),
             "normal": normal.astype(np.float32),
         }
+
+
+def make_renderer(
+    mesh: MeshData,
+    envmap: np.ndarray,
+    render=None,
+    lighting=None,
+    *,
+    texture_res: int | tuple[int, int],
+) -> Renderer:
+    """The Renderer that a run's ``render`` (:class:`~mitexture.config.RenderConfig`) and
+    ``envmap`` (:class:`~mitexture.config.EnvmapConfig`) sections describe, for maps of
+    ``texture_res``; None takes the section's defaults. Every loop, export check, relight and
+    evaluation builds its renderer here, so a run is always re-rendered the way it was made."""
+    from ..config import EnvmapConfig, RenderConfig
+
+    rc = render if render is not None else RenderConfig()
+    lc = lighting if lighting is not None else EnvmapConfig()
+    if not isinstance(texture_res, int):
+        texture_res = tuple(int(s) for s in texture_res)
+    return Renderer(
+        mesh,
+        np.asarray(envmap, np.float32),
+        texture_res=texture_res,
+        envmap_scale=lc.scale,
+        envmap_rotation_deg=lc.rotation_deg,
+        max_depth=rc.max_depth,
+        variant=rc.variant,
+        threads=rc.threads,
+        rfilter=rc.rfilter,
+    )

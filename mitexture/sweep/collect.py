@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..pipeline.result import atomic_write_bytes
+from ..files import write_bytes
 
 FIXED = [
     "run_id",
@@ -63,7 +63,7 @@ def write_results_csv(path: Path, records: list[dict]) -> list[str]:
                 v = f"{v:.6g}"
             row.append("" if v is None else v)
         w.writerow(row)
-    atomic_write_bytes(Path(path), buf.getvalue().encode())
+    write_bytes(Path(path), buf.getvalue().encode())
     return cols
 
 
@@ -163,7 +163,7 @@ def contact_sheet(records: list[dict], path: Path, size: int = 128) -> Path:
                 sheet.paste(t, (label_w + j * size, y))
     buf = io.BytesIO()
     sheet.save(buf, format="PNG")
-    atomic_write_bytes(Path(path), buf.getvalue())
+    write_bytes(Path(path), buf.getvalue())
     return Path(path)
 
 
@@ -202,7 +202,7 @@ def collect(sweep_dir: Path, records: list[dict]) -> dict[str, Path]:
     folder (each atomically: a reader never sees half a file)."""
     sweep_dir = Path(sweep_dir)
     write_results_csv(sweep_dir / "results.csv", records)
-    atomic_write_bytes(sweep_dir / "results.md", summary_markdown(records).encode())
+    write_bytes(sweep_dir / "results.md", summary_markdown(records).encode())
     contact_sheet(records, sweep_dir / "contact_sheet.png")
     return {
         "csv": sweep_dir / "results.csv",

@@ -7,9 +7,9 @@ from __future__ import annotations
 import os
 from collections.abc import Iterator
 
-from ..errors import MitextureError
+from ..errors import MitextureError, one_line
 from .grid import RunSpec
-from .run import execute_run, one_line
+from .run import execute_run
 
 
 def available_cpus() -> int:
@@ -29,7 +29,7 @@ def default_workers(runs: list[RunSpec]) -> int:
 def _crashed(spec: RunSpec, sweep_dir: str, why: str) -> dict:
     """The record of a run whose worker died without reporting (killed, out of memory,
     crashed in native code); written so that results.csv and --resume see it."""
-    from ..pipeline.result import atomic_write_json
+    from ..files import write_json
     from .run import new_record, record_path, run_dir
 
     rec = new_record(
@@ -39,7 +39,7 @@ def _crashed(spec: RunSpec, sweep_dir: str, why: str) -> dict:
         stage="worker",
         out=str(run_dir(sweep_dir, spec.run_id)),
     )
-    atomic_write_json(record_path(sweep_dir, spec.run_id), rec)
+    write_json(record_path(sweep_dir, spec.run_id), rec)
     return rec
 
 

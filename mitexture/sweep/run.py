@@ -17,6 +17,7 @@ import time
 import traceback
 from pathlib import Path
 
+from ..errors import one_line
 from .grid import RunSpec
 
 RUNS, RECORDS, LOGS = "runs", "records", "logs"
@@ -47,15 +48,6 @@ def is_finished(sweep_dir: Path, run_id: str) -> bool:
     return bool(rec and rec.get("status") == "done" and is_complete(run_dir(sweep_dir, run_id)))
 
 
-def one_line(exc: BaseException) -> str:
-    from ..errors import MitextureError
-
-    text = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
-    if isinstance(exc, MitextureError):
-        return text or "error"
-    return f"{type(exc).__name__}: {text}" if text else type(exc).__name__
-
-
 def new_record(spec: RunSpec, status: str, error: str = "", **extra) -> dict:
     """A run's record with its identifying fields; the one shape every writer and reader of
     ``records/`` and results.csv shares."""
@@ -82,7 +74,8 @@ def execute_run(spec: dict, sweep_dir: str) -> dict:
     with a checkpoint resumes from it; anything else starts afresh. The record is written
     atomically last, so a record saying ``done`` always has its complete result beside it.
     """
-    from ..pipeline.result import atomic_write_json, is_complete
+    from ..files import write_json
+    from ..pipeline.result import is_complete
 
     s = RunSpec.from_dict(spec)
     sweep_dir = Path(sweep_dir)
@@ -138,7 +131,7 @@ def execute_run(spec: dict, sweep_dir: str) -> dict:
                 spp=s.eval_spp,
             )
             rec["evaluate_s"] = time.perf_counter() - te
-            atomic_write_json(out / "evaluation.json", ev)
+            write_json(out / "evaluation.json", ev)
             rec["scores"] = flat_scores(ev)
             rec["notes"] = list(ev.get("notes") or [])
             rec["status"], rec["stage"] = "done", ""
@@ -147,5 +140,5 @@ def execute_run(spec: dict, sweep_dir: str) -> dict:
             traceback.print_exc()
         rec["seconds"] = rec["transfer_s"] + rec["evaluate_s"] or time.perf_counter() - t0
         print(f"== {rec['status']} {rec['error']}", flush=True)
-    atomic_write_json(record_path(sweep_dir, s.run_id), rec)
+    write_json(record_path(sweep_dir, s.run_id), rec)
     return rec

@@ -15,6 +15,7 @@ import torch
 import torch.nn.functional as F
 
 from ..render.scene import MAPS
+from ..tensors import to_numpy
 
 # channel slices of the packed (5, H, W) tensor
 SLICES = {"albedo": slice(0, 3), "roughness": slice(3, 4), "metallic": slice(4, 5)}
@@ -45,7 +46,7 @@ class PackedTexture(torch.nn.Module):
     def maps_numpy(self) -> dict[str, np.ndarray]:
         """The current maps as float32 numpy arrays (HWC)."""
         with torch.no_grad():
-            return {k: v.detach().cpu().numpy().astype(np.float32) for k, v in self.maps().items()}
+            return {k: to_numpy(v) for k, v in self.maps().items()}
 
 
 class BitmapTexture(PackedTexture):
@@ -112,7 +113,7 @@ class BitmapTexture(PackedTexture):
                 packed = F.interpolate(
                     packed[None], size=(res, res), mode="bilinear", align_corners=False
                 )[0]
-        p = packed.permute(1, 2, 0).cpu().numpy().astype(np.float32)
+        p = to_numpy(packed.permute(1, 2, 0))
         return {k: np.ascontiguousarray(p[..., SLICES[k]]) for k in MAPS}
 
     @torch.no_grad()

@@ -29,6 +29,7 @@ import torch
 from ..assets import MeshData
 from ..errors import MitextureError
 from ..render.scene import MAPS
+from ..tensors import to_numpy
 from .bitmap import SLICES, PackedTexture
 
 _PRIMES = (1, 2654435761, 805459861)
@@ -319,10 +320,11 @@ class HashGridTexture(PackedTexture):
         out = []
         for s in range(0, len(x), _CHUNK):
             rows, w = self.layout.corners(x[s : s + _CHUNK])
+            rows, w = rows.to(self.table.device), w.to(self.table.device)
             g = self.table[rows.reshape(-1)].view(*rows.shape, -1)
             enc = (g * w[..., None]).sum(2).flatten(1)
             out.append(self._decode(enc))
-        return torch.cat(out) if out else torch.zeros(0, 5)
+        return torch.cat(out) if out else torch.zeros(0, 5, device=self.table.device)
 
     def _sparse_map(self):
         """The texels the renderer can read and the encoding's sparse map at their points."""
@@ -334,7 +336,8 @@ class HashGridTexture(PackedTexture):
             bake = bake_texels(self._mesh, self.res)
             pts = normalize_points(bake.position.reshape(-1, 3)[readable], *self.bbox)
             texels = torch.from_numpy(np.flatnonzero(readable))
-            self._sparse = (texels, *self.layout.sparse_map(pts))
+            dev = self.table.device
+            self._sparse = tuple(t.to(dev) for t in (texels, *self.layout.sparse_map(pts)))
         return self._sparse
 
     def packed(self) -> torch.Tensor:
@@ -361,11 +364,11 @@ class HashGridTexture(PackedTexture):
             # the readable texels were evaluated already; every other texel's point is that
             # of its nearest covered texel, whose value it takes
             cov = bake_texels(self._mesh, res).coverage
-            vals = self.packed().reshape(5, -1)[:, torch.from_numpy(nearest_covered_index(cov))]
-            vals = vals.permute(1, 2, 0).numpy()
+            index = torch.from_numpy(nearest_covered_index(cov)).to(self.table.device)
+            vals = to_numpy(self.packed().reshape(5, -1)[:, index].permute(1, 2, 0))
         else:
             tb = bake_texels(self._mesh, res)
-            vals = self.field(tb.position.reshape(-1, 3)).numpy().reshape(res, res, 5)
+            vals = to_numpy(self.field(tb.position.reshape(-1, 3))).reshape(res, res, 5)
         return {k: np.ascontiguousarray(vals[..., SLICES[k]], np.float32) for k in MAPS}
 
 

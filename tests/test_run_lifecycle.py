@@ -1,0 +1,171 @@
+"""The run lifecycle every loop shares: divergence stops a run and keeps its last good
+checkpoint, checkpoints load as data only, result files get ordinary modes, renders leave
+the device through one helper."""
+
+from __future__ import annotations
+
+import ast
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from mitexture.cli import main
+
+PACKAGE = Path(__file__).resolve().parents[1] / "mitexture"
+
+
+@pytest.fixture(scope="module")
+def sample(tmp_path_factory):
+    from mitexture.demo import write_sample
+
+    return write_sample(
+        tmp_path_factory.mktemp("sample"), n_views=3, res=32, texture_res=32, spp=8, sky_width=32
+    )
+
+
+def fit_argv(sample, out, *extra):
+    argv = [
+        "fit", "--views", sample["views"], "--mesh", sample["mesh"],
+        "--envmap", sample["envmap"], "--out", out, "--texture-res", "32", "--spp", "1",
+        "--quiet", "--set", "texture.levels=2", "--set", "render.views_res=32",
+        "--set", "render.views_spp=2", *extra,
+    ]  # fmt: skip
+    return [str(a) for a in argv]
+
+
+@pytest.fixture
+def poison_at(monkeypatch):
+    """``poison_at(step)``: just before ``step``, one texel of the coarsest albedo level (a
+    large patch of the surface, seen from every view) becomes NaN."""
+    import torch
+
+    from mitexture.pipeline.trainer import Trainer
+
+    real = Trainer.run_step
+
+    def arm(step):
+        def run_step(self, objective):
+            if self.step == step:
+                level = self.texture.pyramid[-1]
+                with torch.no_grad():
+                    level[0, level.shape[1] // 2, level.shape[2] // 2] = float("nan")
+            return real(self, objective)
+
+        monkeypatch.setattr(Trainer, "run_step", run_step)
+
+    return arm
+
+
+def test_a_nan_stops_fit_and_keeps_the_last_good_checkpoint(sample, tmp_path, capsys, poison_at):
+    from mitexture.pipeline.run_folder import load_state
+
+    out = tmp_path / "nan"
+    poison_at(27)
+    code = main(fit_argv(sample, out, "--steps", "40", "--set", "optim.checkpoint_every=25"))
+    err = capsys.readouterr().err.strip()
+    assert code == 2, err
+    assert len(err.splitlines()) == 1 and "diverged at step 27" in err
+    assert not (out / "metrics.json").exists()
+    state = load_state(out / "checkpoints" / "state.pt")
+    assert state["step"] == 25
+    assert all(bool(np.isfinite(v.numpy()).all()) for v in state["texture"].values())
+
+
+def test_checkpoints_load_as_data_only(sample, tmp_path, capsys):
+    """A state.pt that would run code when unpickled is refused, and the code does not run
+    (``torch.load(weights_only=False)`` ran it)."""
+    import torch
+
+    out = tmp_path / "r"
+    assert main(fit_argv(sample, out, "--steps", "3")) == 0
+    marker = tmp_path / "pwned"
+
+    class Payload:
+        def __reduce__(self):
+            return (open, (str(marker), "w"))
+
+    state = torch.load(out / "checkpoints" / "state.pt", weights_only=True)
+    state["extra"] = Payload()
+    torch.save(state, out / "checkpoints" / "state.pt")
+    capsys.readouterr()
+    assert main(["export", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "checkpoint" in err and "unreadable" in err
+    assert not marker.exists()
+
+
+def test_every_result_file_has_an_ordinary_mode(sample, tmp_path):
+    """Renders, textures, exports, the envmap copy, checkpoints: 0666 less the umask (files
+    from mkstemp alone are 0600, unreadable to the rest of a team)."""
+    old = os.umask(0o022)
+    try:
+        out = tmp_path / "r"
+        assert main(fit_argv(sample, out, "--steps", "2")) == 0
+    finally:
+        os.umask(old)
+    modes = {p.relative_to(out).as_posix(): p.stat().st_mode & 0o777 for p in out.rglob("*")}
+    files = {k: m for k, m in modes.items() if (out / k).is_file()}
+    assert {"renders/left_front.png", "envmap.exr", "textures/albedo.png"} <= set(files)
+    wrong = {k: oct(m) for k, m in files.items() if m != 0o644}
+    assert not wrong, wrong
+
+
+def test_a_run_killed_before_its_first_checkpoint_leaves_nothing(sample, tmp_path, kill_at):
+    out = tmp_path / "early"
+    kill_at(1)
+    assert main(fit_argv(sample, out, "--steps", "5", "--set", "optim.checkpoint_every=3")) == 130
+    assert not out.exists()
+
+
+def test_resume_keeps_the_runs_own_configuration(sample, tmp_path, kill_at):
+    """--resume continues with the configuration the run started with."""
+    out = tmp_path / "r"
+    kill_at(4)
+    argv = fit_argv(sample, out, "--steps", "6", "--set", "optim.checkpoint_every=2")
+    assert main([*argv, "--set", "render.max_depth=3"]) == 130
+    kill_at(None)
+    assert main(fit_argv(sample, out, "--resume")) == 0
+    from mitexture.pipeline.result import load_result
+
+    res = load_result(out)
+    assert res.command == "fit" and res.config.render.max_depth == 3
+    assert res.config.optim.steps == 6
+    assert json.loads((out / "metrics.json").read_text())["timings"]["steps"] == 6
+
+
+def _numpy_calls(path: Path) -> list[int]:
+    tree = ast.parse(path.read_text())
+    return [
+        node.lineno
+        for node in ast.walk(tree)
+        if isinstance(node, ast.Call)
+        and isinstance(node.func, ast.Attribute)
+        and node.func.attr == "numpy"
+        and not node.args
+    ]
+
+
+def test_tensors_leave_their_device_through_one_helper():
+    """``tensor.numpy()`` fails for CUDA tensors (and tensors that need grad): every
+    conversion in the package goes through ``mitexture.tensors.to_numpy``."""
+    offenders = {
+        str(p.relative_to(PACKAGE)): lines
+        for p in sorted(PACKAGE.rglob("*.py"))
+        if p.name != "tensors.py" and (lines := _numpy_calls(p))
+    }
+    assert not offenders, offenders
+
+
+def test_to_numpy_detaches_and_keeps_values():
+    import torch
+
+    from mitexture.tensors import to_numpy
+
+    x = torch.linspace(0, 1, 6, requires_grad=True).reshape(2, 3)
+    y = to_numpy(x * 2)
+    assert y.dtype == np.float32 and y.shape == (2, 3)
+    np.testing.assert_allclose(y, np.linspace(0, 2, 6).reshape(2, 3), rtol=1e-6)
+    assert to_numpy(torch.ones(2, dtype=torch.bfloat16)).dtype == np.float32
