@@ -36,42 +36,75 @@ def fit_argv(sample, out, *extra):
     return [str(a) for a in argv]
 
 
-@pytest.fixture
-def poison_at(monkeypatch):
-    """``poison_at(step)``: just before ``step``, one texel of the coarsest albedo level (a
-    large patch of the surface, seen from every view) becomes NaN."""
+def test_a_nan_texel_stops_fit_and_keeps_the_last_good_checkpoint(
+    sample, tmp_path, capsys, monkeypatch
+):
+    """Mitsuba drops non-finite samples, so a NaN texel never shows in the loss: it is
+    caught before the next checkpoint. Exit 2, one line, no textures or metrics.json, and
+    the checkpoint before it, finite, stays for the user."""
     import torch
 
+    from mitexture.pipeline.run_folder import load_state
     from mitexture.pipeline.trainer import Trainer
 
     real = Trainer.run_step
 
-    def arm(step):
-        def run_step(self, objective):
-            if self.step == step:
-                level = self.texture.pyramid[-1]
-                with torch.no_grad():
-                    level[0, level.shape[1] // 2, level.shape[2] // 2] = float("nan")
-            return real(self, objective)
+    def poisoned(self, objective):
+        if self.step == 27:
+            with torch.no_grad():
+                self.texture.pyramid[-1][0, 5, 5] = float("nan")
+        return real(self, objective)
 
-        monkeypatch.setattr(Trainer, "run_step", run_step)
-
-    return arm
-
-
-def test_a_nan_stops_fit_and_keeps_the_last_good_checkpoint(sample, tmp_path, capsys, poison_at):
-    from mitexture.pipeline.run_folder import load_state
-
+    monkeypatch.setattr(Trainer, "run_step", poisoned)
     out = tmp_path / "nan"
-    poison_at(27)
     code = main(fit_argv(sample, out, "--steps", "40", "--set", "optim.checkpoint_every=25"))
     err = capsys.readouterr().err.strip()
     assert code == 2, err
-    assert len(err.splitlines()) == 1 and "diverged at step 27" in err
-    assert not (out / "metrics.json").exists()
+    assert len(err.splitlines()) == 1 and "diverged" in err and "non-finite" in err
+    assert not (out / "metrics.json").exists() and not (out / "textures").exists()
     state = load_state(out / "checkpoints" / "state.pt")
     assert state["step"] == 25
     assert all(bool(np.isfinite(v.numpy()).all()) for v in state["texture"].values())
+
+
+class _Objective:
+    """A quadratic pulling the texture to 0.25, whose loss turns NaN at ``bad``."""
+
+    phases = ("loss", "backward")
+
+    def __init__(self, texture, bad: int):
+        self.texture, self.bad = texture, bad
+
+    def compute(self, step, timings):
+        with timings.phase("loss"):
+            loss = (self.texture.maps()["albedo"] - 0.25).square().mean()
+            if step == self.bad:
+                loss = loss * float("nan")
+        with timings.phase("backward"):
+            loss.backward()
+        return {"loss": float(loss.detach())}
+
+
+def test_a_non_finite_loss_stops_the_trainer_before_adam_steps():
+    import torch
+
+    from mitexture.config import OptimBase
+    from mitexture.errors import MitextureError
+    from mitexture.pipeline.trainer import Trainer
+    from mitexture.texture.bitmap import BitmapTexture
+
+    tex = BitmapTexture(8, 2)
+    trainer = Trainer(tex, OptimBase(steps=10, ema=0.0), phases=_Objective.phases, name="t")
+    obj = _Objective(tex, bad=3)
+    for _ in range(3):
+        trainer.run_step(obj)
+    before = [p.detach().clone() for p in tex.parameters()]
+    with pytest.raises(MitextureError, match=r"t diverged at step 3 \(loss is nan\)"):
+        trainer.run(obj, progress=False)
+    assert trainer.step == 3  # the bad step was not taken
+    for a, b in zip(before, tex.parameters(), strict=True):
+        assert torch.equal(a, b)
+    assert [c["step"] for c in trainer.curve] == [0, 1, 2]
 
 
 def test_checkpoints_load_as_data_only(sample, tmp_path, capsys):

@@ -133,7 +133,6 @@ def test_tiny_transfer_resumes_exactly(tmp_path, monkeypatch, kill_at):
     how far the texture moved after the kill."""
     from conftest import assert_resumed_like_whole, state_maps
 
-
     monkeypatch.setenv("MITEXTURE_CACHE", str(tmp_path / "cache"))
     photos = write_photos(tmp_path / "photos", size=(72, 80))
     mesh = save_obj(tmp_path / "vase.obj", procedural_mesh())

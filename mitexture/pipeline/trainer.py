@@ -243,7 +243,8 @@ class Trainer:
     ) -> None:
         """Step ``objective`` from the current step to ``optim.steps`` with a progress bar,
         calling ``on_checkpoint`` when one is due. A checkpoint is never taken of
-        non-finite parameters: the run stops instead, keeping the last good one."""
+        non-finite parameters, nor do they become a result: the run stops instead, keeping
+        the last good checkpoint."""
         from tqdm import tqdm
 
         bar = tqdm(
@@ -261,13 +262,16 @@ class Trainer:
                 bar.update(1)
                 if postfix is not None:
                     bar.set_postfix(postfix(record), refresh=False)
-                if on_checkpoint is not None and self.checkpoint_due():
+                if self.checkpoint_due():
+                    # a NaN texel no view saw leaves the loss finite: caught here, before
+                    # it reaches a checkpoint or the result
                     if not self.parameters_finite():
                         raise MitextureError(
-                            f"{self.name} diverged at step {self.step - 1} "
-                            "(the texture holds non-finite values)"
+                            f"{self.name} diverged: the texture holds non-finite values after "
+                            f"step {self.step - 1}"
                         )
-                    on_checkpoint()
+                    if on_checkpoint is not None:
+                        on_checkpoint()
         finally:
             bar.close()
 
