@@ -182,7 +182,7 @@ def to_meshdata(tm: trimesh.Trimesh) -> MeshData:
 def save_obj(path: Path, tm: trimesh.Trimesh) -> Path:
     """Write ``tm`` as a Wavefront OBJ with its OBJ-style uvs and normals, one index per
     vertex (v/vt/vn share it), and no material: the sample's texture is what a run recovers."""
-    from .assets.images import atomic_path
+    from .files import write_text
 
     v = np.asarray(tm.vertices, np.float64)
     vt = np.asarray(tm.visual.uv, np.float64)
@@ -193,9 +193,7 @@ def save_obj(path: Path, tm: trimesh.Trimesh) -> Path:
     lines += [f"vt {a:.6f} {b:.6f}" for a, b in vt]
     lines += [f"vn {a:.6f} {b:.6f} {c:.6f}" for a, b, c in vn]
     lines += [f"f {a}/{a}/{a} {b}/{b}/{b} {c}/{c}/{c}" for a, b, c in f]
-    with atomic_path(path) as tmp:
-        tmp.write_text("\n".join(lines) + "\n", encoding="utf-8")
-    return Path(path)
+    return write_text(path, "\n".join(lines) + "\n")
 
 
 def procedural_maps(res: int = 512) -> dict[str, np.ndarray]:

@@ -6,18 +6,22 @@
 * Alpha is straight (not premultiplied) and never sRGB-encoded.
 * Arrays are (H, W, C) with row 0 = top of the image.
 
+The files are decoded and encoded by well-kept libraries, never by hand: Pillow for 8-bit PNG,
+JPEG and its other formats (EXIF orientation included), OpenCV for 16-bit PNG (Pillow reads
+16-bit colour PNGs at 8 bits and cannot write them) and Radiance RGBE, OpenEXR for EXR. cv2 is
+imported only where it is used, so ``import mitexture`` stays fast.
+
 Every bad input raises :class:`~mitexture.errors.MitextureError` with a one-line message that
-names the file. All writes are atomic (temporary file in the target folder, then ``os.replace``)
-so an interrupted run never leaves a half-written image behind.
+names the file. Every write goes through :mod:`mitexture.files`: atomic (an interrupted run
+never leaves a half-written image behind) and with an ordinary file mode.
 """
 
 from __future__ import annotations
 
 import contextlib
+import io
 import os
 import struct
-import tempfile
-import warnings
 import zlib
 from collections.abc import Iterator
 from pathlib import Path
@@ -25,18 +29,20 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from mitexture.errors import MitextureError
+from mitexture.errors import MitextureError, one_line
+from mitexture.files import atomic_path, write_bytes
 
 if TYPE_CHECKING:  # torch is heavy: only the *_torch functions import it, lazily.
     import torch
 
 __all__ = [
-    "atomic_path",
+    "encode_png",
     "linear_to_srgb",
     "linear_to_srgb_torch",
     "load_exr",
     "load_hdr",
     "load_image",
+    "load_pixels",
     "save_exr",
     "save_png",
     "srgb_to_linear",
@@ -52,6 +58,10 @@ _SRGB_ENCODE_T = 0.0031308
 
 _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 _EXR_MAGIC = b"\x76\x2f\x31\x01"
+_HDR_SUFFIXES = (".hdr", ".pic", ".rgbe")
+_RGBE_FORMAT = "32-bit_rle_rgbe"
+_HDR_HEADER_MAX = 1 << 16  # a Radiance header (text lines + resolution) is a few hundred bytes
+_EXIF_ORIENTATION = 0x0112
 
 
 # --------------------------------------------------------------------------------------------
@@ -112,32 +122,6 @@ def linear_to_srgb_torch(x: torch.Tensor) -> torch.Tensor:
 
 
 # --------------------------------------------------------------------------------------------
-# Atomic writes
-# --------------------------------------------------------------------------------------------
-
-
-@contextlib.contextmanager
-def atomic_path(path: PathLike) -> Iterator[Path]:
-    """Yield a temporary path beside ``path``; on success it replaces ``path`` atomically.
-
-    The temporary file lives in the same folder so ``os.replace`` is a rename on one
-    filesystem (atomic on POSIX and Windows). On error the temporary file is removed and
-    ``path`` is left untouched. Parent folders are created.
-    """
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    tmp_path = Path(tmp)
-    try:
-        yield tmp_path
-        os.replace(tmp_path, path)
-    finally:
-        if tmp_path.exists():
-            tmp_path.unlink()
-
-
-# --------------------------------------------------------------------------------------------
 # Helpers
 # --------------------------------------------------------------------------------------------
 
@@ -148,6 +132,8 @@ def _require_file(path: PathLike, what: str) -> Path:
         raise MitextureError(f"{what} not found: {path}")
     if not path.is_file():
         raise MitextureError(f"{what} is not a file: {path}")
+    if path.stat().st_size == 0:
+        raise MitextureError(f"{what} is an empty file (0 bytes): {path}")
     return path
 
 
@@ -170,7 +156,7 @@ def _to_rgba(arr: np.ndarray, path: Path) -> np.ndarray:
 
 
 def _apply_exif_orientation(arr: np.ndarray, orientation: int) -> np.ndarray:
-    """numpy equivalent of PIL.ImageOps.exif_transpose for the 16-bit PNG path."""
+    """numpy equivalent of PIL.ImageOps.exif_transpose, for the pixels OpenCV decodes."""
     if orientation == 2:
         return arr[:, ::-1]
     if orientation == 3:
@@ -188,195 +174,106 @@ def _apply_exif_orientation(arr: np.ndarray, orientation: int) -> np.ndarray:
     return arr
 
 
-# --------------------------------------------------------------------------------------------
-# 16-bit PNG (Pillow silently truncates 16-bit RGB/RGBA PNGs to 8 bits, so we decode them)
-# --------------------------------------------------------------------------------------------
+@contextlib.contextmanager
+def _pillow_errors(path: Path) -> Iterator[None]:
+    """Turn what Pillow raises for a bad file into one-line errors that name ``path``."""
+    from PIL import UnidentifiedImageError
 
-_PNG_CHANNELS = {0: 1, 2: 3, 4: 2, 6: 4}  # colour type -> channels (3 = palette never 16-bit)
-
-
-def _png_chunks(data: bytes, path: Path) -> Iterator[tuple[bytes, bytes]]:
-    pos = len(_PNG_SIGNATURE)
-    while pos + 8 <= len(data):
-        (length,) = struct.unpack(">I", data[pos : pos + 4])
-        ctype = data[pos + 4 : pos + 8]
-        body = data[pos + 8 : pos + 8 + length]
-        if len(body) != length or pos + 12 + length > len(data):
-            raise MitextureError(f"truncated PNG (chunk {ctype!r} cut short): {path}")
-        yield ctype, body
-        if ctype == b"IEND":
-            return
-        pos += 12 + length
-    raise MitextureError(f"truncated PNG (no IEND chunk): {path}")
-
-
-def _png_ihdr(data: bytes) -> tuple[int, int, int, int, int] | None:
-    """(width, height, bit_depth, colour_type, interlace) from a PNG's IHDR, or None."""
-    if not data.startswith(_PNG_SIGNATURE) or len(data) < 33 or data[12:16] != b"IHDR":
-        return None
-    w, h, depth, ctype, _, _, interlace = struct.unpack(">IIBBBBB", data[16:29])
-    return w, h, depth, ctype, interlace
-
-
-def _png_unfilter(rows: np.ndarray, filters: np.ndarray, bpp: int, path: Path) -> np.ndarray:
-    """Undo PNG scanline filters for (H, W*bpp) uint8 data.
-
-    Average and Paeth predict from the left, upper and upper-left *reconstructed* pixels, so a
-    pixel depends only on pixels of a smaller x + y: every anti-diagonal can be reconstructed
-    at once. That turns an H*W Python loop into H+W vectorised steps.
-    """
-    if np.any(filters > 4):
-        raise MitextureError(f"corrupt PNG (invalid filter type {int(filters.max())}): {path}")
-    h = rows.shape[0]
-    w = rows.shape[1] // bpp
-    src = rows.reshape(h, w, bpp).astype(np.int32)
-    # One zero row/column of padding so the predictors need no boundary cases.
-    out = np.zeros((h + 1, w + 1, bpp), np.int32)
-    for k in range(h + w - 1):
-        y = np.arange(max(0, k - w + 1), min(h, k + 1))
-        x = k - y
-        a = out[y + 1, x]
-        b = out[y, x + 1]
-        c = out[y, x]
-        ft = filters[y][:, None]
-        p = a + b - c
-        pa, pb, pc = np.abs(p - a), np.abs(p - b), np.abs(p - c)
-        paeth = np.where((pa <= pb) & (pa <= pc), a, np.where(pb <= pc, b, c))
-        pred = np.select(
-            [ft == 0, ft == 1, ft == 2, ft == 3], [0, a, b, (a + b) // 2], default=paeth
-        )
-        out[y + 1, x + 1] = (src[y, x] + pred) & 0xFF
-    return out[1:, 1:].astype(np.uint8).reshape(h, w * bpp)
-
-
-def _read_png16(data: bytes, path: Path) -> np.ndarray | None:
-    """Decode a non-interlaced 16-bit PNG to (H, W, C) uint16; None if this path can't."""
-    ihdr = _png_ihdr(data)
-    if ihdr is None:
-        return None
-    w, h, depth, ctype, interlace = ihdr
-    if depth != 16 or ctype not in _PNG_CHANNELS or interlace != 0:
-        return None
-    idat = b"".join(body for ctype_, body in _png_chunks(data, path) if ctype_ == b"IDAT")
     try:
-        raw = zlib.decompress(idat)
-    except zlib.error as exc:
-        raise MitextureError(f"corrupt or truncated PNG ({exc}): {path}") from None
-    channels = _PNG_CHANNELS[ctype]
-    bpp = 2 * channels
-    stride = w * bpp + 1
-    if len(raw) < h * stride:
-        raise MitextureError(f"truncated PNG (image data too short): {path}")
-    scan = np.frombuffer(raw, np.uint8, count=h * stride).reshape(h, stride)
-    pixels = _png_unfilter(scan[:, 1:], scan[:, 0], bpp, path)
-    return pixels.view(">u2").reshape(h, w, channels).astype(np.uint16)
-
-
-def _write_png16(path: Path, arr: np.ndarray) -> None:
-    """Write (H, W, C) uint16, C in 1..4, as a 16-bit PNG (Pillow can't write 16-bit colour)."""
-    h, w, c = arr.shape
-    ctype = {1: 0, 2: 4, 3: 2, 4: 6}[c]
-    rows = arr.astype(">u2").reshape(h, w * c).view(np.uint8)
-    # Filter 0 (none) on every row: simple, and zlib still compresses smooth maps well.
-    raw = np.concatenate([np.zeros((h, 1), np.uint8), rows], axis=1).tobytes()
-
-    def chunk(kind: bytes, body: bytes) -> bytes:
-        crc = zlib.crc32(kind + body) & 0xFFFFFFFF
-        return struct.pack(">I", len(body)) + kind + body + struct.pack(">I", crc)
-
-    png = (
-        _PNG_SIGNATURE
-        + chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 16, ctype, 0, 0, 0))
-        + chunk(b"IDAT", zlib.compress(raw, 6))
-        + chunk(b"IEND", b"")
-    )
-    path.write_bytes(png)
+        yield
+    except UnidentifiedImageError:
+        raise MitextureError(f"not an image (format not recognised): {path}") from None
+    except (OSError, SyntaxError, ValueError, struct.error, zlib.error) as exc:
+        raise MitextureError(f"corrupt or truncated image ({one_line(exc)}): {path}") from None
 
 
 # --------------------------------------------------------------------------------------------
-# Radiance RGBE (.hdr)
+# OpenCV: 16-bit PNG and Radiance RGBE
 # --------------------------------------------------------------------------------------------
 
 
-def _rgbe_rle_scanline(data: bytes, pos: int, width: int, path: Path) -> tuple[np.ndarray, int]:
-    """Decode one 'new' RLE scanline starting after its 4-byte marker: (width, 4) uint8."""
-    line = np.empty((4, width), np.uint8)
-    n_data = len(data)
-    for ch in range(4):
-        x = 0
-        while x < width:
-            if pos >= n_data:
-                raise MitextureError(f"truncated Radiance HDR (scanline data ends early): {path}")
-            count = data[pos]
-            pos += 1
-            if count > 128:  # a run: one byte repeated count-128 times
-                count -= 128
-                if count > width - x or pos >= n_data:
-                    raise MitextureError(f"corrupt Radiance HDR (bad run length): {path}")
-                line[ch, x : x + count] = data[pos]
-                pos += 1
-            else:  # a literal span of count bytes
-                if count == 0 or count > width - x or pos + count > n_data:
-                    raise MitextureError(f"corrupt Radiance HDR (bad literal length): {path}")
-                line[ch, x : x + count] = np.frombuffer(data, np.uint8, count, pos)
-                pos += count
-            x += count
-    return line.T, pos
+@contextlib.contextmanager
+def _quiet_opencv() -> Iterator:
+    """Yield cv2 with its own log silenced: a file it cannot read becomes our one-line error,
+    not a multi-line log on stderr (libpng still prints its own one-line warning)."""
+    import cv2
+
+    level = cv2.utils.logging.getLogLevel()
+    cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_SILENT)
+    try:
+        yield cv2
+    finally:
+        cv2.utils.logging.setLogLevel(level)
 
 
-def _rgbe_flat_scanline(data: bytes, pos: int, width: int, path: Path) -> tuple[np.ndarray, int]:
-    """Decode one uncompressed scanline, including the old (1, 1, 1, n) repeat encoding."""
-    if pos + 4 * width > len(data):
-        raise MitextureError(f"truncated Radiance HDR (scanline data ends early): {path}")
-    px = np.frombuffer(data, np.uint8, 4 * width, pos).reshape(width, 4)
-    if not np.any((px[:, 0] == 1) & (px[:, 1] == 1) & (px[:, 2] == 1)):
-        return px, pos + 4 * width  # the common case: plain pixels
-    out = np.empty((width, 4), np.uint8)
-    x, shift = 0, 0
-    while x < width:
-        if pos + 4 > len(data):
-            raise MitextureError(f"truncated Radiance HDR (scanline data ends early): {path}")
-        r, g, b, e = data[pos : pos + 4]
-        pos += 4
-        if r == 1 and g == 1 and b == 1:
-            if x == 0:
-                raise MitextureError(f"corrupt Radiance HDR (repeat before any pixel): {path}")
-            count = e << shift
-            if count > width - x:
-                raise MitextureError(f"corrupt Radiance HDR (bad repeat count): {path}")
-            out[x : x + count] = out[x - 1]
-            x += count
-            shift += 8
-        else:
-            out[x] = (r, g, b, e)
-            x += 1
-            shift = 0
-    return out, pos
+def _swap_red_blue(arr: np.ndarray) -> np.ndarray:
+    """RGB(A) <-> BGR(A), OpenCV's channel order; other channel counts pass unchanged."""
+    if arr.ndim == 3 and arr.shape[2] in (3, 4):
+        return arr[..., [2, 1, 0, 3][: arr.shape[2]]]
+    return arr
+
+
+def _opencv_decode(source: Path | bytes, path: Path, what: str) -> np.ndarray:
+    """Decode a file (or its bytes) with OpenCV as stored (IMREAD_UNCHANGED: depth, channels,
+    no EXIF rotation) -> (H, W[, C]) in RGB(A) order. OpenCV answers None for a file it cannot
+    decode; that becomes a one-line error naming ``path``."""
+    with _quiet_opencv() as cv2:
+        try:
+            if isinstance(source, bytes):
+                arr = cv2.imdecode(np.frombuffer(source, np.uint8), cv2.IMREAD_UNCHANGED)
+            else:
+                arr = cv2.imread(str(source), cv2.IMREAD_UNCHANGED)
+        except cv2.error as exc:
+            raise MitextureError(f"corrupt or truncated {what} ({one_line(exc)}): {path}") from None
+    if arr is None:
+        raise MitextureError(f"corrupt or truncated {what} (OpenCV cannot decode it): {path}")
+    return _swap_red_blue(arr)
+
+
+def _png_bit_depth(head: bytes) -> int | None:
+    """The bit depth in a PNG's IHDR chunk (always the first one), None if ``head`` is no PNG."""
+    if head.startswith(_PNG_SIGNATURE) and head[12:16] == b"IHDR" and len(head) > 24:
+        return head[24]
+    return None
+
+
+def _load_png16(path: Path) -> np.ndarray:
+    """A 16-bit PNG (grey, grey + alpha as RGBA, RGB, RGBA) -> (H, W[, C]) float32 in [0, 1],
+    still sRGB-encoded. OpenCV decodes it at full precision; its IMREAD_UNCHANGED ignores the
+    EXIF orientation, so Pillow reads that tag and numpy applies it."""
+    from PIL import Image
+
+    arr = _opencv_decode(path, path, "PNG")
+    with _pillow_errors(path), Image.open(path) as im:
+        orientation = int(im.getexif().get(_EXIF_ORIENTATION, 1))
+    return _apply_exif_orientation(arr, orientation).astype(np.float32) / 65535.0
 
 
 def load_hdr(path: PathLike) -> np.ndarray:
-    """Read a Radiance RGBE ``.hdr`` file to (H, W, 3) float32 linear RGB.
+    """Read a Radiance RGBE ``.hdr`` file to (H, W, 3) float32 linear RGB (OpenCV decodes it).
 
-    Supports flat scanlines, the old repeat encoding and the common per-channel RLE. The
-    header's EXPOSURE line is ignored, as most readers (and the files we ship) do; XYZE files
-    and orientations other than ``-Y H +X W`` / ``+Y H +X W`` are rejected.
+    Values follow Walter's rgbe.c (mantissa * 2^(e - 136), exponent 0 is black), as Mitsuba
+    reads them. The header's EXPOSURE line is ignored, as most readers do; XYZE files and
+    orientations other than ``-Y H +X W`` / ``+Y H +X W`` (rows stored bottom to top) are
+    rejected.
     """
     path = _require_file(path, "HDR image")
-    data = path.read_bytes()
-    if not data.startswith(b"#?"):
+    with open(path, "rb") as fh:
+        head = fh.read(_HDR_HEADER_MAX)
+    if not head.startswith(b"#?"):
         raise MitextureError(f"not a Radiance HDR file (missing '#?' signature): {path}")
     # Header: text lines up to an empty line, then the resolution line.
-    end = data.find(b"\n\n")
+    end = head.find(b"\n\n")
     if end < 0:
         raise MitextureError(f"truncated Radiance HDR (header not terminated): {path}")
-    header = data[:end].decode("latin-1").splitlines()
+    header = head[:end].decode("latin-1").splitlines()
     fmt = next((ln.split("=", 1)[1].strip() for ln in header if ln.startswith("FORMAT=")), None)
-    if fmt is not None and fmt != "32-bit_rle_rgbe":
+    if fmt is not None and fmt != _RGBE_FORMAT:
         raise MitextureError(f"unsupported Radiance HDR format {fmt!r} (need RGBE): {path}")
-    res_end = data.find(b"\n", end + 2)
+    res_end = head.find(b"\n", end + 2)
     if res_end < 0:
         raise MitextureError(f"truncated Radiance HDR (no resolution line): {path}")
-    res = data[end + 2 : res_end].decode("latin-1").split()
+    res = head[end + 2 : res_end].decode("latin-1").split()
     if len(res) != 4 or res[0] not in ("-Y", "+Y") or res[2] != "+X":
         raise MitextureError(f"unsupported Radiance HDR resolution line {' '.join(res)!r}: {path}")
     try:
@@ -386,28 +283,18 @@ def load_hdr(path: PathLike) -> np.ndarray:
     if height <= 0 or width <= 0:
         raise MitextureError(f"corrupt Radiance HDR (size {width}x{height}): {path}")
 
-    rgbe = np.empty((height, width, 4), np.uint8)
-    pos = res_end + 1
-    for y in range(height):
-        head = data[pos : pos + 4]
-        # 'New' RLE: marker (2, 2, width_hi, width_lo); only defined for 8 <= width < 32768.
-        if (
-            8 <= width < 32768
-            and len(head) == 4
-            and head[0] == 2
-            and head[1] == 2
-            and (head[2] << 8 | head[3]) == width
-        ):
-            rgbe[y], pos = _rgbe_rle_scanline(data, pos + 4, width, path)
-        else:
-            rgbe[y], pos = _rgbe_flat_scanline(data, pos, width, path)
+    if fmt is None or res[0] == "+Y":
+        # OpenCV reads only the common header (a FORMAT line, rows top to bottom): give it
+        # that header in front of the same pixel data, and flip the rows back below.
+        canonical = f"#?RADIANCE\nFORMAT={_RGBE_FORMAT}\n\n-Y {height} +X {width}\n".encode()
+        rgb = _opencv_decode(canonical + path.read_bytes()[res_end + 1 :], path, "Radiance HDR")
+    else:
+        rgb = _opencv_decode(path, path, "Radiance HDR")
+    if rgb.shape != (height, width, 3) or rgb.dtype != np.float32:
+        raise MitextureError(f"corrupt Radiance HDR (decoded as {rgb.shape} {rgb.dtype}): {path}")
     if res[0] == "+Y":  # bottom-to-top storage: flip so that row 0 is the top
-        rgbe = rgbe[::-1]
-
-    e = rgbe[..., 3].astype(np.int32)
-    # Walter's rgbe.c convention (value = mantissa * 2^(e-136), e == 0 -> black), as Mitsuba.
-    scale = np.where(e > 0, np.ldexp(np.float32(1.0), e - 136), 0.0).astype(np.float32)
-    return np.ascontiguousarray(rgbe[..., :3].astype(np.float32) * scale[..., None])
+        rgb = rgb[::-1]
+    return np.ascontiguousarray(rgb)
 
 
 # --------------------------------------------------------------------------------------------
@@ -433,8 +320,7 @@ def load_exr(path: PathLike) -> np.ndarray:
                 for name, ch in exr.parts[0].channels.items()
             }
     except Exception as exc:  # OpenEXR raises bare RuntimeErrors with multi-line text
-        msg = " ".join(str(exc).split())[:200]
-        raise MitextureError(f"corrupt or truncated EXR ({msg}): {path}") from None
+        raise MitextureError(f"corrupt or truncated EXR ({one_line(exc)}): {path}") from None
     for names in (("R", "G", "B", "A"), ("R", "G", "B"), ("Y", "A"), ("Y",)):
         if all(n in channels for n in names):
             if names == ("Y", "A"):  # luminance + alpha: expand Y so the result is RGBA
@@ -445,8 +331,12 @@ def load_exr(path: PathLike) -> np.ndarray:
     )
 
 
-def save_exr(path: PathLike, array: np.ndarray) -> None:
-    """Write float32 linear data as OpenEXR (ZIP): (H, W)/(H, W, 1) -> 'Y', 3 -> RGB, 4 -> RGBA."""
+def save_exr(path: PathLike, array: np.ndarray) -> Path:
+    """Write float32 linear data as OpenEXR (ZIP, lossless), atomically; returns the path.
+
+    (H, W)/(H, W, 1) is stored as the single channel 'Y' (Mitsuba reads it as a one-channel
+    bitmap), 3 channels as R, G, B, 4 as R, G, B, A.
+    """
     import OpenEXR
 
     arr = np.asarray(array, dtype=np.float32)
@@ -459,6 +349,7 @@ def save_exr(path: PathLike, array: np.ndarray) -> None:
     header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
     with atomic_path(path) as tmp, OpenEXR.File(header, channels) as exr:
         exr.write(str(tmp))
+    return Path(path)
 
 
 # --------------------------------------------------------------------------------------------
@@ -466,55 +357,57 @@ def save_exr(path: PathLike, array: np.ndarray) -> None:
 # --------------------------------------------------------------------------------------------
 
 
-def _load_pil(path: Path, data: bytes) -> np.ndarray:
-    """PNG/JPEG/... via Pillow -> (H, W, 4) float32 linear RGB + straight alpha."""
-    from PIL import Image, ImageOps, UnidentifiedImageError
+def _load_pil(path: Path) -> tuple[np.ndarray, bool]:
+    """PNG/JPEG/... via Pillow, EXIF orientation applied -> ((H, W[, C]) float32, encoded):
+    ``encoded`` says the values are 8/16-bit ones in [0, 1] (sRGB colour), not linear floats."""
+    from PIL import Image, ImageOps
 
-    try:
-        with Image.open(path) as im:
-            im.load()  # decode now: truncated files fail here, not later
-            orientation = im.getexif().get(0x0112, 1)
-            png16 = _read_png16(data, path)
-            if png16 is not None:
-                arr = _apply_exif_orientation(png16, orientation).astype(np.float32) / 65535.0
-                return _encoded_to_linear(arr, path)
-            ihdr = _png_ihdr(data)
-            if ihdr is not None and ihdr[2] == 16 and ihdr[3] in (2, 4, 6):
-                warnings.warn(
-                    f"interlaced 16-bit colour PNG read at 8-bit precision: {path}", stacklevel=3
-                )
-            im = ImageOps.exif_transpose(im)
-            mode = im.mode
-            if mode in ("I;16", "I;16B", "I;16L", "I;16N", "I"):
-                # 16-bit grayscale PNG: Pillow gives integer modes, full range is 0..65535.
-                arr = np.asarray(im, dtype=np.float32) / 65535.0
-            elif mode == "F":  # float TIFF and friends store linear data
-                return _to_rgba(np.asarray(im, dtype=np.float32), path)
-            else:
-                if mode in ("1", "L"):
-                    target = "L"
-                elif mode in ("LA", "La"):
-                    target = "LA"
-                elif mode in ("RGBA", "RGBa", "PA") or "transparency" in im.info:
-                    target = "RGBA"
-                else:  # RGB, P, CMYK, YCbCr, ...
-                    target = "RGB"
-                arr = np.asarray(im.convert(target), dtype=np.float32) / 255.0
-    except MitextureError:
-        raise
-    except UnidentifiedImageError:
-        raise MitextureError(f"not an image (format not recognised): {path}") from None
-    except (OSError, SyntaxError, ValueError, struct.error, zlib.error) as exc:
-        msg = " ".join(str(exc).split())[:200]
-        raise MitextureError(f"corrupt or truncated image ({msg}): {path}") from None
-    return _encoded_to_linear(arr, path)
+    with _pillow_errors(path), Image.open(path) as im:
+        im.load()  # decode now: truncated files fail here, not later
+        im = ImageOps.exif_transpose(im)
+        mode = im.mode
+        if mode in ("I;16", "I;16B", "I;16L", "I;16N", "I"):
+            # 16-bit grayscale (TIFF, ...): Pillow gives integer modes, full range 0..65535.
+            return np.asarray(im, dtype=np.float32) / 65535.0, True
+        if mode == "F":  # float TIFF and friends store linear data
+            return np.asarray(im, dtype=np.float32), False
+        if mode in ("1", "L"):
+            target = "L"
+        elif mode in ("LA", "La"):
+            target = "LA"
+        elif mode in ("RGBA", "RGBa", "PA") or "transparency" in im.info:
+            target = "RGBA"
+        else:  # RGB, P, CMYK, YCbCr, ...
+            target = "RGB"
+        return np.asarray(im.convert(target), dtype=np.float32) / 255.0, True
 
 
-def _encoded_to_linear(arr: np.ndarray, path: Path) -> np.ndarray:
-    """sRGB-encoded colour in [0, 1] (+ linear alpha) -> (H, W, 4) float32 linear."""
-    rgba = _to_rgba(arr, path)
-    rgba[..., :3] = srgb_to_linear(rgba[..., :3])
-    return rgba
+def load_pixels(path: PathLike, *, srgb: bool = True) -> np.ndarray:
+    """Load an image as (H, W, C) float32 with the file's own channels: 1 grey, 2 grey + alpha,
+    3 RGB, 4 RGBA (a 16-bit grey + alpha PNG comes as RGBA).
+
+    EXR and Radiance HDR are linear and returned as stored. 8/16-bit files (PNG, JPEG, ...)
+    hold values in [0, 1]: with ``srgb`` their colour channels are sRGB-decoded to linear
+    (alpha never is); with ``srgb=False`` they are returned as stored (data maps such as
+    roughness, metallic, masks). EXIF orientation is applied.
+    """
+    path = _require_file(path, "image")
+    ext = path.suffix.lower()
+    with open(path, "rb") as fh:
+        head = fh.read(32)
+    if ext == ".exr" or head[:4] == _EXR_MAGIC:
+        return load_exr(path)
+    if ext in _HDR_SUFFIXES or head[:2] == b"#?":
+        return load_hdr(path)
+    if _png_bit_depth(head) == 16:
+        arr, encoded = _load_png16(path), True
+    else:
+        arr, encoded = _load_pil(path)
+    arr = np.array(arr[..., None] if arr.ndim == 2 else arr, dtype=np.float32)
+    if srgb and encoded:
+        n_color = 1 if arr.shape[2] <= 2 else 3  # channels after the colour ones are alpha
+        arr[..., :n_color] = srgb_to_linear(arr[..., :n_color])
+    return arr
 
 
 def load_image(path: PathLike) -> np.ndarray:
@@ -523,47 +416,58 @@ def load_image(path: PathLike) -> np.ndarray:
     8/16-bit PNG/JPEG (and other Pillow formats) are treated as sRGB-encoded and decoded;
     EXR and Radiance HDR are linear. EXIF orientation is applied; grayscale becomes RGB.
     """
-    path = _require_file(path, "image")
-    ext = path.suffix.lower()
-    with open(path, "rb") as fh:
-        magic = fh.read(4)
-    if ext == ".exr" or magic == _EXR_MAGIC:
-        return _to_rgba(load_exr(path), path)
-    if ext in (".hdr", ".pic", ".rgbe") or magic[:2] == b"#?":
-        return _to_rgba(load_hdr(path), path)
-    return _load_pil(path, path.read_bytes())
+    return _to_rgba(load_pixels(path), Path(path))
 
 
-def save_png(
-    path: PathLike, rgb_or_rgba_linear: np.ndarray, *, srgb: bool = True, bits: int = 8
-) -> None:
-    """Save a linear float image (H, W[, 1|2|3|4]) as an 8- or 16-bit PNG.
+def encode_png(array: np.ndarray, *, srgb: bool = True, bits: int = 8, name: str = "PNG") -> bytes:
+    """The bytes of an 8- or 16-bit PNG file of a linear float image (H, W[, 1|2|3|4]).
 
     With ``srgb=True`` colour channels are sRGB-encoded (alpha never is); with ``srgb=False``
-    values are stored as-is (roughness/metallic maps). Values are clipped to [0, 1] and rounded.
+    values are stored as-is (roughness/metallic maps). Values are clipped to [0, 1] and
+    rounded; NaN/inf are refused. 8 bits go through Pillow (grey, grey + alpha, RGB, RGBA),
+    16 bits through OpenCV (grey, RGB, RGBA; grey + alpha is stored as RGBA). ``name`` (the
+    file, say) goes into the error messages.
     """
     if bits not in (8, 16):
-        raise MitextureError(f"PNG bit depth must be 8 or 16, not {bits}: {path}")
-    arr = np.asarray(rgb_or_rgba_linear, dtype=np.float32)
+        raise MitextureError(f"PNG bit depth must be 8 or 16, not {bits}: {name}")
+    arr = np.asarray(array, dtype=np.float32)
     if arr.ndim == 2:
         arr = arr[..., None]
     if arr.ndim != 3 or arr.shape[2] not in (1, 2, 3, 4) or arr.shape[0] * arr.shape[1] == 0:
-        raise MitextureError(f"cannot save array of shape {arr.shape} as PNG: {path}")
+        raise MitextureError(f"cannot save array of shape {arr.shape} as PNG: {name}")
     if not np.all(np.isfinite(arr)):
-        raise MitextureError(f"cannot save non-finite values (NaN/inf) as PNG: {path}")
+        raise MitextureError(f"cannot save non-finite values (NaN/inf) as PNG: {name}")
     arr = arr.copy()
     n_color = 1 if arr.shape[2] <= 2 else 3  # channels after the colour ones are alpha
     if srgb:
         arr[..., :n_color] = linear_to_srgb(arr[..., :n_color])
     maxval = 255 if bits == 8 else 65535
     q = np.round(np.clip(arr, 0.0, 1.0) * maxval)
-    with atomic_path(path) as tmp:
-        if bits == 16:
-            _write_png16(tmp, q.astype(np.uint16))
-        else:
-            from PIL import Image
+    if bits == 8:
+        from PIL import Image
 
-            q8 = q.astype(np.uint8)
-            # Pillow infers L / LA / RGB / RGBA from the array's shape.
-            img = Image.fromarray(q8[..., 0] if q8.shape[2] == 1 else q8)
-            img.save(tmp, format="PNG")
+        q8 = q.astype(np.uint8)
+        buf = io.BytesIO()
+        # Pillow infers L / LA / RGB / RGBA from the array's shape.
+        Image.fromarray(q8[..., 0] if q8.shape[2] == 1 else q8).save(buf, format="PNG")
+        return buf.getvalue()
+    q16 = q.astype(np.uint16)
+    if q16.shape[2] == 2:  # OpenCV writes 1, 3 or 4 channels
+        q16 = q16[..., [0, 0, 0, 1]]
+    with _quiet_opencv() as cv2:
+        ok, png = cv2.imencode(".png", _swap_red_blue(q16), [cv2.IMWRITE_PNG_COMPRESSION, 6])
+    if not ok:
+        raise MitextureError(f"OpenCV could not encode the array {q16.shape} as PNG: {name}")
+    return png.tobytes()
+
+
+def save_png(
+    path: PathLike, rgb_or_rgba_linear: np.ndarray, *, srgb: bool = True, bits: int = 8
+) -> Path:
+    """Save a linear float image (H, W[, 1|2|3|4]) as an 8- or 16-bit PNG, atomically.
+
+    With ``srgb=True`` colour channels are sRGB-encoded (alpha never is); with ``srgb=False``
+    values are stored as-is (roughness/metallic maps). Values are clipped to [0, 1] and rounded.
+    Returns the path.
+    """
+    return write_bytes(path, encode_png(rgb_or_rgba_linear, srgb=srgb, bits=bits, name=str(path)))

@@ -18,8 +18,9 @@ from typing import Any, Literal
 
 import numpy as np
 
-from mitexture.assets.images import atomic_path, load_image, save_exr, save_png
+from mitexture.assets.images import load_image, save_exr, save_png
 from mitexture.errors import MitextureError
+from mitexture.files import write_json
 
 __all__ = ["GL_TO_MITSUBA", "Views", "load_views", "save_views"]
 
@@ -206,6 +207,5 @@ def save_views(
             save_exr(folder / file_name, image)
         frames.append({"file_path": file_name, "transform_matrix": (pose @ GL_TO_MITSUBA).tolist()})
     meta = {"camera_angle_x": math.radians(float(fov_x_deg)), "frames": frames}
-    with atomic_path(folder / "transforms.json") as tmp:
-        tmp.write_text(json.dumps(meta, indent=2), encoding="utf-8")
+    write_json(folder / "transforms.json", meta)
     return folder
