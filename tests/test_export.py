@@ -11,10 +11,10 @@ import pytest
 from PIL import Image
 
 from mitexture.assets import MeshData
+from mitexture.assets.images import load_exr, save_exr
 from mitexture.errors import MitextureError
 from mitexture.export import export_all, read_textures, write_glb, write_obj, write_textures
 from mitexture.export.mitsuba_xml import look_at, write_ply, write_scene_xml
-from mitexture.export.textures import read_exr, write_exr
 
 SPOT = Path("/work/shared/data/meshes/spot/spot.obj")
 
@@ -268,7 +268,7 @@ def test_scene_xml_loads_and_renders_with_right_uv_and_linear_textures(tmp_path,
         "metallic": np.zeros((8, 8, 1), np.float32),
     }
     maps["albedo"][0, 0] = [0.2, 0.2, 0.2]  # a mid value: sRGB-decoding it would change it
-    env = write_exr(tmp_path / "env.exr", np.ones((8, 16, 3), np.float32))
+    env = save_exr(tmp_path / "env.exr", np.ones((8, 16, 3), np.float32))
     out = tmp_path / "result"
     export_all(out, quad(), maps, envmap_path=env, formats=("mitsuba",))
     scene = mi.load_file(str(out / "scene.xml"))
@@ -289,7 +289,7 @@ def test_scene_xml_loads_and_renders_with_right_uv_and_linear_textures(tmp_path,
 def test_scene_xml_with_obj_mesh_has_same_orientation(tmp_path, mi):
     """The OBJ we write (bottom-left vt) read by Mitsuba's OBJ loader gives the same image."""
     write_obj(tmp_path, quad(), {"albedo": quadrant_albedo()})
-    write_exr(tmp_path / "textures" / "albedo.exr", quadrant_albedo())
+    save_exr(tmp_path / "textures" / "albedo.exr", quadrant_albedo())
     write_scene_xml(tmp_path / "scene.xml", "model.obj", {"albedo": "textures/albedo.exr"})
     _assert_quadrants(_render(mi, tmp_path / "scene.xml"))
 
@@ -323,7 +323,7 @@ def test_export_all_layout_and_dilation(tmp_path):
     assert len(trimesh.load(tmp_path / "model.glb").geometry) == 1
     xml = (tmp_path / "scene.xml").read_text()
     assert 'type="constant"' in xml and 'value="mesh.ply"' in xml
-    assert read_exr(tmp_path / "textures" / "roughness.exr").shape == (16, 16, 1)
+    assert load_exr(tmp_path / "textures" / "roughness.exr").shape == (16, 16, 1)
 
 
 def test_export_all_rejects_bad_input(tmp_path):

@@ -29,7 +29,8 @@ import numpy as np
 
 from ..assets import MeshData
 from ..errors import MitextureError
-from .textures import as_map, encode_png, write_bytes_atomic
+from ..files import write_bytes
+from .textures import as_map, png_bytes
 
 _ARRAY_BUFFER = 34962
 _ELEMENT_ARRAY_BUFFER = 34963
@@ -128,7 +129,7 @@ def glb_bytes(mesh: MeshData, maps: Mapping[str, np.ndarray], *, name: str = "mi
 
     def texture(rgb: np.ndarray, srgb: bool, label: str) -> dict:
         images.append(
-            {"bufferView": buf.add(encode_png(rgb, srgb)), "mimeType": "image/png", "name": label}
+            {"bufferView": buf.add(png_bytes(rgb, srgb)), "mimeType": "image/png", "name": label}
         )
         textures.append({"sampler": 0, "source": len(images) - 1, "name": label})
         return {"index": len(textures) - 1, "texCoord": 0}
@@ -196,4 +197,4 @@ def write_glb(
     name: str = "mitexture",
 ) -> Path:
     """Write ``mesh`` with its albedo/roughness/metallic ``maps`` as a glTF 2.0 binary (atomic)."""
-    return write_bytes_atomic(path, glb_bytes(mesh, maps, name=name))
+    return write_bytes(path, glb_bytes(mesh, maps, name=name))

@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from ..assets import MeshData
-from .textures import write_bytes_atomic
+from ..files import write_bytes, write_text
 
 
 def write_ply(path: str | os.PathLike, mesh: MeshData) -> Path:
@@ -48,7 +48,7 @@ def write_ply(path: str | os.PathLike, mesh: MeshData) -> Path:
     face = np.zeros(len(f), dtype=[("n", "u1"), ("i", "<i4", (3,))])
     face["n"] = 3
     face["i"] = f
-    return write_bytes_atomic(path, header.encode("ascii") + vert.tobytes() + face.tobytes())
+    return write_bytes(path, header.encode("ascii") + vert.tobytes() + face.tobytes())
 
 
 def look_at(
@@ -186,4 +186,4 @@ def write_scene_xml(
         spp=spp,
         max_depth=max_depth,
     )
-    return write_bytes_atomic(path, text.encode("utf-8"))
+    return write_text(path, text)

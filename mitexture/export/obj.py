@@ -17,7 +17,8 @@ from pathlib import Path
 import numpy as np
 
 from ..assets import MeshData
-from .textures import write_bytes_atomic, write_textures
+from ..files import write_text
+from .textures import write_textures
 
 TEXTURE_DIR = "textures"
 
@@ -97,6 +98,6 @@ def write_obj(
     }
     mtl = folder / f"{stem}.mtl"
     obj = folder / f"{stem}.obj"
-    written.append(write_bytes_atomic(mtl, mtl_text(names).encode()))
-    written.append(write_bytes_atomic(obj, obj_text(mesh, mtl.name).encode()))
+    written.append(write_text(mtl, mtl_text(names)))
+    written.append(write_text(obj, obj_text(mesh, mtl.name)))
     return written
