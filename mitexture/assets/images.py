@@ -58,6 +58,7 @@ _SRGB_ENCODE_T = 0.0031308
 
 _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 _EXR_MAGIC = b"\x76\x2f\x31\x01"
+_IMAGE_MAGIC = {_PNG_SIGNATURE: "PNG", b"\xff\xd8\xff": "JPEG"}  # for "corrupt", not "not an image"
 _HDR_SUFFIXES = (".hdr", ".pic", ".rgbe")
 _RGBE_FORMAT = "32-bit_rle_rgbe"
 _HDR_HEADER_MAX = 1 << 16  # a Radiance header (text lines + resolution) is a few hundred bytes
@@ -182,6 +183,11 @@ def _pillow_errors(path: Path) -> Iterator[None]:
     try:
         yield
     except UnidentifiedImageError:
+        with open(path, "rb") as fh:
+            head = fh.read(8)
+        kind = next((k for magic, k in _IMAGE_MAGIC.items() if head.startswith(magic)), None)
+        if kind is not None:  # e.g. a PNG whose IHDR checksum fails: Pillow "cannot identify" it
+            raise MitextureError(f"corrupt {kind} (its header cannot be read): {path}") from None
         raise MitextureError(f"not an image (format not recognised): {path}") from None
     except (OSError, SyntaxError, ValueError, struct.error, zlib.error) as exc:
         raise MitextureError(f"corrupt or truncated image ({one_line(exc)}): {path}") from None
