@@ -68,6 +68,23 @@ def test_radiance_hdr_from_mitsuba(tmp_path, mi):
     np.testing.assert_array_equal(im.load_image(tmp_path / "m.hdr")[..., :3], ours)
 
 
+@pytest.mark.parametrize(
+    "header",
+    [
+        b"#?RADIANCE\nFORMAT=32-bit_rle_rgbe\nEXPOSURE=2.0\n\n",  # FORMAT not the last line
+        b"#?RADIANCE\n# no FORMAT line at all\n\n",
+    ],
+    ids=["exposure_after_format", "no_format"],
+)
+def test_radiance_hdr_header_variants(tmp_path, mi, header):
+    rng = np.random.default_rng(11)
+    mi.Bitmap(rng.random((H, W, 3)).astype(np.float32) * 5).write(str(tmp_path / "m.hdr"))
+    data = (tmp_path / "m.hdr").read_bytes()
+    (tmp_path / "v.hdr").write_bytes(header + data[data.index(b"\n\n") + 2 :])
+    expected = np.array(mi.Bitmap(str(tmp_path / "m.hdr")))
+    np.testing.assert_array_equal(im.load_hdr(tmp_path / "v.hdr"), expected)  # EXPOSURE ignored
+
+
 @pytest.mark.parametrize("fmt", ["Y", "RGB", "RGBA"])
 def test_exr_from_mitsuba(tmp_path, mi, fmt):
     rng = np.random.default_rng(3)

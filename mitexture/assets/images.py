@@ -289,9 +289,9 @@ def load_hdr(path: PathLike) -> np.ndarray:
     if height <= 0 or width <= 0:
         raise MitextureError(f"corrupt Radiance HDR (size {width}x{height}): {path}")
 
-    if fmt is None or res[0] == "+Y":
-        # OpenCV reads only the common header (a FORMAT line, rows top to bottom): give it
-        # that header in front of the same pixel data, and flip the rows back below.
+    if res[0] == "+Y" or header[-1].strip() != f"FORMAT={_RGBE_FORMAT}":
+        # OpenCV reads only the common header (the FORMAT line last, rows top to bottom):
+        # give it that header in front of the same pixel data, and flip the rows back below.
         canonical = f"#?RADIANCE\nFORMAT={_RGBE_FORMAT}\n\n-Y {height} +X {width}\n".encode()
         rgb = _opencv_decode(canonical + path.read_bytes()[res_end + 1 :], path, "Radiance HDR")
     else:
