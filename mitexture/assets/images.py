@@ -249,8 +249,9 @@ def _load_png16(path: Path) -> np.ndarray:
     EXIF orientation, so Pillow reads that tag and numpy applies it."""
     from PIL import Image
 
-    arr = _opencv_decode(path, path, "PNG")
-    with _pillow_errors(path), Image.open(path) as im:
+    data = path.read_bytes()
+    arr = _opencv_decode(data, path, "PNG")
+    with _pillow_errors(path), Image.open(io.BytesIO(data)) as im:
         orientation = int(im.getexif().get(_EXIF_ORIENTATION, 1))
     return _apply_exif_orientation(arr, orientation).astype(np.float32) / 65535.0
 
