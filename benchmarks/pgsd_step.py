@@ -35,7 +35,7 @@ def build_models(device: str, dtype: str, channels_last: bool = False):
     import torch
 
     from mitexture.guidance.models import DiffusionModels
-    from mitexture.guidance.random_models import (
+    from mitexture.testing.random_sd import (
         build_random_controlnet,
         build_random_sd,
         build_random_tiny_vae,
@@ -100,7 +100,7 @@ def time_encoders(repeats: int = 2) -> None:
     from diffusers import AutoencoderKL, AutoencoderTiny
 
     from mitexture.guidance.models import latent_dist_encode
-    from mitexture.guidance.random_models import tiny_vae_config, vae_config
+    from mitexture.testing.random_sd import tiny_vae_config, vae_config
 
     for name, cls, cfg in (
         ("vae", AutoencoderKL, vae_config("sd")),

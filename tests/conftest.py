@@ -103,7 +103,7 @@ def hub_offline(monkeypatch, tmp_path):
 @pytest.fixture(scope="session")
 def tiny_sd_dirs(tmp_path_factory) -> dict:
     """Tiny random SD 1.5-style pipeline + ControlNet + TAESD folders (diffusers layout)."""
-    from mitexture.guidance.random_models import save_random_sd
+    from mitexture.testing.random_sd import save_random_sd
 
     return save_random_sd(tmp_path_factory.mktemp("tiny_sd"), "tiny", seed=0, tiny_vae=True)
 

@@ -25,8 +25,8 @@ from mitexture.evaluate.clip import (
     frame_for_clip,
     load_clip,
     resolve_clip,
-    save_random_clip,
 )
+from mitexture.testing.random_clip import save_random_clip
 
 FAKE_COMMIT = "89abcdef0123456789abcdef0123456789abcdef"
 

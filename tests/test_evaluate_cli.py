@@ -29,7 +29,7 @@ def fitted(tmp_path_factory):
     of its envmap and a tiny random CLIP folder."""
     from mitexture.assets.envmap import load_envmap, save_envmap_exr
     from mitexture.demo import write_sample
-    from mitexture.evaluate.clip import save_random_clip
+    from mitexture.testing.random_clip import save_random_clip
 
     root = tmp_path_factory.mktemp("evaluate_cli")
     sample = write_sample(root / "sample", n_views=3, res=32, texture_res=32, spp=8, sky_width=32)

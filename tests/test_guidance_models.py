@@ -23,7 +23,7 @@ from mitexture.guidance.models import (
     load_diffusion_models,
     resolve_model,
 )
-from mitexture.guidance.random_models import (
+from mitexture.testing.random_sd import (
     build_random_controlnet,
     save_random_sd,
     unet_config,

@@ -4,7 +4,7 @@ A model is named either by a local folder in the diffusers layout or by a Huggin
 Hub ids are looked up in the user's HF cache first and downloaded only when that fails and the
 hub is allowed (``HF_HUB_OFFLINE`` unset); any failure is one line that says how to provide
 the weights. The tests run this exact code on tiny random models saved to a folder and to a
-fake HF cache (:mod:`mitexture.guidance.random_models`).
+fake HF cache (:mod:`mitexture.testing.random_sd`).
 
 diffusers and transformers are imported inside the functions: importing diffusers alone takes
 seconds, and ``import mitexture.guidance.models`` must stay cheap.

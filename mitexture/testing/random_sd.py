@@ -1,8 +1,9 @@
 """Randomly initialised Stable Diffusion components (the real diffusers / transformers classes).
 
 No weights can be downloaded on the development machines, so the tests and benchmarks build
-the models from configs and save them in the layout the hub uses; the loader then reads them
-back through exactly the code path that real weights take.
+the models from configs and save them in the layout the hub uses; the loader
+(:mod:`mitexture.guidance.models`) then reads them back through exactly the code path that
+real weights take. A test fixture: product code never imports it (see :mod:`mitexture.testing`).
 
 Two scales:
 
@@ -19,7 +20,6 @@ without ``</w>``, a few merges, ``<|startoftext|>`` / ``<|endoftext|>``), built 
 
 from __future__ import annotations
 
-import contextlib
 import inspect
 import json
 import math
@@ -27,7 +27,8 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
-from .models import quiet_libraries
+from ..guidance.models import quiet_libraries
+from ..guidance.seed import seeded
 
 SCALES = ("tiny", "sd")
 MODEL_MAX_LENGTH = 77  # SD's prompt length; cheap even for the tiny text encoder
@@ -52,16 +53,6 @@ _SCHEDULER_CONFIG = {
 def _check_scale(scale: str) -> None:
     if scale not in SCALES:
         raise ValueError(f"scale must be one of {SCALES}, not {scale!r}")
-
-
-@contextlib.contextmanager
-def _seeded(seed: int):
-    """Seed torch's CPU generator for one construction without disturbing the caller's RNG."""
-    import torch
-
-    with torch.random.fork_rng(devices=[]):
-        torch.manual_seed(seed)
-        yield
 
 
 # ----------------------------------------------------------------------------- configs
@@ -261,7 +252,7 @@ def build_random_sd(scale: str = "tiny", seed: int = 0) -> dict[str, Any]:
 
     _check_scale(scale)
     tokenizer = build_random_tokenizer()
-    with _seeded(seed + 1):
+    with seeded(seed + 1):
         text_encoder = CLIPTextModel(
             CLIPTextConfig(
                 **text_config(
@@ -271,9 +262,9 @@ def build_random_sd(scale: str = "tiny", seed: int = 0) -> dict[str, Any]:
                 )
             )
         )
-    with _seeded(seed + 2):
+    with seeded(seed + 2):
         vae = AutoencoderKL(**vae_config(scale))
-    with _seeded(seed + 3):
+    with seeded(seed + 3):
         unet = UNet2DConditionModel(**unet_config(scale))
     scheduler = DDPMScheduler(**_SCHEDULER_CONFIG)
     for m in (text_encoder, vae, unet):
@@ -323,7 +314,7 @@ def build_random_controlnet(
     sf = vae_scale_factor or _vae_scale_factor(scale)
     kwargs["conditioning_embedding_out_channels"] = controlnet_conditioning_channels(sf, scale)
     kwargs["conditioning_channels"] = 3
-    with _seeded(seed + 4):
+    with seeded(seed + 4):
         controlnet = ControlNetModel(**kwargs)
         zero_convs = [
             *controlnet.controlnet_down_blocks,
@@ -341,7 +332,7 @@ def build_random_tiny_vae(scale: str = "tiny", seed: int = 0):
     """A random AutoencoderTiny (TAESD) with the VAE's latent channels and scale factor."""
     from diffusers import AutoencoderTiny
 
-    with _seeded(seed + 5):
+    with seeded(seed + 5):
         return AutoencoderTiny(**tiny_vae_config(scale)).eval()
 
 
