@@ -11,6 +11,9 @@ lands:
 
 from __future__ import annotations
 
+import hashlib
+import os
+
 import numpy as np
 import pytest
 
@@ -98,6 +101,25 @@ def hub_offline(monkeypatch, tmp_path):
     monkeypatch.setenv("HF_HUB_OFFLINE", "1")
     monkeypatch.setenv("HF_HUB_CACHE", str(tmp_path / "empty-hub"))
     monkeypatch.delenv("HF_HOME", raising=False)
+
+
+def fake_cache_repo(hub, repo_id: str, source, commit: str):
+    """``source`` as ``snapshot_download`` leaves a repo in the HF cache ``hub``:
+    content-addressed blobs, a snapshot of relative symlinks to them, refs/main naming the
+    commit. Returns the snapshot folder."""
+    repo = hub / ("models--" + repo_id.replace("/", "--"))
+    snapshot = repo / "snapshots" / commit
+    for f in sorted(p for p in source.rglob("*") if p.is_file()):
+        data = f.read_bytes()
+        blob = repo / "blobs" / hashlib.sha256(data).hexdigest()
+        blob.parent.mkdir(parents=True, exist_ok=True)
+        blob.write_bytes(data)
+        link = snapshot / f.relative_to(source)
+        link.parent.mkdir(parents=True, exist_ok=True)
+        os.symlink(os.path.relpath(blob, link.parent), link)
+    (repo / "refs").mkdir(parents=True, exist_ok=True)
+    (repo / "refs" / "main").write_text(commit)
+    return snapshot
 
 
 @pytest.fixture(scope="session")

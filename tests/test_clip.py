@@ -6,15 +6,14 @@ cache go through the same resolve -> from_pretrained path real weights take.
 
 from __future__ import annotations
 
-import hashlib
 import json
-import os
 import subprocess
 import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import fake_cache_repo
 
 from mitexture.errors import MitextureError
 from mitexture.evaluate.clip import (
@@ -227,23 +226,6 @@ def test_vision_only_checkpoints_load_too(clip_dir, emb, tmp_path):
 
 
 # --------------------------------------------------------------------------- finding weights
-def _fake_cache_repo(hub: Path, repo_id: str, source: Path) -> None:
-    """``source`` as ``snapshot_download`` leaves a repo in the cache: content-addressed blobs,
-    a snapshot of relative symlinks to them, refs/main naming the commit."""
-    repo = hub / ("models--" + repo_id.replace("/", "--"))
-    snapshot = repo / "snapshots" / FAKE_COMMIT
-    for f in sorted(p for p in source.rglob("*") if p.is_file()):
-        data = f.read_bytes()
-        blob = repo / "blobs" / hashlib.sha256(data).hexdigest()
-        blob.parent.mkdir(parents=True, exist_ok=True)
-        blob.write_bytes(data)
-        link = snapshot / f.relative_to(source)
-        link.parent.mkdir(parents=True, exist_ok=True)
-        os.symlink(os.path.relpath(blob, link.parent), link)
-    (repo / "refs").mkdir(parents=True, exist_ok=True)
-    (repo / "refs" / "main").write_text(FAKE_COMMIT)
-
-
 def test_missing_weights_give_one_line(tmp_path, clip_dir):
     assert clip_on_disk(DEFAULT_CLIP) is None
     with pytest.raises(MitextureError) as e:
@@ -270,7 +252,7 @@ def test_missing_weights_give_one_line(tmp_path, clip_dir):
 
 def test_hub_id_loads_from_the_cache_offline(tmp_path, monkeypatch, clip_dir, emb):
     hub = tmp_path / "hub"
-    _fake_cache_repo(hub, DEFAULT_CLIP, clip_dir)
+    fake_cache_repo(hub, DEFAULT_CLIP, clip_dir, FAKE_COMMIT)
     monkeypatch.setenv("HF_HUB_CACHE", str(hub))
     folder = clip_on_disk(DEFAULT_CLIP)
     assert folder == hub / "models--openai--clip-vit-base-patch32" / "snapshots" / FAKE_COMMIT
@@ -278,6 +260,31 @@ def test_hub_id_loads_from_the_cache_offline(tmp_path, monkeypatch, clip_dir, em
     assert cached.name == DEFAULT_CLIP and cached.folder == folder
     image = [disc([0.3, 0.6, 0.2])[0]]
     np.testing.assert_allclose(cached.embed(image), emb.embed(image), atol=1e-9)
+
+
+def test_a_damaged_cache_is_named_not_called_missing(tmp_path, monkeypatch, clip_dir):
+    """A CLIP the HF cache holds but cannot serve: the weights' blob deleted (a broken link),
+    then truncated (found when it loads). Each is one line naming the entry to delete."""
+    hub = tmp_path / "hub"
+    monkeypatch.setenv("HF_HUB_CACHE", str(hub))
+    repo = hub / "models--openai--clip-vit-base-patch32"
+    snap = fake_cache_repo(hub, DEFAULT_CLIP, clip_dir, FAKE_COMMIT)
+    blob = (snap / "model.safetensors").resolve()
+    data = blob.read_bytes()
+    blob.unlink()
+    assert clip_on_disk(DEFAULT_CLIP) == repo  # on disk, if broken: loading says what is wrong
+    for download in (False, True):
+        with pytest.raises(MitextureError) as e:
+            load_clip(DEFAULT_CLIP, download=download)
+        msg = str(e.value)
+        assert _one_line(msg) and "damaged" in msg and f"delete {repo}" in msg, msg
+        assert "model.safetensors is a broken link" in msg and "on disk" not in msg, msg
+    blob.write_bytes(data[:1000])
+    with pytest.raises(MitextureError) as e:
+        load_clip(DEFAULT_CLIP, download=False)
+    msg = str(e.value)
+    assert _one_line(msg) and f"entry {repo} is corrupt or unreadable" in msg, msg
+    assert "delete that folder" in msg, msg
 
 
 def test_import_is_light():

@@ -132,3 +132,16 @@ def test_photos_need_a_foreground(tmp_path):
         load_photos(tmp_path / "nope")
     with pytest.raises(MitextureError, match="no mask for"):
         load_photos(d, tmp_path)
+
+
+def test_a_damaged_cache_entry_is_named_with_what_to_do(tiny_models, photos, tmp_path):
+    cfg = PersonalizeConfig(steps=1, cache_dir=str(tmp_path))
+    res = db.personalize(tiny_models, photos, cfg, seed=0, progress=False)
+    weights = res.path / "unet" / "diffusion_pytorch_model.safetensors"
+    weights.write_bytes(weights.read_bytes()[:1000])
+    with pytest.raises(MitextureError) as info:
+        db.personalize(tiny_models, photos, cfg, seed=0, progress=False)
+    msg = str(info.value)
+    assert "\n" not in msg and len(msg) < 400, msg
+    assert f"personalised model in '{res.path}' is corrupt or unreadable" in msg, msg
+    assert "SafetensorError" in msg and "delete that folder to retrain" in msg, msg

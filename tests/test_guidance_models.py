@@ -6,7 +6,6 @@ cache go through the same ``resolve_model`` -> ``from_pretrained`` path real wei
 
 from __future__ import annotations
 
-import hashlib
 import os
 import shutil
 import subprocess
@@ -15,6 +14,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from conftest import fake_cache_repo
 
 from mitexture.errors import MitextureError
 from mitexture.guidance.models import (
@@ -154,28 +154,11 @@ def test_controlnet_of_another_base_model_is_refused(saved, models, tmp_path):
 
 
 # ----------------------------------------------------------------------------- HF cache
-def _fake_cache_repo(hub: Path, repo_id: str, source: Path) -> None:
-    """``source`` as ``snapshot_download`` leaves a repo in the cache: content-addressed blobs,
-    a snapshot of relative symlinks to them, refs/main naming the commit."""
-    repo = hub / ("models--" + repo_id.replace("/", "--"))
-    snapshot = repo / "snapshots" / FAKE_COMMIT
-    for f in sorted(p for p in source.rglob("*") if p.is_file()):
-        data = f.read_bytes()
-        blob = repo / "blobs" / hashlib.sha256(data).hexdigest()
-        blob.parent.mkdir(parents=True, exist_ok=True)
-        blob.write_bytes(data)
-        link = snapshot / f.relative_to(source)
-        link.parent.mkdir(parents=True, exist_ok=True)
-        os.symlink(os.path.relpath(blob, link.parent), link)
-    (repo / "refs").mkdir(parents=True, exist_ok=True)
-    (repo / "refs" / "main").write_text(FAKE_COMMIT)
-
-
 @pytest.mark.parametrize("env", ["HF_HUB_CACHE", "HF_HOME"])
 def test_hub_ids_load_from_the_cache_offline(saved, tmp_path, monkeypatch, env):
     hub = tmp_path / "hub"
-    _fake_cache_repo(hub, "org/name", saved["model"])
-    _fake_cache_repo(hub, "org/controlnet", saved["controlnet"])
+    fake_cache_repo(hub, "org/name", saved["model"], FAKE_COMMIT)
+    fake_cache_repo(hub, "org/controlnet", saved["controlnet"], FAKE_COMMIT)
     if env == "HF_HOME":
         monkeypatch.delenv("HF_HUB_CACHE")
         monkeypatch.setenv("HF_HOME", str(tmp_path))
@@ -189,13 +172,67 @@ def test_hub_ids_load_from_the_cache_offline(saved, tmp_path, monkeypatch, env):
     assert m.model_key == load_diffusion_models("org/name", None).model_key
 
 
+def _damaged_message(spec) -> str:
+    with pytest.raises(MitextureError) as info:
+        load_diffusion_models(spec, None)
+    msg = str(info.value)
+    assert _is_one_line(msg), msg
+    assert "cannot be downloaded" not in msg and "neither" not in msg, msg
+    return msg
+
+
+def test_damaged_cache_entries_are_named_not_called_missing(saved, tmp_path, monkeypatch):
+    """A repo the HF cache holds but cannot serve is reported as damaged, with the folder to
+    delete: a refs/main naming a missing snapshot, a link to a deleted blob, a truncated
+    blob (found when it loads)."""
+    hub = tmp_path / "hub"
+    monkeypatch.setenv("HF_HUB_CACHE", str(hub))
+    repo = hub / "models--org--name"
+
+    snap = fake_cache_repo(hub, "org/name", saved["model"], FAKE_COMMIT)
+    (repo / "refs" / "main").write_text("f" * 40)  # an interrupted or half-copied cache
+    msg = _damaged_message("org/name")
+    assert "damaged" in msg and f"delete {repo}" in msg and "ffffffffffff" in msg, msg
+
+    (repo / "refs" / "main").write_text(FAKE_COMMIT)
+    (snap / "model_index.json").resolve().unlink()  # the link now points nowhere
+    msg = _damaged_message("org/name")
+    assert "model_index.json is a broken link" in msg and f"delete {repo}" in msg, msg
+
+    shutil.rmtree(repo)
+    snap = fake_cache_repo(hub, "org/name", saved["model"], FAKE_COMMIT)
+    blob = (snap / "unet" / "diffusion_pytorch_model.safetensors").resolve()
+    blob.write_bytes(blob.read_bytes()[:1000])
+    msg = _damaged_message("org/name")
+    assert "UNet" in msg and f"entry {repo} is corrupt or unreadable" in msg, msg
+    assert "delete that folder and download it again" in msg, msg
+
+
+def test_a_damaged_cache_is_downloaded_again_when_the_hub_answers(saved, monkeypatch):
+    import huggingface_hub
+
+    import mitexture.hub as hub
+
+    calls = []
+
+    def fake_snapshot_download(repo_id, *, allow_patterns, local_files_only=False, **kw):
+        calls.append(local_files_only)
+        return str(saved["controlnet"] if local_files_only else saved["model"])  # no marker
+
+    monkeypatch.setattr(huggingface_hub, "snapshot_download", fake_snapshot_download)
+    monkeypatch.setattr(hub, "hub_offline", lambda: False)
+    monkeypatch.setattr(hub, "hub_reachable", lambda: True)
+    assert resolve_model("org/half", "model") == saved["model"]
+    assert calls == [True, False]
+
+
 def test_download_asks_only_for_the_diffusers_files(saved, monkeypatch):
     """The online fallback (a stand-in hub here): cache first, then only the fp32
     safetensors, configs and tokenizer; a failed download is one line."""
     import huggingface_hub
     from huggingface_hub.errors import LocalEntryNotFoundError
 
-    import mitexture.guidance.models as models_module
+    import mitexture.hub as hub
 
     calls = []
 
@@ -208,8 +245,8 @@ def test_download_asks_only_for_the_diffusers_files(saved, monkeypatch):
         return str(saved["model"])
 
     monkeypatch.setattr(huggingface_hub, "snapshot_download", fake_snapshot_download)
-    monkeypatch.setattr(models_module, "_hub_offline", lambda: False)
-    monkeypatch.setattr(models_module, "_hub_reachable", lambda: True)
+    monkeypatch.setattr(hub, "hub_offline", lambda: False)
+    monkeypatch.setattr(hub, "hub_reachable", lambda: True)
     assert resolve_model("org/online", "model") == saved["model"]
     assert [c[:2] for c in calls] == [("org/online", True), ("org/online", False)]
     patterns = calls[-1][2]

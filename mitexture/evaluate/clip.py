@@ -33,6 +33,13 @@ from typing import Any
 import numpy as np
 
 from ..errors import MitextureError
+from ..hub import (
+    DamagedCacheError,
+    cached_snapshot,
+    looks_like_path,
+    snapshot,
+    unreadable_message,
+)
 from .appearance import foreground_crop
 
 DEFAULT_CLIP = "openai/clip-vit-base-patch32"
@@ -68,34 +75,15 @@ def _check_folder(folder: Path, spec: str) -> Path:
     return folder.resolve()
 
 
-def _looks_like_path(spec: str) -> bool:
-    return spec.startswith(("/", ".", "~")) or "\\" in spec or spec.count("/") > 1
-
-
-def _cached_snapshot(repo_id: str) -> Path | None:
-    """The HF cache's snapshot of ``repo_id`` when it holds a config and weights; no network."""
-    from huggingface_hub import snapshot_download
-
-    from ..guidance.models import _hub_cache_dir
-
-    try:
-        folder = Path(
-            snapshot_download(
-                repo_id,
-                allow_patterns=CLIP_PATTERNS,
-                local_files_only=True,
-                cache_dir=_hub_cache_dir(),
-            )
-        )
-    except Exception:  # not cached, or not a valid repo id
-        return None
-    ok = (folder / "config.json").is_file() and any((folder / w).is_file() for w in WEIGHT_FILES)
-    return folder if ok else None
+CLIP_REQUIRED = ("config.json", WEIGHT_FILES)
+"""What a usable CLIP folder holds: a config and one of the weight files."""
 
 
 def clip_on_disk(spec: str = DEFAULT_CLIP) -> Path | None:
     """The folder of ``spec`` (a local folder, or a hub id in the HF cache) when its weights
-    are already on this machine, else None. Never touches the network."""
+    are already on this machine, else None. Never touches the network. A damaged copy in the
+    HF cache counts as on disk (its cache folder is returned): loading it then says what is
+    wrong, where "not on disk" would send the user to download what they have."""
     spec = str(spec).strip()
     local = Path(spec).expanduser()
     if local.exists():
@@ -103,9 +91,12 @@ def clip_on_disk(spec: str = DEFAULT_CLIP) -> Path | None:
             return _check_folder(local, spec)
         except MitextureError:
             return None
-    if not spec or _looks_like_path(spec):
+    if not spec or looks_like_path(spec):
         return None
-    return _cached_snapshot(spec)
+    try:
+        return cached_snapshot(spec, CLIP_PATTERNS, CLIP_REQUIRED)
+    except DamagedCacheError as exc:  # there, but broken: loading it says so
+        return exc.repo_dir
 
 
 def resolve_clip(spec: str, *, download: bool = True) -> Path:
@@ -122,19 +113,16 @@ def resolve_clip(spec: str, *, download: bool = True) -> Path:
     local = Path(spec).expanduser()
     if local.exists():
         return _check_folder(local, spec)
-    if _looks_like_path(spec):
+    if looks_like_path(spec):
         raise MitextureError(f"CLIP folder '{spec}' does not exist: {how_to_get()}")
-    cached = _cached_snapshot(spec)
-    if cached is not None:
-        return cached
     if not download:
-        raise MitextureError(f"no weights for {spec} on disk: {how_to_get(spec)}")
-    from ..guidance.models import _snapshot
-
+        cached = cached_snapshot(spec, CLIP_PATTERNS, CLIP_REQUIRED)  # damaged: one line
+        if cached is None:
+            raise MitextureError(f"no weights for {spec} on disk: {how_to_get(spec)}")
+        return cached
     # the SD loader's cache-then-hub logic (offline flag, a bounded reachability probe,
     # one-line messages), asked for CLIP's files
-    folder = _snapshot(spec, CLIP_PATTERNS, "config.json", "CLIP weights", "--clip DIR")
-    return _check_folder(folder, spec)
+    return snapshot(spec, CLIP_PATTERNS, CLIP_REQUIRED, "CLIP weights", "--clip DIR")
 
 
 # --------------------------------------------------------------------------- preprocessing
@@ -322,7 +310,7 @@ def load_clip(spec: str | os.PathLike = DEFAULT_CLIP, *, download: bool = True) 
     """The CLIP image tower of ``spec`` (hub id or folder, see ``resolve_clip``), on the CPU
     in float32, frozen. Loaded models are kept for the process (a sweep evaluates many runs
     with one model); a changed weights file loads anew. One-line MitextureError on failure."""
-    from ..guidance.models import _one_line, quiet_libraries
+    from ..guidance.models import quiet_libraries
 
     name = str(spec)
     folder = resolve_clip(name, download=download)
@@ -335,7 +323,7 @@ def load_clip(spec: str | os.PathLike = DEFAULT_CLIP, *, download: bool = True) 
     try:
         cfg = json.loads((folder / "config.json").read_text())
     except (OSError, ValueError) as exc:
-        raise MitextureError(f"CLIP config {folder / 'config.json'} is unreadable: {exc}") from None
+        raise MitextureError(unreadable_message("the CLIP config", folder, exc)) from None
     model_type = cfg.get("model_type")
     if model_type == "clip":
         from transformers import CLIPModel as cls
@@ -354,13 +342,15 @@ def load_clip(spec: str | os.PathLike = DEFAULT_CLIP, *, download: bool = True) 
         with quiet_libraries():
             model = cls.from_pretrained(folder)
     except Exception as exc:
-        raise MitextureError(f"CLIP weights '{name}' do not load: {_one_line(exc)}") from None
+        raise MitextureError(unreadable_message(f"CLIP '{name}'", folder, exc)) from None
     model = model.float().eval().requires_grad_(False)
     pre_path = folder / "preprocessor_config.json"
     try:
         pre_cfg = json.loads(pre_path.read_text()) if pre_path.is_file() else None
     except (OSError, ValueError) as exc:
-        raise MitextureError(f"CLIP preprocessor config {pre_path} is unreadable: {exc}") from None
+        raise MitextureError(
+            unreadable_message("the CLIP preprocessor config", folder, exc)
+        ) from None
     preprocess = ClipPreprocess.from_config(pre_cfg, int(image_size))
     # only the image tower is kept: a CLIPModel's text half is never used here
     emb = ClipEmbedder(folder, model.vision_model, model.visual_projection, preprocess, name)

@@ -27,6 +27,7 @@ import numpy as np
 
 from ..config import PersonalizeConfig
 from ..errors import MitextureError
+from ..hub import unreadable_message
 from .prompts import instance_prompt
 
 CACHE_VERSION = 1
@@ -191,7 +192,7 @@ def personalize_tiny(
     t0 = time.perf_counter()
     with cache_lock(path):
         if not force and (path / "done.json").is_file():
-            unet = tiny.load_tiny(path)
+            unet = _load_cached(path, lambda: tiny.load_tiny(path))
             return PersonalizeResult(
                 unet, key, path, cached=True, prompt="", seconds=time.perf_counter() - t0
             )
@@ -286,14 +287,11 @@ def load_personalized(models, path: Path):
 
     from .models import quiet_libraries
 
-    try:
+    def load():
         with quiet_libraries():
-            unet = UNet2DConditionModel.from_pretrained(path / "unet", low_cpu_mem_usage=False)
-    except Exception as exc:  # a damaged cache entry: say which, and how to recover
-        msg = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise MitextureError(
-            f"cached personalised model {path} is unreadable ({msg}); delete that folder to retrain"
-        ) from None
+            return UNet2DConditionModel.from_pretrained(path / "unet", low_cpu_mem_usage=False)
+
+    unet = _load_cached(path, load)
     with quiet_libraries():  # diffusers warns on any dtype cast after loading
         unet.to(models.device, models.dtype).eval().requires_grad_(False)
     if getattr(models, "channels_last", False):
@@ -301,6 +299,19 @@ def load_personalized(models, path: Path):
 
         unet.to(memory_format=torch.channels_last)
     return unet
+
+
+def _load_cached(path: Path, load):
+    """``load()`` of the cache entry ``path``; a damaged entry (truncated weights, a missing
+    file, a bad config) is one line that names it and says how to recover."""
+    try:
+        return load()
+    except Exception as exc:
+        raise MitextureError(
+            unreadable_message(
+                "the cached personalised model", path, exc, "delete that folder to retrain"
+            )
+        ) from None
 
 
 def _save(unet, path: Path, info: dict) -> None:

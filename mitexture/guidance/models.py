@@ -2,8 +2,8 @@
 
 A model is named either by a local folder in the diffusers layout or by a Hugging Face hub id.
 Hub ids are looked up in the user's HF cache first and downloaded only when that fails and the
-hub is allowed (``HF_HUB_OFFLINE`` unset); any failure is one line that says how to provide
-the weights. The tests run this exact code on tiny random models saved to a folder and to a
+hub is allowed (``HF_HUB_OFFLINE`` unset), through :mod:`mitexture.hub`; any failure is one
+line that says how to provide the weights, and a damaged copy is named as such. The tests run this exact code on tiny random models saved to a folder and to a
 fake HF cache (:mod:`mitexture.testing.random_sd`).
 
 diffusers and transformers are imported inside the functions: importing diffusers alone takes
@@ -15,13 +15,12 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import os
-import socket
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
-from urllib.parse import urlparse
 
-from ..errors import MitextureError
+from ..errors import MitextureError, one_line
+from ..hub import looks_like_path, snapshot, unreadable_message
 
 if TYPE_CHECKING:
     import torch
@@ -54,61 +53,6 @@ _OPTION = {
     "vae": "--set model.tiny_vae=DIR",
 }
 _DTYPES = ("float32", "float16", "bfloat16")
-_HUB_PROBE_TIMEOUT_S = 5.0
-
-
-def _one_line(exc: BaseException, limit: int = 240) -> str:
-    """The first non-empty line of an exception's message (library errors span many lines)."""
-    for line in str(exc).splitlines():
-        line = line.strip()
-        if line:
-            return line if len(line) <= limit else line[: limit - 3] + "..."
-    return type(exc).__name__
-
-
-def _env_true(name: str) -> bool:
-    return os.environ.get(name, "").strip().lower() in ("1", "true", "yes", "on")
-
-
-def _hub_offline() -> bool:
-    # read at call time: huggingface_hub.constants froze the environment at import
-    from huggingface_hub import constants
-
-    return (
-        _env_true("HF_HUB_OFFLINE") or _env_true("TRANSFORMERS_OFFLINE") or constants.HF_HUB_OFFLINE
-    )
-
-
-def _hub_cache_dir() -> str:
-    """HF_HUB_CACHE, else HF_HOME/hub, as the environment says now (not at import time)."""
-    from huggingface_hub import constants
-
-    for name in ("HF_HUB_CACHE", "HUGGINGFACE_HUB_CACHE"):
-        if os.environ.get(name):
-            return os.path.expanduser(os.environ[name])
-    if os.environ.get("HF_HOME"):
-        return os.path.join(os.path.expanduser(os.environ["HF_HOME"]), "hub")
-    return constants.HF_HUB_CACHE
-
-
-def _hub_reachable() -> bool:
-    """A TCP connect to the hub endpoint with a short timeout.
-
-    huggingface_hub's HTTP client has no connect timeout of its own (``timeout=None``), so on
-    a network that silently drops packets the first API call would hang; this probe bounds
-    that. Behind a proxy the direct connect says nothing, so the probe is skipped there.
-    """
-    from huggingface_hub import constants
-
-    if any(os.environ.get(v) for v in ("HTTPS_PROXY", "https_proxy", "ALL_PROXY", "all_proxy")):
-        return True
-    url = urlparse(os.environ.get("HF_ENDPOINT") or constants.ENDPOINT)
-    port = url.port or (443 if url.scheme == "https" else 80)
-    try:
-        with socket.create_connection((url.hostname, port), timeout=_HUB_PROBE_TIMEOUT_S):
-            return True
-    except OSError:
-        return False
 
 
 def resolve_model(spec: str, what: str, *, allow_patterns: list[str] | None = None) -> Path:
@@ -140,59 +84,9 @@ def resolve_model(spec: str, what: str, *, allow_patterns: list[str] | None = No
                 f"{words} folder '{spec}' is not in the diffusers layout (no {marker} in it)"
             )
         return local.resolve()
-    looks_like_path = spec.startswith(("/", ".", "~")) or "\\" in spec or spec.count("/") > 1
-    if looks_like_path:
+    if looks_like_path(spec):
         raise MitextureError(f"{words} folder '{spec}' does not exist")
-
-    return _snapshot(spec, patterns, marker, words, _OPTION[what])
-
-
-def _snapshot(repo_id: str, patterns: list[str], marker: str, words: str, option: str) -> Path:
-    """The cached, else freshly downloaded, snapshot folder of ``repo_id``."""
-    from huggingface_hub import snapshot_download
-    from huggingface_hub.errors import RepositoryNotFoundError
-
-    how = (
-        f"run `hf download {repo_id}` on a machine with internet and pass {option} "
-        "(or copy the cache into HF_HOME)"
-    )
-    cache_dir = _hub_cache_dir()
-    try:
-        folder = Path(
-            snapshot_download(
-                repo_id, allow_patterns=patterns, local_files_only=True, cache_dir=cache_dir
-            )
-        )
-        if (folder / marker).is_file():
-            return folder
-    except Exception:  # not cached, incomplete, or not a valid repo id: try the hub below
-        pass
-    if _hub_offline() or not _hub_reachable():
-        raise MitextureError(
-            f"{words} '{repo_id}' are neither a local folder nor in the Hugging Face cache "
-            f"and cannot be downloaded here: {how}"
-        )
-    try:
-        folder = Path(
-            snapshot_download(
-                repo_id, allow_patterns=patterns, cache_dir=cache_dir, etag_timeout=10
-            )
-        )
-    except RepositoryNotFoundError as exc:  # GatedRepoError is one too
-        raise MitextureError(
-            f"{words} '{repo_id}' are not on the Hugging Face hub, or the repo needs a login "
-            f"(`hf auth login`): {_one_line(exc)}"
-        ) from exc
-    except Exception as exc:
-        raise MitextureError(
-            f"{words} '{repo_id}' could not be downloaded ({_one_line(exc)}): {how}"
-        ) from exc
-    if not (folder / marker).is_file():
-        raise MitextureError(
-            f"hub repo '{repo_id}' holds no {marker} in the diffusers layout "
-            f"(downloaded only {', '.join(patterns)})"
-        )
-    return folder
+    return snapshot(spec, patterns, (marker,), words, _OPTION[what])
 
 
 # ----------------------------------------------------------------------------- models
@@ -309,7 +203,7 @@ def _torch_device(device) -> torch.device:
     try:
         dev = torch.device(device)
     except (RuntimeError, TypeError) as exc:
-        raise MitextureError(f"device {device!r} is not a torch device ({_one_line(exc)})") from exc
+        raise MitextureError(f"device {device!r} is not a torch device ({one_line(exc)})") from exc
     if dev.type == "cuda" and not torch.cuda.is_available():
         raise MitextureError(f"device {device!r} asked for, but torch sees no CUDA GPU")
     return dev
@@ -329,10 +223,8 @@ def _load_component(component: str, folder: Path, required: str | tuple[str, ...
         return load()
     except MitextureError:
         raise
-    except Exception as exc:
-        raise MitextureError(
-            f"cannot load the {component} from '{folder}': {_one_line(exc)}"
-        ) from exc
+    except Exception as exc:  # a truncated download, a damaged blob, a bad config
+        raise MitextureError(unreadable_message(f"the {component}", folder, exc)) from exc
 
 
 def _freeze(model, device, channels_last: bool = False):
