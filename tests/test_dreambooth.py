@@ -95,6 +95,31 @@ def test_cache_key_depends_on_photos_masks_model_and_settings(photos):
     assert other.digest() != photos.digest()
 
 
+def test_cache_key_follows_every_component_that_shapes_the_training(tiny_sd_dirs, photos):
+    """The same SD folder personalised with the VAE or a TAESD, in float32 or bfloat16, makes
+    four different UNets: four keys. The ControlNet (not used in training) changes none."""
+    from mitexture.guidance.models import load_diffusion_models
+
+    cfg = PersonalizeConfig(steps=0)  # the key without the training
+
+    def key(tiny_vae=None, dtype="float32", controlnet=None):
+        models = load_diffusion_models(
+            str(tiny_sd_dirs["model"]), controlnet, dtype=dtype, tiny_vae=tiny_vae
+        )
+        return db.personalize(models, photos, cfg, progress=False).key
+
+    taesd = str(tiny_sd_dirs["tiny_vae"])
+    keys = {
+        "vae": key(),
+        "taesd": key(taesd),
+        "vae-bf16": key(dtype="bfloat16"),
+        "taesd-bf16": key(taesd, "bfloat16"),
+    }
+    assert len(set(keys.values())) == 4, keys
+    assert key() == keys["vae"] and key(taesd) == keys["taesd"]
+    assert key(controlnet=str(tiny_sd_dirs["controlnet"])) == keys["vae"]
+
+
 def test_zero_steps_means_the_base_model(tiny_models, photos, tmp_path):
     res = db.personalize(
         tiny_models, photos, PersonalizeConfig(steps=0, cache_dir=str(tmp_path)), progress=False

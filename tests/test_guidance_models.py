@@ -323,3 +323,27 @@ def test_model_key_is_stable_and_follows_the_unet_weights(saved, tmp_path):
     st = weights.stat()
     os.utime(weights, ns=(st.st_atime_ns, st.st_mtime_ns + 2_000_000_000))
     assert load_diffusion_models(str(folder), None).model_key != first
+
+
+@pytest.mark.parametrize(
+    "part", ["scheduler/scheduler_config.json", "tokenizer/merges.txt", "text_encoder/config.json"]
+)
+def test_model_key_follows_the_scheduler_tokenizer_and_text_encoder(saved, tmp_path, part):
+    import json
+
+    from mitexture.guidance.models import model_key
+
+    folder = _copy_model(saved, tmp_path)
+    first = model_key(folder)
+    assert model_key(folder) == first and model_key(folder, dtype=torch.float32) == first
+    f = folder / part
+    st = f.stat()
+    if f.suffix == ".json":  # the mtime is put back below: the content is what counts
+        cfg = json.loads(f.read_text())
+        key = "beta_end" if "beta_end" in cfg else "layer_norm_eps"
+        cfg[key] = float(cfg[key]) * 1.5
+        f.write_text(json.dumps(cfg))
+    else:
+        f.write_text(f.read_text().replace("s k", "k s"))
+    os.utime(f, ns=(st.st_atime_ns, st.st_mtime_ns))
+    assert model_key(folder) != first

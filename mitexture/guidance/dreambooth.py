@@ -6,9 +6,10 @@ resolution, random crops and horizontal flips, no prior-preservation loss, text 
 frozen, AdamW (lr 5e-6, betas 0.9/0.999, weight decay 1e-2, eps 1e-8, grad-norm clip 1).
 
 The result is cached on disk in the diffusers layout (``<cache>/dreambooth/<key>/unet/`` with
-safetensors weights), keyed by a hash of the photos and masks, the base model and every
-setting that changes the weights: a second transfer with the same photos loads it instead of
-training again.
+safetensors weights), keyed by a hash of the photos and masks, every component of the base
+model that shapes the training (``DiffusionModels.model_key``: UNet, VAE or tiny VAE, text
+encoder, tokenizer, scheduler, dtype) and every setting that changes the weights: a second
+transfer with the same photos loads it instead of training again.
 """
 
 from __future__ import annotations

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import contextlib
 import hashlib
+import json
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -53,6 +54,8 @@ _OPTION = {
     "vae": "--set model.tiny_vae=DIR",
 }
 _DTYPES = ("float32", "float16", "bfloat16")
+_TEXT_SUFFIXES = (".json", ".txt")
+_TEXT_HASH_LIMIT = 16 << 20  # configs and tokenizer files; weights are never hashed whole
 
 
 def resolve_model(spec: str, what: str, *, allow_patterns: list[str] | None = None) -> Path:
@@ -109,7 +112,9 @@ class DiffusionModels:
     model_path: Path
     controlnet_path: Path | None
     model_key: str
-    """16 hex digits identifying the base model's UNet weights (for caches)."""
+    """16 hex digits identifying every component that shapes a DreamBooth training on these
+    models (UNet, VAE or tiny VAE, text encoder, tokenizer, scheduler, dtype; see
+    :func:`model_key`): the personalisation cache's key."""
     device: torch.device
     dtype: torch.dtype
     channels_last: bool = False
@@ -240,26 +245,54 @@ def _freeze(model, device, channels_last: bool = False):
     return model
 
 
-def model_key(model_path: str | Path) -> str:
-    """16 hex digits identifying the UNet weights of the SD folder ``model_path``.
+def folder_digest(folder: str | Path) -> str:
+    """Hex digest of one model component's folder, cheap (reads no GB of weights).
 
-    Hashes unet/config.json and each file's name and size, plus its hub blob name (a content
-    hash) for a cache snapshot's symlinks or its mtime for plain files: cheap, reads no GB.
+    Small text files (configs, vocab.json, merges.txt) are hashed by content; every other
+    file by name and size, plus its hub blob name (a content hash) for a cache snapshot's
+    symlinks or its mtime for plain files. A missing folder has the digest of an empty one.
     """
-    unet = Path(model_path) / "unet"
+    folder = Path(folder)
     h = hashlib.sha256()
-    config = unet / "config.json"
-    h.update(config.read_bytes() if config.is_file() else b"")
-    for f in sorted(unet.iterdir() if unet.is_dir() else []):
-        if f.name == "config.json" or not f.is_file():
+    for f in sorted(folder.iterdir() if folder.is_dir() else []):
+        if not f.is_file():
             continue
         st = f.stat()
         h.update(f"{f.name}\0{st.st_size}\0".encode())
-        if f.is_symlink():
+        if f.suffix in _TEXT_SUFFIXES and st.st_size <= _TEXT_HASH_LIMIT:
+            h.update(f.read_bytes())
+        elif f.is_symlink():
             h.update(Path(os.readlink(f)).name.encode())
         else:
             h.update(str(st.st_mtime_ns).encode())
-    return h.hexdigest()[:16]
+    return h.hexdigest()
+
+
+def model_key(
+    model_path: str | Path, *, tiny_vae: str | Path | None = None, dtype="float32"
+) -> str:
+    """16 hex digits identifying everything of the SD folder ``model_path`` that shapes a
+    DreamBooth training on it (the personalisation cache's key, with the photos and settings).
+
+    That is the UNet, the VAE that encodes the photos (or the AutoencoderTiny ``tiny_vae``
+    folder that replaces it: a UNet trained on TAESD latents is not one trained on the VAE's),
+    the text encoder and tokenizer that embed the prompt, the scheduler config (the noise
+    schedule and prediction target) and ``dtype``, in which the frozen parts run. Not the
+    ControlNet (personalisation never runs it) nor the device. Each folder's digest is
+    :func:`folder_digest`.
+    """
+    root = Path(model_path)
+    parts = {
+        "unet": folder_digest(root / "unet"),
+        "vae": ("tiny", folder_digest(tiny_vae))
+        if tiny_vae
+        else ("kl", folder_digest(root / "vae")),
+        "text_encoder": folder_digest(root / "text_encoder"),
+        "tokenizer": folder_digest(root / "tokenizer"),
+        "scheduler": folder_digest(root / "scheduler"),
+        "dtype": str(dtype).removeprefix("torch."),
+    }
+    return hashlib.sha256(json.dumps(parts, sort_keys=True).encode()).hexdigest()[:16]
 
 
 def _check_fits(models: DiffusionModels) -> None:
@@ -403,7 +436,7 @@ def load_diffusion_models(
         controlnet=net,
         model_path=model_path,
         controlnet_path=controlnet_path,
-        model_key=model_key(model_path),
+        model_key=model_key(model_path, tiny_vae=tiny_vae_path, dtype=tdtype),
         device=dev,
         dtype=tdtype,
         channels_last=channels_last,
