@@ -18,6 +18,13 @@ from mitexture.render.camera import orbit_camera
 RES = 32  # the tiny model's image size
 
 
+@pytest.fixture(autouse=True)
+def _same_inputs_whatever_ran_before():
+    """The tests draw their inputs from torch's global generator: seed it per test, so the
+    inputs do not depend on which tests ran before (constructing PGSD does not reseed it)."""
+    torch.manual_seed(0)
+
+
 @pytest.fixture(scope="module")
 def renderer(sphere, grad_env):
     from mitexture.render.bridge import Renderer
@@ -141,6 +148,57 @@ def test_frozen_models_stay_bit_identical_and_rho_trains(tiny_models, renderer):
     assert "fc2.weight" in changed and "fc2.bias" in changed
 
 
+def test_construction_leaves_the_global_rng_alone_and_is_seeded(tiny_models):
+    """rho's (and the LoRA's) initial weights are a function of ``seed`` alone, and building
+    PGSD draws nothing from the caller's random stream."""
+    cfg = gcfg(lora=True)
+    torch.manual_seed(123)
+    state = torch.get_rng_state()
+    gs = [PGSD(tiny_models, tiny_models.unet, cfg, "p", seed=s) for s in (7, 7, 8)]
+    try:
+        assert torch.equal(torch.get_rng_state(), state)
+        torch.rand(1)  # a different global state must not matter either
+        again = PGSD(tiny_models, tiny_models.unet, cfg, "p", seed=7)
+        gs.append(again)
+        for a, b in ((gs[0], gs[1]), (gs[0], again)):
+            for n, x in a.rho.state_dict().items():
+                assert torch.equal(x, b.rho.state_dict()[n]), n
+            for x, y in zip(a.lora.parameters(), b.lora.parameters(), strict=True):
+                assert torch.equal(x, y)
+        assert not torch.equal(gs[0].rho.fc1.weight, gs[2].rho.fc1.weight)
+    finally:
+        for g in gs:
+            g.lora.remove()  # the base UNet is shared by the whole test session
+
+
+def test_a_nan_in_the_latents_stops_the_step_with_a_non_finite_norm(tiny_models):
+    """One NaN texel gives NaN latents: the step raises (one line) with a non-finite
+    grad_norm, and no gradient leaves it, even through the element-wise clip."""
+    import math
+
+    from mitexture.errors import MitextureError
+    from mitexture.guidance.pgsd import NonFiniteGradient
+
+    g = PGSD(tiny_models, perturbed(tiny_models.unet), gcfg(grad_clip=0.5), "a photo")
+    z = torch.randn(1, tiny_models.latent_channels, 16, 16)
+    z[0, 1, 3, 4] = float("nan")
+    z.requires_grad_(True)
+    with pytest.raises(NonFiniteGradient) as info:
+        g.loss(z, None, torch.zeros(1, 16), "front", 4, 10, torch.Generator().manual_seed(0))
+    err = info.value
+    assert isinstance(err, MitextureError) and err.step == 4
+    assert not math.isfinite(err.info.grad_norm)
+    assert "\n" not in str(err) and "step 4" in str(err) and "latents" in str(err)
+    assert z.grad is None
+    # finite latents but a diverged eps_phi: the same stop, blamed on the predictions
+    with torch.no_grad():
+        g.rho.fc2.bias.fill_(float("inf"))
+    z = torch.randn(1, tiny_models.latent_channels, 16, 16)
+    with pytest.raises(NonFiniteGradient, match="predictions") as info:
+        g.loss(z, None, torch.zeros(1, 16), "front", 0, 10, torch.Generator().manual_seed(0))
+    assert not math.isfinite(info.value.info.grad_norm)
+
+
 def test_camera_encoder_starts_at_zero_and_reaches_the_time_embedding(tiny_models):
     width = tiny_models.time_embed_dim
     assert width != 1280  # the tiny model: nothing may assume SD's width
@@ -176,7 +234,9 @@ def test_classifier_free_guidance_combines_two_passes(tiny_models):
         guided = g.predict(tiny_models.unet, z, t, "side", None, 7.5)
         c = g._unet(tiny_models.unet, z, t, g.text_for("side"), None)
         u = g._unet(tiny_models.unet, z, t, g.uncond, None)
-    torch.testing.assert_close(guided, u + 7.5 * (c - u), rtol=1e-4, atol=1e-5)
+    # one batched pass vs two single ones differ by float32 rounding (~2e-6 here), which
+    # the scale amplifies up to 16-fold; a wrong formula is off by ~0.1 (|c - u| ~ 0.13)
+    torch.testing.assert_close(guided, u + 7.5 * (c - u), rtol=1e-4, atol=1e-4)
     assert not torch.allclose(guided, c)
 
 

@@ -24,9 +24,11 @@ import torch
 import torch.nn.functional as F
 
 from ..config import GuidanceConfig
+from ..errors import MitextureError
 from .camera_encoder import CameraEncoder
 from .lora import LoRA
 from .prompts import VIEWS, view_prompt
+from .seed import seeded
 
 
 @dataclass
@@ -36,9 +38,22 @@ class StepInfo:
     t: int
     """The diffusion timestep used."""
     grad_norm: float
-    """L2 norm of the latent gradient g."""
+    """L2 norm of the latent gradient g (after ``guidance.grad_clip``); not finite (NaN or
+    inf) when g is not: then :class:`NonFiniteGradient` carries this record."""
     loss_phi: float = float("nan")
     """rho's (and the LoRA's) denoising loss, when they were updated."""
+
+
+class NonFiniteGradient(MitextureError):
+    """A step's PGSD gradient is not finite: a NaN texel in the render (NaN latents) or a
+    diverged eps_phi. :meth:`PGSD.loss` raises it before any gradient leaves it, so nothing
+    non-finite reaches the texture or the optimiser; the message is one line for the user,
+    ``info`` the step's :class:`StepInfo` (its ``grad_norm`` not finite), ``step`` the step."""
+
+    def __init__(self, message: str, info: StepInfo, step: int):
+        super().__init__(message)
+        self.info = info
+        self.step = step
 
 
 class PGSD:
@@ -80,12 +95,14 @@ class PGSD:
         self.prediction_type = self.scheduler.config.prediction_type
         self.encode_res = int(cfg.encode_res or models.image_size)
 
-        torch.manual_seed(seed)  # rho's and the LoRA's initial weights
         self.rho = None
-        if cfg.mode == "vsd" and cfg.camera_encoder != "none":
-            self.rho = CameraEncoder(models.time_embed_dim, cfg.camera_hidden).to(self.device)
-            self.rho.requires_grad_(cfg.camera_encoder == "train")
-        self.lora = LoRA(self.unet_phi, cfg.lora_rank) if (cfg.mode == "vsd" and cfg.lora) else None
+        self.lora = None
+        with seeded(seed):  # rho's and the LoRA's initial weights, the caller's RNG untouched
+            if cfg.mode == "vsd" and cfg.camera_encoder != "none":
+                self.rho = CameraEncoder(models.time_embed_dim, cfg.camera_hidden).to(self.device)
+                self.rho.requires_grad_(cfg.camera_encoder == "train")
+            if cfg.mode == "vsd" and cfg.lora:
+                self.lora = LoRA(self.unet_phi, cfg.lora_rank)
         groups = []
         if self.rho is not None and cfg.camera_encoder == "train":
             groups.append({"params": list(self.rho.parameters()), "lr": cfg.camera_lr})
@@ -302,7 +319,9 @@ class PGSD:
         generator: torch.Generator,
         timings: dict | None = None,
     ) -> tuple[torch.Tensor, StepInfo]:
-        """The surrogate loss whose gradient w.r.t. ``latents`` is the PGSD gradient."""
+        """The surrogate loss whose gradient w.r.t. ``latents`` is the PGSD gradient, and the
+        step's :class:`StepInfo`. Raises :class:`NonFiniteGradient` when that gradient is not
+        finite (before anything is handed on: no backward pass can spread it)."""
         import time
 
         c = self.cfg
@@ -327,13 +346,14 @@ class PGSD:
                 eps_phi = noise
             t2 = time.perf_counter()
             g = self.weight(t).view(-1, 1, 1, 1) * (eps_psi - eps_phi)
-            g = torch.nan_to_num(g, nan=0.0, posinf=0.0, neginf=0.0)
-            if c.grad_clip > 0:
-                g = g.clamp(-c.grad_clip, c.grad_clip)
         if timings is not None:
             timings["controlnet"] = timings.get("controlnet", 0.0) + (t0 - tc)
             timings["eps_psi"] = timings.get("eps_psi", 0.0) + (t1 - t0)
             timings["eps_phi"] = timings.get("eps_phi", 0.0) + (t2 - t1)
+        if not bool(torch.isfinite(g).all()):  # checked on the raw g: a clamp hides an inf
+            raise _non_finite_error(g, latents, int(t[0]), step)
+        if c.grad_clip > 0:
+            g = g.clamp(-c.grad_clip, c.grad_clip)
         target = (latents - g).detach()
         loss = 0.5 * F.mse_loss(latents, target, reduction="sum") / b
         return loss, StepInfo(t=int(t[0]), grad_norm=float(g.norm()))
@@ -369,6 +389,22 @@ class PGSD:
             self.phi_optimizer.step()
             losses.append(float(loss.detach()))
         return float(np.mean(losses))
+
+
+def _non_finite_error(g: torch.Tensor, latents: torch.Tensor, t: int, step: int):
+    """The :class:`NonFiniteGradient` for the non-finite PGSD gradient ``g`` of ``step``."""
+    bad = int((~torch.isfinite(g)).sum())
+    cause = (
+        "the render's latents are not finite (a NaN or inf texel?)"
+        if not bool(torch.isfinite(latents.detach()).all())
+        else "the denoisers' predictions are not finite"
+    )
+    return NonFiniteGradient(
+        f"distillation diverged at step {step}: the PGSD gradient is not finite "
+        f"({bad} of {g.numel()} entries, t={t}): {cause}",
+        StepInfo(t=t, grad_norm=float(g.norm())),  # NaN or inf, as g is
+        step,
+    )
 
 
 def srgb_over_white(rgba: torch.Tensor) -> torch.Tensor:

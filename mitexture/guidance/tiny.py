@@ -25,6 +25,8 @@ import torch
 import torch.nn.functional as F
 from diffusers import DDPMScheduler, UNet2DModel
 
+from .seed import seeded
+
 TINY_VERSION = 1
 """Bumped whenever the tiny training changes what a cache key's weights would be."""
 
@@ -51,8 +53,7 @@ def build_unet(size: int, channels, layers_per_block: int = 1, seed: int = 0) ->
     """A randomly initialised pixel-space denoiser for ``size`` x ``size`` RGB patches."""
     channels = tuple(int(c) for c in channels)
     groups = min(8, min(channels))
-    with torch.random.fork_rng(devices=[]):
-        torch.manual_seed(seed)
+    with seeded(seed):
         return PixelUNet(
             sample_size=size,
             in_channels=3,
