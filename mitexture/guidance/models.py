@@ -3,8 +3,9 @@
 A model is named either by a local folder in the diffusers layout or by a Hugging Face hub id.
 Hub ids are looked up in the user's HF cache first and downloaded only when that fails and the
 hub is allowed (``HF_HUB_OFFLINE`` unset), through :mod:`mitexture.hub`; any failure is one
-line that says how to provide the weights, and a damaged copy is named as such. The tests run this exact code on tiny random models saved to a folder and to a
-fake HF cache (:mod:`mitexture.testing.random_sd`).
+line that says how to provide the weights, and a damaged copy is named as such. The tests run
+this exact code on tiny random models saved to a folder and to a fake HF cache
+(:mod:`mitexture.testing.random_sd`).
 
 diffusers and transformers are imported inside the functions: importing diffusers alone takes
 seconds, and ``import mitexture.guidance.models`` must stay cheap.
@@ -282,11 +283,10 @@ def model_key(
     :func:`folder_digest`.
     """
     root = Path(model_path)
+    vae = ("tiny", folder_digest(tiny_vae)) if tiny_vae else ("kl", folder_digest(root / "vae"))
     parts = {
         "unet": folder_digest(root / "unet"),
-        "vae": ("tiny", folder_digest(tiny_vae))
-        if tiny_vae
-        else ("kl", folder_digest(root / "vae")),
+        "vae": vae,
         "text_encoder": folder_digest(root / "text_encoder"),
         "tokenizer": folder_digest(root / "tokenizer"),
         "scheduler": folder_digest(root / "scheduler"),
