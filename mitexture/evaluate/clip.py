@@ -16,9 +16,8 @@ and is done here with PIL and numpy: transformers' default image processor needs
 which does not import beside the CPU torch build (DESIGN.md). It reproduces
 ``CLIPImageProcessor`` on 8-bit images (tested).
 
-``save_random_clip`` writes a tiny, randomly initialised CLIP in the hub's layout (the real
-transformers classes), for tests and demos without weights. transformers and torch load
-only inside the functions.
+The tests run this code on a tiny random CLIP saved in the hub's layout
+(:mod:`mitexture.testing.random_clip`). transformers and torch load only inside the functions.
 """
 
 from __future__ import annotations
@@ -34,6 +33,13 @@ from typing import Any
 import numpy as np
 
 from ..errors import MitextureError
+from ..hub import (
+    DamagedCacheError,
+    cached_snapshot,
+    looks_like_path,
+    snapshot,
+    unreadable_message,
+)
 from .appearance import foreground_crop
 
 DEFAULT_CLIP = "openai/clip-vit-base-patch32"
@@ -69,34 +75,15 @@ def _check_folder(folder: Path, spec: str) -> Path:
     return folder.resolve()
 
 
-def _looks_like_path(spec: str) -> bool:
-    return spec.startswith(("/", ".", "~")) or "\\" in spec or spec.count("/") > 1
-
-
-def _cached_snapshot(repo_id: str) -> Path | None:
-    """The HF cache's snapshot of ``repo_id`` when it holds a config and weights; no network."""
-    from huggingface_hub import snapshot_download
-
-    from ..guidance.models import _hub_cache_dir
-
-    try:
-        folder = Path(
-            snapshot_download(
-                repo_id,
-                allow_patterns=CLIP_PATTERNS,
-                local_files_only=True,
-                cache_dir=_hub_cache_dir(),
-            )
-        )
-    except Exception:  # not cached, or not a valid repo id
-        return None
-    ok = (folder / "config.json").is_file() and any((folder / w).is_file() for w in WEIGHT_FILES)
-    return folder if ok else None
+CLIP_REQUIRED = ("config.json", WEIGHT_FILES)
+"""What a usable CLIP folder holds: a config and one of the weight files."""
 
 
 def clip_on_disk(spec: str = DEFAULT_CLIP) -> Path | None:
     """The folder of ``spec`` (a local folder, or a hub id in the HF cache) when its weights
-    are already on this machine, else None. Never touches the network."""
+    are already on this machine, else None. Never touches the network. A damaged copy in the
+    HF cache counts as on disk (its cache folder is returned): loading it then says what is
+    wrong, where "not on disk" would send the user to download what they have."""
     spec = str(spec).strip()
     local = Path(spec).expanduser()
     if local.exists():
@@ -104,9 +91,12 @@ def clip_on_disk(spec: str = DEFAULT_CLIP) -> Path | None:
             return _check_folder(local, spec)
         except MitextureError:
             return None
-    if not spec or _looks_like_path(spec):
+    if not spec or looks_like_path(spec):
         return None
-    return _cached_snapshot(spec)
+    try:
+        return cached_snapshot(spec, CLIP_PATTERNS, CLIP_REQUIRED)
+    except DamagedCacheError as exc:  # there, but broken: loading it says so
+        return exc.repo_dir
 
 
 def resolve_clip(spec: str, *, download: bool = True) -> Path:
@@ -123,19 +113,16 @@ def resolve_clip(spec: str, *, download: bool = True) -> Path:
     local = Path(spec).expanduser()
     if local.exists():
         return _check_folder(local, spec)
-    if _looks_like_path(spec):
+    if looks_like_path(spec):
         raise MitextureError(f"CLIP folder '{spec}' does not exist: {how_to_get()}")
-    cached = _cached_snapshot(spec)
-    if cached is not None:
-        return cached
     if not download:
-        raise MitextureError(f"no weights for {spec} on disk: {how_to_get(spec)}")
-    from ..guidance.models import _snapshot
-
+        cached = cached_snapshot(spec, CLIP_PATTERNS, CLIP_REQUIRED)  # damaged: one line
+        if cached is None:
+            raise MitextureError(f"no weights for {spec} on disk: {how_to_get(spec)}")
+        return cached
     # the SD loader's cache-then-hub logic (offline flag, a bounded reachability probe,
     # one-line messages), asked for CLIP's files
-    folder = _snapshot(spec, CLIP_PATTERNS, "config.json", "CLIP weights", "--clip DIR")
-    return _check_folder(folder, spec)
+    return snapshot(spec, CLIP_PATTERNS, CLIP_REQUIRED, "CLIP weights", "--clip DIR")
 
 
 # --------------------------------------------------------------------------- preprocessing
@@ -323,7 +310,7 @@ def load_clip(spec: str | os.PathLike = DEFAULT_CLIP, *, download: bool = True) 
     """The CLIP image tower of ``spec`` (hub id or folder, see ``resolve_clip``), on the CPU
     in float32, frozen. Loaded models are kept for the process (a sweep evaluates many runs
     with one model); a changed weights file loads anew. One-line MitextureError on failure."""
-    from ..guidance.models import _one_line, quiet_libraries
+    from ..guidance.models import quiet_libraries
 
     name = str(spec)
     folder = resolve_clip(name, download=download)
@@ -336,7 +323,7 @@ def load_clip(spec: str | os.PathLike = DEFAULT_CLIP, *, download: bool = True) 
     try:
         cfg = json.loads((folder / "config.json").read_text())
     except (OSError, ValueError) as exc:
-        raise MitextureError(f"CLIP config {folder / 'config.json'} is unreadable: {exc}") from None
+        raise MitextureError(unreadable_message("the CLIP config", folder, exc)) from None
     model_type = cfg.get("model_type")
     if model_type == "clip":
         from transformers import CLIPModel as cls
@@ -355,13 +342,15 @@ def load_clip(spec: str | os.PathLike = DEFAULT_CLIP, *, download: bool = True) 
         with quiet_libraries():
             model = cls.from_pretrained(folder)
     except Exception as exc:
-        raise MitextureError(f"CLIP weights '{name}' do not load: {_one_line(exc)}") from None
+        raise MitextureError(unreadable_message(f"CLIP '{name}'", folder, exc)) from None
     model = model.float().eval().requires_grad_(False)
     pre_path = folder / "preprocessor_config.json"
     try:
         pre_cfg = json.loads(pre_path.read_text()) if pre_path.is_file() else None
     except (OSError, ValueError) as exc:
-        raise MitextureError(f"CLIP preprocessor config {pre_path} is unreadable: {exc}") from None
+        raise MitextureError(
+            unreadable_message("the CLIP preprocessor config", folder, exc)
+        ) from None
     preprocess = ClipPreprocess.from_config(pre_cfg, int(image_size))
     # only the image tower is kept: a CLIPModel's text half is never used here
     emb = ClipEmbedder(folder, model.vision_model, model.visual_projection, preprocess, name)
@@ -387,62 +376,3 @@ def clip_similarity(photos, views, model: ClipEmbedder | str | os.PathLike) -> d
         "per_view": [float(c) for c in cos.mean(0)],
         "per_photo": [float(c) for c in cos.mean(1)],
     }
-
-
-# --------------------------------------------------------------------------- a random CLIP
-def random_clip_config(image_size: int = 32) -> dict[str, Any]:
-    """A tiny ``CLIPConfig`` (as keywords): a 2-layer ViT of width 32 on ``image_size`` px
-    inputs (8 px patches) and a 2-layer text tower, both projected to 32 dimensions."""
-    from ..guidance.random_models import build_random_tokenizer, text_config
-
-    tok = build_random_tokenizer()  # the tokenizer files save_random_clip writes
-    text = text_config("tiny", bos_token_id=tok.bos_token_id, eos_token_id=tok.eos_token_id)
-    text["num_hidden_layers"] = 2
-    vision = {
-        "image_size": int(image_size),
-        "patch_size": 8,
-        "hidden_size": 32,
-        "intermediate_size": 37,
-        "num_hidden_layers": 2,
-        "num_attention_heads": 4,
-        "hidden_act": "quick_gelu",
-        "projection_dim": 32,
-    }
-    return {"text_config": text, "vision_config": vision, "projection_dim": 32}
-
-
-def save_random_clip(folder: str | os.PathLike, seed: int = 0, *, image_size: int = 32) -> Path:
-    """Save a randomly initialised tiny ``CLIPModel`` in the layout of a CLIP hub repo:
-    ``config.json``, ``model.safetensors``, ``preprocessor_config.json`` (CLIP's, at
-    ``image_size``) and the tokenizer files. Fully offline; returns the folder."""
-    import torch
-    from transformers import CLIPConfig, CLIPModel
-
-    from ..guidance.models import quiet_libraries
-    from ..guidance.random_models import write_tokenizer_files
-
-    folder = Path(folder)
-    folder.mkdir(parents=True, exist_ok=True)
-    with torch.random.fork_rng(devices=[]):  # seeded without disturbing the caller's RNG
-        torch.manual_seed(seed)
-        model = CLIPModel(CLIPConfig(**random_clip_config(image_size))).eval()
-    with quiet_libraries():
-        model.save_pretrained(folder, safe_serialization=True)
-    s = int(image_size)
-    pre = {
-        "crop_size": {"height": s, "width": s},
-        "do_center_crop": True,
-        "do_convert_rgb": True,
-        "do_normalize": True,
-        "do_rescale": True,
-        "do_resize": True,
-        "image_mean": list(CLIP_MEAN),
-        "image_processor_type": "CLIPImageProcessor",
-        "image_std": list(CLIP_STD),
-        "resample": _BICUBIC,
-        "rescale_factor": 1.0 / 255.0,
-        "size": {"shortest_edge": s},
-    }
-    (folder / "preprocessor_config.json").write_text(json.dumps(pre, indent=2) + "\n")
-    write_tokenizer_files(folder)
-    return folder
