@@ -40,6 +40,7 @@ from ..hub import (
     snapshot,
     unreadable_message,
 )
+from ..tensors import to_numpy
 from .appearance import foreground_crop
 
 DEFAULT_CLIP = "openai/clip-vit-base-patch32"
@@ -281,7 +282,7 @@ class ClipEmbedder:
             for i in range(0, len(x), batch_size):
                 pixels = torch.from_numpy(x[i : i + batch_size])
                 pooled = self.vision(pixel_values=pixels).pooler_output
-                feats.append(self.projection(pooled).double().numpy())
+                feats.append(to_numpy(self.projection(pooled), np.float64))
         f = np.concatenate(feats)
         return f / np.linalg.norm(f, axis=1, keepdims=True)
 

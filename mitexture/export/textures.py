@@ -19,6 +19,7 @@ import numpy as np
 from ..assets.images import encode_png, load_pixels, save_exr
 from ..errors import MitextureError
 from ..files import write_bytes
+from ..tensors import to_numpy
 
 SRGB_MAPS = frozenset({"albedo"})
 """Maps whose 8-bit files are sRGB-encoded (colours); every other map is stored linear."""
@@ -28,11 +29,9 @@ STANDARD_MAPS = ("albedo", "roughness", "metallic")
 def as_map(value: np.ndarray, name: str = "map") -> np.ndarray:
     """Return ``value`` as a float32 (H, W, C) array with C in (1, 3); (H, W) becomes (H, W, 1).
 
-    Also accepts torch tensors (detached and moved to the CPU here, without importing torch).
+    Also accepts torch tensors on any device.
     """
-    if hasattr(value, "detach"):
-        value = value.detach().cpu().numpy()
-    a = np.asarray(value, dtype=np.float32)
+    a = to_numpy(value)
     if a.ndim == 2:
         a = a[:, :, None]
     if a.ndim != 3 or a.shape[2] not in (1, 3) or a.shape[0] == 0 or a.shape[1] == 0:
@@ -53,10 +52,6 @@ def read_map(path: str | os.PathLike) -> np.ndarray:
     path = Path(path)
     a = load_pixels(path, srgb=path.stem in SRGB_MAPS)
     return as_map(a[:, :, : 1 if a.shape[2] <= 2 else 3], path.stem)
-
-
-# Kept for mitexture/pipeline/result.py until it writes through mitexture.files itself.
-write_bytes_atomic = write_bytes
 
 
 def write_textures(folder: str | os.PathLike, maps: Mapping[str, np.ndarray]) -> dict[str, Path]:
