@@ -376,3 +376,59 @@ def test_spot_export_renders_like_the_original_asset(tmp_path, mi):
         mi.render(mi.load_file(str(tmp_path / "flip" / "scene.xml")), sensor=sensor, spp=32, seed=0)
     )
     assert np.abs(c - b).mean() > 5 * np.abs(a - b).mean()
+
+
+def test_scene_xml_renders_as_the_runs_renderer(tmp_path, mi):
+    """scene.xml reproduces the run: its envmap is turned about +Y as the Renderer turns it
+    (envmap.rotation_deg) and its integrator stops at the run's render.max_depth. A bowl (a
+    sphere with the cap facing the camera cut off) lit by one bright spot makes both show:
+    the spot's azimuth moves the highlights, the bowl's inside reflects light onto itself."""
+    import dataclasses
+
+    from conftest import constant_maps, uv_sphere
+
+    from mitexture.export.mitsuba_xml import default_camera
+    from mitexture.render.bridge import Renderer
+    from mitexture.render.camera import Camera
+
+    sphere = uv_sphere()
+    keep = sphere.vertices[sphere.faces].mean(1)[:, 2] < 0.5
+    bowl = dataclasses.replace(sphere, faces=sphere.faces[keep])
+    env = np.full((32, 64, 3), 0.05, np.float32)
+    env[6:12, 40:46] = [60.0, 50.0, 40.0]  # a bright spot: rotation matters
+    env_path = write_exr(tmp_path / "env.exr", env)
+    maps = constant_maps(16, albedo=0.8, roughness=0.5)
+    camera = Camera(default_camera(bowl), 40.0, 48, 48)  # the exported scene's own view
+    renderer = Renderer(bowl, env, texture_res=16, envmap_rotation_deg=70.0, max_depth=2)
+    run = renderer.render(maps, camera, spp=256, seed=0).numpy()
+    inside = run[..., 3] > 0.999  # the background is hidden by the run, shown by scene.xml
+    assert inside.mean() > 0.3
+    sensor = mi.load_dict(
+        {
+            "type": "perspective",
+            "fov": camera.fov_x_deg,
+            "fov_axis": "x",
+            "to_world": mi.ScalarTransform4f(camera.to_world),
+            "film": {
+                "type": "hdrfilm",
+                "width": camera.width,
+                "height": camera.height,
+                "pixel_format": "rgba",
+                "rfilter": {"type": "box"},  # the Renderer's filter
+            },
+        }
+    )
+
+    def difference(**export_args) -> float:
+        out = tmp_path / str(len(list(tmp_path.iterdir())))
+        export_all(out, bowl, maps, envmap_path=env_path, formats=("mitsuba",), **export_args)
+        img = np.array(mi.render(mi.load_file(str(out / "scene.xml")), sensor=sensor, spp=256))
+        rgb, ref = img[..., :3][inside], run[..., :3][inside]
+        return float(np.abs(rgb - ref).mean() / ref.mean())
+
+    same = difference(envmap_rotation_deg=70.0, max_depth=2)
+    assert same < 0.12, same  # Monte Carlo noise at 256 spp: ~0.055
+    # what scene.xml held before: no rotation and max_depth 3; and each half of the fix alone
+    for broken in ({"max_depth": 3}, {"envmap_rotation_deg": 70.0, "max_depth": 3}, {}):
+        d = difference(**broken)
+        assert d > 0.3 and d > 4 * same, (broken, d, same)

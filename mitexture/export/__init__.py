@@ -40,6 +40,8 @@ def export_all(
     *,
     envmap_path: str | os.PathLike | None = None,
     envmap_scale: float = 1.0,
+    envmap_rotation_deg: float = 0.0,
+    max_depth: int = 2,
     formats: Iterable[str] = FORMATS,
     dilate_coverage: np.ndarray | None = None,
 ) -> list[Path]:
@@ -49,7 +51,10 @@ def export_all(
     With ``dilate_coverage`` ((H, W) bool, e.g. ``chart_mask``) every map first has its
     uncovered texels filled from the nearest covered texel, so bilinear lookups and mip-maps
     never pull in unwritten texels; maps of another resolution than the mask raise. The scene's
-    sensor is a front view framing the mesh. Returns the written paths.
+    sensor is a front view framing the mesh; its envmap is turned by ``envmap_rotation_deg``
+    about +Y and its integrator stops at ``max_depth``: pass the run's ``envmap.rotation_deg``
+    and ``render.max_depth`` so that ``scene.xml`` renders as the run did. Returns the written
+    paths.
     """
     formats = tuple(formats)
     unknown = set(formats) - set(FORMATS)
@@ -87,6 +92,8 @@ def export_all(
                 textures,
                 envmap_path=envmap_path,
                 envmap_scale=envmap_scale,
+                envmap_rotation_deg=envmap_rotation_deg,
+                max_depth=max_depth,
                 to_world=default_camera(mesh),
             )
         )

@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from ..assets import MeshData
-from .textures import write_bytes_atomic
+from ..files import write_bytes
 
 
 def write_ply(path: str | os.PathLike, mesh: MeshData) -> Path:
@@ -48,7 +48,7 @@ def write_ply(path: str | os.PathLike, mesh: MeshData) -> Path:
     face = np.zeros(len(f), dtype=[("n", "u1"), ("i", "<i4", (3,))])
     face["n"] = 3
     face["i"] = f
-    return write_bytes_atomic(path, header.encode("ascii") + vert.tobytes() + face.tobytes())
+    return write_bytes(path, header.encode("ascii") + vert.tobytes() + face.tobytes())
 
 
 def look_at(
@@ -91,11 +91,12 @@ def scene_xml_text(
     *,
     envmap_path: str | None = None,
     envmap_scale: float = 1.0,
+    envmap_rotation_deg: float = 0.0,
     to_world: np.ndarray | None = None,
     fov: float = 40.0,
     resolution: tuple[int, int] = (512, 512),
     spp: int = 128,
-    max_depth: int = 3,
+    max_depth: int = 2,
 ) -> str:
     """XML text of the scene; see ``write_scene_xml``."""
     scene = ET.Element("scene", version="3.0.0")
@@ -118,6 +119,9 @@ def scene_xml_text(
         em = _add(scene, "emitter", type="envmap", id="envmap")
         _add(em, "string", "filename", value=str(envmap_path))
         _add(em, "float", "scale", value=repr(float(envmap_scale)))
+        # about +Y, as the renderer turns it (render.scene.rotation_y: right-handed)
+        rot = _add(em, "transform", "to_world")
+        _add(rot, "rotate", y="1", angle=repr(float(envmap_rotation_deg)))
     else:  # a uniform white sky, so the scene still renders
         em = _add(scene, "emitter", type="constant", id="envmap")
         _add(em, "rgb", "radiance", value=repr(float(envmap_scale)))
@@ -152,11 +156,12 @@ def write_scene_xml(
     *,
     envmap_path: str | os.PathLike | None = None,
     envmap_scale: float = 1.0,
+    envmap_rotation_deg: float = 0.0,
     to_world: np.ndarray | None = None,
     fov: float = 40.0,
     resolution: tuple[int, int] = (512, 512),
     spp: int = 128,
-    max_depth: int = 3,
+    max_depth: int = 2,
 ) -> Path:
     """Write a Mitsuba 3 scene: the mesh with a principled BSDF fed by bitmap textures, an
     envmap (or a constant white emitter when ``envmap_path`` is None) and the prb integrator.
@@ -164,9 +169,13 @@ def write_scene_xml(
     ``mesh_file`` and the ``textures`` paths ({'albedo'|'roughness'|'metallic': path}, linear EXR
     recommended) are written as given -- relative paths resolve against the XML's folder when
     loaded with ``mi.load_file``. ``envmap_path`` is written relative when it lies inside the
-    XML's folder (a self-contained, relocatable result), absolute otherwise. ``to_world`` (4x4, Mitsuba camera frame) and ``fov``
-    (degrees, horizontal) add a perspective sensor; without it the scene has no sensor and
-    callers pass their own. ``max_depth`` 2 = direct light only, 3 = one bounce.
+    XML's folder (a self-contained, relocatable result), absolute otherwise. ``to_world`` (4x4,
+    Mitsuba camera frame) and ``fov`` (degrees, horizontal) add a perspective sensor; without
+    it the scene has no sensor and callers pass their own.
+
+    To reproduce a run, pass what its renderer used: ``envmap_rotation_deg`` (the envmap's
+    rotation about +Y, ``envmap.rotation_deg``) and ``max_depth`` (``render.max_depth``: 2 =
+    direct light only, 3 = one bounce).
     """
     env = None
     if envmap_path is not None:
@@ -180,10 +189,11 @@ def write_scene_xml(
         textures,
         envmap_path=env,
         envmap_scale=envmap_scale,
+        envmap_rotation_deg=envmap_rotation_deg,
         to_world=to_world,
         fov=fov,
         resolution=resolution,
         spp=spp,
         max_depth=max_depth,
     )
-    return write_bytes_atomic(path, text.encode("utf-8"))
+    return write_bytes(path, text.encode("utf-8"))
