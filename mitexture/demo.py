@@ -4,7 +4,8 @@
   with analytic uvs: u = angle around +Y, v = arc length along the profile.
 * :func:`procedural_maps` — its ground-truth PBR texture: terracotta body with glossy cream
   polka dots, a metallic gold band, teal/cream neck stripes, deep-blue glazed foot and lip.
-* :func:`procedural_sky` — an HDR equirect sky (blue gradient, brown ground, a bright sun).
+* :func:`~mitexture.assets.sky.procedural_sky` — the HDR equirect sky it is lit by (blue
+  gradient, brown ground, a bright sun).
 * :func:`write_sample` — mesh.obj + envmap.exr + ground-truth maps + calibrated views
   rendered by the project's own renderer (:func:`~mitexture.pipeline.synthetic.write_fit_case`).
 
@@ -23,6 +24,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from .assets import MeshData
+from .assets.sky import procedural_sky, smoothstep
 
 if TYPE_CHECKING:  # trimesh is only needed by the functions that build or export meshes
     import trimesh
@@ -31,7 +33,6 @@ __all__ = [
     "contact_sheet",
     "procedural_maps",
     "procedural_mesh",
-    "procedural_sky",
     "save_obj",
     "to_meshdata",
     "write_sample",
@@ -71,11 +72,6 @@ _CREAM = np.array([0.85, 0.72, 0.50])
 _DEEP_BLUE = np.array([0.02, 0.08, 0.42])
 _TEAL = np.array([0.01, 0.34, 0.32])
 _GOLD = np.array([1.00, 0.58, 0.14])  # more saturated than real gold: reads as gold under blue sky
-
-
-def _smoothstep(e0, e1, x):
-    t = np.clip((x - e0) / (e1 - e0), 0.0, 1.0)
-    return t * t * (3 - 2 * t)
 
 
 def _profile(n: int = _N_PROFILE) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -220,7 +216,7 @@ def procedural_maps(res: int = 512) -> dict[str, np.ndarray]:
     w = 1.0 / res  # half-width of every band edge: one texel
 
     def above(height: float):  # soft step 0 -> 1 at the given height (outer wall)
-        return _smoothstep(s_at(height) - w, s_at(height) + w, s)
+        return smoothstep(s_at(height) - w, s_at(height) + w, s)
 
     foot = 1 - above(-0.39)
     gold = above(0.15) * (1 - above(0.205))
@@ -239,12 +235,12 @@ def procedural_maps(res: int = 512) -> dict[str, np.ndarray]:
     dy = (row - row_i - 0.5) * pitch
     dist = np.hypot(dx, dy)
     edge = max(arc_len, 2 * np.pi * float(r_p.max())) / res  # one texel in surface units
-    dots = body * (1 - _smoothstep(dot_r - edge, dot_r + edge, dist))
+    dots = body * (1 - smoothstep(dot_r - edge, dot_r + edge, dist))
 
     # neck: 16 vertical stripes (an even count, so the pattern is periodic across the seam)
     stripe_phase = np.abs(((u * 16) % 2.0) - 1.0)  # triangle wave in [0, 1]
     stripe_w = 16 * 2.0 / res
-    stripe = _smoothstep(0.5 - stripe_w, 0.5 + stripe_w, stripe_phase)  # 1 = teal
+    stripe = smoothstep(0.5 - stripe_w, 0.5 + stripe_w, stripe_phase)  # 1 = teal
     neck_col = stripe[..., None] * _TEAL + (1 - stripe[..., None]) * _CREAM
 
     metal = np.clip(gold + thin, 0, 1)
@@ -277,66 +273,6 @@ def procedural_maps(res: int = 512) -> dict[str, np.ndarray]:
 
 def _as_map(x: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
     return np.ascontiguousarray(np.broadcast_to(np.clip(x, 0.0, 1.0), shape), np.float32)
-
-
-SUN_DIRECTION = np.array(
-    [
-        np.sin(np.radians(40)) * np.cos(np.radians(40)),
-        np.sin(np.radians(40)),
-        np.cos(np.radians(40)) * np.cos(np.radians(40)),
-    ]
-)
-"""World direction towards the sun: 40 degrees up, 40 degrees from +Z towards +X."""
-
-
-def _equirect_dirs(h: int, w: int, sub: int = 1) -> np.ndarray:
-    """(h*sub, w*sub, 3) unit directions of an equirect grid (Mitsuba: row 0 +Y, centre +Z)."""
-    theta = np.pi * (np.arange(h * sub) + 0.5) / (h * sub)
-    phi = 2 * np.pi * (np.arange(w * sub) + 0.5) / (w * sub)
-    st = np.sin(theta)[:, None]
-    return np.stack(
-        [
-            st * np.sin(phi)[None, :],
-            np.broadcast_to(np.cos(theta)[:, None], (h * sub, w * sub)),
-            -st * np.cos(phi)[None, :],
-        ],
-        -1,
-    )
-
-
-def procedural_sky(
-    width: int = 256, *, sun_radiance: float = 150.0, sun_radius_deg: float = 2.5
-) -> np.ndarray:
-    """(width // 2, width, 3) float32 linear HDR equirect sky in Mitsuba's mapping.
-
-    Blue gradient from a deep zenith to a pale horizon, brown-grey ground below, and a sun
-    disc of radiance ~150 (2.5 degrees in radius, anti-aliased) at :data:`SUN_DIRECTION`
-    with a soft glow. Sun and sky contribute comparable irradiance, so renders show both
-    shading from the sun and coloured fill light.
-    """
-    h = width // 2
-    d = _equirect_dirs(h, width)
-    elev = np.arcsin(np.clip(d[..., 1], -1, 1))[..., None]
-    t = np.sqrt(np.clip(np.sin(elev), 0, 1))
-    sky = (1 - t) * np.array([0.50, 0.60, 0.75]) + t * np.array([0.07, 0.18, 0.55])
-    g = np.clip(-np.sin(elev), 0, 1) ** 0.5
-    ground = (1 - g) * np.array([0.22, 0.19, 0.15]) + g * np.array([0.09, 0.075, 0.06])
-    horizon = _smoothstep(-np.radians(1.5), np.radians(1.5), elev)
-    env = horizon * sky + (1 - horizon) * ground
-
-    angle = np.arccos(np.clip(d @ SUN_DIRECTION, -1, 1))[..., None]
-    env = env + np.array([1.0, 0.8, 0.55]) * (
-        1.5 * np.exp(-angle / 0.06) + 0.25 * np.exp(-angle / 0.4)
-    )
-    # sun disc, 4x4 supersampled so its edge is anti-aliased at any resolution
-    sub = 4
-    ds = _equirect_dirs(h, width, sub)
-    a_s = np.arccos(np.clip(ds @ SUN_DIRECTION, -1, 1))
-    r_sun = np.radians(sun_radius_deg)
-    disc = 1 - _smoothstep(0.9 * r_sun, r_sun, a_s)
-    disc = disc.reshape(h, sub, width, sub).mean((1, 3))[..., None]
-    env = env + disc * sun_radiance * np.array([1.0, 0.96, 0.88])
-    return np.ascontiguousarray(env, np.float32)
 
 
 def contact_sheet(images: np.ndarray, cols: int | None = None, pad: int = 2) -> np.ndarray:

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from mitexture import demo
+from mitexture.assets import sky as S
 
 
 @pytest.fixture(scope="module")
@@ -98,7 +99,7 @@ def test_maps_are_a_recognisable_pbr_pattern():
 
 
 def test_sky_orientation_sun_and_ground():
-    sky = demo.procedural_sky(128)
+    sky = S.procedural_sky(128)
     assert sky.shape == (64, 128, 3) and sky.dtype == np.float32 and sky.min() >= 0
     lum = sky @ np.array([0.2126, 0.7152, 0.0722], np.float32)
     row, col = np.unravel_index(np.argmax(lum), lum.shape)
@@ -106,22 +107,22 @@ def test_sky_orientation_sun_and_ground():
     assert lum[-4:].mean() < lum[:4].mean()  # ground darker than the zenith
     assert sky[:4, :, 2].mean() > sky[:4, :, 0].mean()  # blue sky
     # Mitsuba's mapping: u = atan2(x, -z) / 2 pi, v = acos(y) / pi
-    d = demo.SUN_DIRECTION
+    d = S.SUN_DIRECTION
     u = (np.arctan2(d[0], -d[2]) / (2 * np.pi)) % 1
     v = np.arccos(d[1]) / np.pi
     assert abs(col - u * 128) <= 2 and abs(row - v * 64) <= 2
-    assert np.array_equal(sky, demo.procedural_sky(128))  # deterministic
+    assert np.array_equal(sky, S.procedural_sky(128))  # deterministic
 
 
 def test_sky_sun_seen_by_mitsuba_in_its_direction():
     from mitexture.render import init
 
     mi = init("llvm_ad_rgb")
-    sky = demo.procedural_sky(128)
+    sky = S.procedural_sky(128)
     env = mi.load_dict({"type": "envmap", "bitmap": mi.Bitmap(sky)})
     si = mi.SurfaceInteraction3f()
     values = []
-    for d in (demo.SUN_DIRECTION, -demo.SUN_DIRECTION):
+    for d in (S.SUN_DIRECTION, -S.SUN_DIRECTION):
         si.wi = mi.Vector3f(*(-float(x) for x in d))  # a ray escaping along d has wi = -d
         values.append(float(np.asarray(env.eval(si))[1].item()))
     assert values[0] > 50 and values[1] < 1
@@ -139,7 +140,7 @@ def test_write_sample_files_and_views(small_sample):
     for key in ("mesh", "envmap", "views", "sheet"):
         assert s[key].exists(), key
     assert (s["views"] / "transforms.json").is_file()
-    assert np.allclose(load_envmap(s["envmap"]), demo.procedural_sky(64))
+    assert np.allclose(load_envmap(s["envmap"]), S.procedural_sky(64))
     for name, path in s["ground_truth"].items():
         assert np.allclose(load_exr(path)[..., : s["maps"][name].shape[-1]], s["maps"][name])
         assert path.with_suffix(".png").is_file()

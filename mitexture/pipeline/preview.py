@@ -195,7 +195,7 @@ def envmap_choices(
     magnitude, and a dropdown that jumps from black to blown-out compares nothing.
     """
     from ..assets.envmap import load_envmap, normalize_envmap, studio_envmap
-    from ..demo import procedural_sky
+    from ..assets.sky import procedural_sky
 
     choices: dict[str, Path | np.ndarray] = {}
     try:
