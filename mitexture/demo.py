@@ -30,7 +30,6 @@ if TYPE_CHECKING:  # trimesh is only needed by the functions that build or expor
     import trimesh
 
 __all__ = [
-    "contact_sheet",
     "procedural_maps",
     "procedural_mesh",
     "save_obj",
@@ -275,25 +274,6 @@ def _as_map(x: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
     return np.ascontiguousarray(np.broadcast_to(np.clip(x, 0.0, 1.0), shape), np.float32)
 
 
-def contact_sheet(images: np.ndarray, cols: int | None = None, pad: int = 2) -> np.ndarray:
-    """(N, H, W, 4) linear straight-alpha images -> one (rows*H, cols*W, 3) uint8 sRGB grid,
-    each image composited over white (DESIGN.md's display rule), grey padding between."""
-    from .assets.images import linear_to_srgb
-
-    images = np.asarray(images, np.float32)
-    n, h, w = images.shape[:3]
-    cols = cols or int(np.ceil(np.sqrt(n)))
-    rows = int(np.ceil(n / cols))
-    a = images[..., 3:4] if images.shape[-1] == 4 else np.ones_like(images[..., :1])
-    rgb = np.clip(images[..., :3], 0, 1) * a + (1 - a)
-    tiles = np.round(np.clip(linear_to_srgb(rgb), 0, 1) * 255).astype(np.uint8)
-    sheet = np.full((rows * (h + pad) + pad, cols * (w + pad) + pad, 3), 200, np.uint8)
-    for i, tile in enumerate(tiles):
-        y0, x0 = pad + (i // cols) * (h + pad), pad + (i % cols) * (w + pad)
-        sheet[y0 : y0 + h, x0 : x0 + w] = tile
-    return sheet
-
-
 def write_sample(
     folder: Path,
     *,
@@ -313,11 +293,10 @@ def write_sample(
     the views over white). Returns {'mesh', 'envmap', 'views', 'sheet': Path,
     'ground_truth': {name: Path of the EXR}, 'maps': {name: array} (the ground-truth maps)}.
     """
-    from PIL import Image
-
     from .assets.envmap import save_envmap_exr
     from .assets.images import save_exr, save_png
     from .assets.views import load_views
+    from .display import contact_sheet, grid, save_picture, to_display
     from .pipeline.synthetic import write_fit_case
 
     folder = Path(folder)
@@ -342,8 +321,10 @@ def write_sample(
     views_dir = write_fit_case(
         folder / "views", mesh, maps, sky, n_views=n_views, res=res, spp=spp, seed=seed, fmt="png"
     )
-    sheet_path = folder / "views_sheet.png"
-    Image.fromarray(contact_sheet(load_views(views_dir).images)).save(sheet_path)
+    # every view over white, in a squarish grid on grey
+    tiles = [to_display(v, premultiplied=False) for v in load_views(views_dir).images]
+    sheet = contact_sheet(grid(tiles), pad=2, background=200 / 255, fill=200 / 255)
+    sheet_path = save_picture(folder / "views_sheet.png", sheet)
     return {
         "mesh": mesh_path,
         "envmap": env_path,

@@ -166,14 +166,21 @@ def test_write_sample_files_and_views(small_sample):
     assert np.allclose(loaded.uv, md.uv, atol=1e-5)
 
 
-def test_contact_sheet_grid(small_sample):
+def test_views_sheet_grid(small_sample):
     from PIL import Image
+
+    from mitexture.assets.views import load_views
+    from mitexture.display import to_display, to_uint8
 
     sheet = np.asarray(Image.open(small_sample["sheet"]))
     assert sheet.shape == (2 * 34 + 2, 2 * 34 + 2, 3)  # 3 views -> 2 x 2 grid, 2 px padding
-    imgs = np.zeros((5, 8, 8, 4), np.float32)  # transparent -> white
-    grid = demo.contact_sheet(imgs, cols=5, pad=0)
-    assert grid.shape == (8, 40, 3) and np.all(grid == 255)
+    assert np.all(sheet[:2] == 200) and np.all(sheet[:, 34:36] == 200)  # grey padding
+    assert np.all(sheet[36:68, 36:68] == 200)  # the missing fourth view
+    # the views in reading order, each over white by DESIGN.md's display rule
+    views = load_views(small_sample["views"]).images
+    for view, (y, x) in zip(views, ((2, 2), (2, 36), (36, 2)), strict=True):
+        want = to_uint8(to_display(view, premultiplied=False)).astype(int)
+        assert np.abs(sheet[y : y + 32, x : x + 32].astype(int) - want).max() <= 1
 
 
 def test_transfer_demo_sample_and_report(tmp_path, monkeypatch):
