@@ -1,5 +1,5 @@
 """Automatic foreground masks: GrabCut on synthetic photos, the mask checks, load_photos'
-fallback order (alpha, --masks, automatic) and the mask report; the shared casual photos
+fallback order (--masks, alpha, automatic) and the mask report; the shared casual photos
 (/work/shared/data/photos) when they are present."""
 
 from __future__ import annotations
@@ -248,3 +248,40 @@ def test_shared_photos_get_plausible_masks():
             assert "mask is empty" not in probs, f
         n_ok += len(mine) - len(flagged)
     assert n_ok >= 0.8 * len(files), (n_ok, len(files))
+
+
+def test_mask_folder_wins_over_alpha_which_wins_over_auto(tmp_path, monkeypatch):
+    """The README's order: ``--masks DIR`` (asked for), else the alpha channel, else automatic."""
+    from mitexture.assets.images import load_image, save_png
+
+    auto_calls = []
+    sentinel = np.zeros((40, 48), np.float32)
+    sentinel[10:30, 12:36] = 1.0
+    monkeypatch.setattr(M, "auto_mask", lambda im, **kw: auto_calls.append(1) or sentinel)
+    rgba = write_photos(tmp_path / "rgba")  # discs on a transparent ground
+    md = tmp_path / "masks"
+    md.mkdir()
+    given = np.zeros((40, 48), np.float32)
+    given[:, :20] = 1.0  # the left strip: another shape than the discs' alpha
+    for p in sorted(rgba.glob("*.png")):
+        save_png(md / p.name, given, srgb=False)
+
+    ph = load_photos(rgba, md)
+    assert ph.mask_sources == ["file"] * 3
+    for m, im in zip(ph.masks, ph.images, strict=True):
+        np.testing.assert_allclose(m, given, atol=1e-6)
+        assert not np.allclose(im[20, 2], 1.0)  # transparent in the photo, kept by the mask
+        np.testing.assert_allclose(im[20, 30], 1.0)  # opaque in the photo, masked out: white
+    ph = load_photos(rgba)
+    assert ph.mask_sources == ["alpha"] * 3
+    for m, p in zip(ph.masks, ph.paths, strict=True):
+        np.testing.assert_allclose(m, load_image(p)[..., 3])
+    assert auto_calls == []
+    opaque = tmp_path / "opaque"
+    opaque.mkdir()
+    for p in sorted(rgba.glob("*.png")):
+        save_png(opaque / p.name, load_image(p)[..., :3])
+    ph = load_photos(opaque)
+    assert ph.mask_sources == ["grabcut"] * 3 and len(auto_calls) == 3
+    for m in ph.masks:
+        np.testing.assert_array_equal(m, sentinel)

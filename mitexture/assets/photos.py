@@ -1,10 +1,11 @@
 """Reference photos for transfer: a folder of images, each with a foreground mask.
 
-The foreground comes from the image's alpha channel, else from a mask file of the same stem in
-``--masks DIR`` (white = foreground), else (``auto=True``, the default) from an automatic,
-offline segmentation (:mod:`mitexture.assets.masks`: rembg if it and its model are already on
-disk, else GrabCut). The background is then composited to white, which is what both the
-DreamBooth photos and the white-background renders show.
+The foreground is the mask file of the same stem in ``--masks DIR`` (white = foreground) when
+a mask folder is given -- the user asked for it, so it wins over the photo's own alpha --,
+else the image's alpha channel, else (``auto=True``, the default) an automatic, offline
+segmentation (:mod:`mitexture.assets.masks`: rembg if it and its model are already on disk,
+else GrabCut). The background is then composited to white, which is what both the DreamBooth
+photos and the white-background renders show.
 """
 
 from __future__ import annotations
@@ -55,7 +56,8 @@ def _images_in(folder: Path) -> list[Path]:
 def load_photos(folder, masks_dir=None, *, require_mask: bool = True, auto: bool = True) -> Photos:
     """Load every image in ``folder`` with its foreground mask.
 
-    The mask is the alpha channel, else the file of the same stem in ``masks_dir``, else (with
+    The mask is the file of the same stem in ``masks_dir`` when it is given (it wins over the
+    photo's alpha: every photo must have one there), else the alpha channel, else (with
     ``auto``) an automatic mask (:func:`~mitexture.assets.masks.rembg_mask` when available,
     else :func:`~mitexture.assets.masks.auto_mask`); ``Photos.mask_sources`` says which, and
     automatic masks that look wrong are logged (one line each) and kept in
