@@ -285,3 +285,26 @@ def test_mask_folder_wins_over_alpha_which_wins_over_auto(tmp_path, monkeypatch)
     assert ph.mask_sources == ["grabcut"] * 3 and len(auto_calls) == 3
     for m in ph.masks:
         np.testing.assert_array_equal(m, sentinel)
+
+
+def test_mask_sheet_layout():
+    """Photo | 4 px | mask pairs on white tiles, 12 px grey between pairs, ``cols`` a row."""
+    h, w, tile = 20, 40, 32
+    img = np.zeros((h, w, 3), np.float32)
+    img[..., 0] = 1.0  # red
+    mask = np.zeros((h, w), np.float32)
+    mask[:, :20] = 1.0
+    sheet = M.mask_sheet([img] * 3, [mask] * 3, tile=tile, cols=2)
+    pair = 2 * tile + 4
+    assert sheet.shape == (2 * tile + 12, 2 * pair + 12, 3)
+    # a 40 x 20 photo on a 32 tile: 32 x 16, centred (8 px white above and below)
+    np.testing.assert_allclose(sheet[2, 2], 1.0)
+    np.testing.assert_allclose(sheet[16, 4], [1.0, 0.0, 0.0])  # the masked-in red half
+    np.testing.assert_allclose(sheet[16, 28], 1.0)  # masked out: white
+    np.testing.assert_allclose(sheet[16, tile + 1], 1.0)  # the white gap in the pair
+    np.testing.assert_allclose(sheet[16, tile + 4 + 4], 1.0)  # the mask's white half
+    np.testing.assert_allclose(sheet[16, tile + 4 + 28], 0.0)  # and its black half
+    np.testing.assert_allclose(sheet[16, pair + 6], 0.85)  # grey between pairs
+    np.testing.assert_allclose(sheet[tile + 6, 10], 0.85)  # and between rows
+    np.testing.assert_allclose(sheet[tile + 12 + 16, pair + 12 + 4], 1.0)  # the missing pair
+    np.testing.assert_allclose(sheet[tile + 12 + 16, 4], [1.0, 0.0, 0.0])  # the third photo

@@ -14,6 +14,10 @@ they have no alpha channel and no ``--masks DIR``, the foreground is found here,
 covering almost everything) and :func:`write_mask_report` writes the masks and a contact sheet
 so a user can check them before a long run.
 
+This module knows masks, not photo folders: :mod:`mitexture.assets.photos` uses it, never the
+other way round (:func:`write_mask_report` takes anything with ``paths``, ``images`` and
+``masks``, such as its ``Photos``).
+
 OpenCV (``cv2``) is imported inside the functions: ``import mitexture`` stays fast.
 
 Tuning, on the 27 shared casual photos (DreamBooth sets backpack, bear_plushie, berry_bowl,
@@ -42,19 +46,17 @@ import os
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import Protocol
 
 import numpy as np
 
-if TYPE_CHECKING:
-    from .photos import Photos
-
 __all__ = [
+    "MaskedPhotos",
     "Seeding",
     "SEEDINGS",
     "auto_mask",
-    "contact_sheet",
     "mask_problems",
+    "mask_sheet",
     "rembg_mask",
     "write_mask_report",
 ]
@@ -368,61 +370,48 @@ def rembg_mask(image_srgb: np.ndarray) -> np.ndarray | None:
 # --------------------------------------------------------------------------------------------
 
 
-def _fit_tile(img: np.ndarray, tile: int) -> np.ndarray:
-    """Resize (keeping the aspect ratio) and centre on a white ``tile`` x ``tile`` square."""
-    import cv2
+class MaskedPhotos(Protocol):
+    """What :func:`write_mask_report` reads: a file path, an sRGB image and a mask per photo
+    (:class:`mitexture.assets.photos.Photos` is one)."""
 
-    h, w = img.shape[:2]
-    s = tile / max(h, w)
-    nh, nw = max(1, round(h * s)), max(1, round(w * s))
-    small = cv2.resize(img.astype(np.float32), (nw, nh), interpolation=cv2.INTER_AREA)
-    if small.ndim == 2:
-        small = small[..., None]
-    out = np.ones((tile, tile, small.shape[2]), np.float32)
-    y, x = (tile - nh) // 2, (tile - nw) // 2
-    out[y : y + nh, x : x + nw] = small
-    return out
+    paths: Sequence[Path]
+    images: Sequence[np.ndarray]
+    masks: Sequence[np.ndarray]
 
 
-def contact_sheet(
+def mask_sheet(
     images: Sequence[np.ndarray], masks: Sequence[np.ndarray], *, tile: int = 192, cols: int = 4
 ) -> np.ndarray:
-    """(H, W, 3) sRGB float sheet: for every photo its over-white composite and its mask.
+    """(H, W, 3) sRGB float sheet: for every photo its over-white composite beside its mask,
+    each fitted on a white ``tile`` square, ``cols`` pairs a row on a grey ground.
 
     ``images`` are sRGB (H, W, 3) floats (already over white, or raw: they are composited
     again with the mask, which changes nothing for an over-white image).
     """
+    from ..display import contact_sheet, grid
+
     pairs = []
     for im, m in zip(images, masks, strict=True):
         a = np.clip(np.asarray(m, np.float32), 0.0, 1.0)[..., None]
         comp = np.asarray(im, np.float32)[..., :3] * a + (1.0 - a)
-        grey = np.repeat(a, 3, axis=2)
-        gap = np.ones((tile, 4, 3), np.float32)
-        pairs.append(np.concatenate([_fit_tile(comp, tile), gap, _fit_tile(grey, tile)], axis=1))
+        pairs.append(contact_sheet([[comp, a]], cell=tile, pad=4, margin=0))
     if not pairs:
         return np.ones((tile, tile, 3), np.float32)
-    cols = max(1, min(cols, len(pairs)))
-    blank = np.ones_like(pairs[0])
-    rows = []
-    for r in range(0, len(pairs), cols):
-        row = pairs[r : r + cols] + [blank] * (cols - len(pairs[r : r + cols]))
-        sep = np.full((tile, 12, 3), 0.85, np.float32)
-        rows.append(np.concatenate([x for p in row for x in (p, sep)][:-1], axis=1))
-    hsep = np.full((12, rows[0].shape[1], 3), 0.85, np.float32)
-    return np.concatenate([x for r in rows for x in (r, hsep)][:-1], axis=0)
+    return contact_sheet(grid(pairs, cols), pad=12, margin=0, background=0.85)
 
 
-def write_mask_report(out_dir, photos: Photos, *, tile: int = 192) -> Path:
+def write_mask_report(out_dir, photos: MaskedPhotos, *, tile: int = 192) -> Path:
     """Write ``out_dir/masks/<stem>.png`` (8-bit, white = foreground) for every photo and the
-    contact sheet ``out_dir/photos_masked.png``; every file is written atomically. Returns the
-    sheet's path. The mask files can be fixed by hand and passed back with ``--masks``."""
+    contact sheet ``out_dir/photos_masked.png`` (:func:`mask_sheet`); every file is written
+    atomically. Returns the sheet's path. The mask files can be fixed by hand and passed back
+    with ``--masks``."""
+    from ..display import save_picture
     from .images import save_png
 
     out_dir = Path(out_dir)
     for p, m in zip(photos.paths, photos.masks, strict=True):
         # masks are data: stored as-is (no sRGB encode), as load_photos reads them back
         save_png(out_dir / "masks" / f"{Path(p).stem}.png", np.asarray(m, np.float32), srgb=False)
-    sheet = contact_sheet(photos.images, photos.masks, tile=tile)
-    path = out_dir / "photos_masked.png"
-    save_png(path, sheet, srgb=False)  # the sheet is already sRGB
-    return path
+    return save_picture(
+        out_dir / "photos_masked.png", mask_sheet(photos.images, photos.masks, tile=tile)
+    )

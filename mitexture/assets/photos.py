@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import MitextureError
+from . import masks as masking  # the one direction: masks.py knows nothing of photos
 
 log = logging.getLogger(__name__)
 
@@ -103,18 +104,16 @@ def load_photos(folder, masks_dir=None, *, require_mask: bool = True, auto: bool
         elif has_alpha:
             source = "alpha"
         elif auto:
-            from .masks import auto_mask, mask_problems, rembg_mask
-
             srgb = linear_to_srgb(np.clip(rgba[..., :3], 0.0, 1.0))
-            alpha = rembg_mask(srgb)
+            alpha = masking.rembg_mask(srgb)
             source = "rembg"
             if alpha is None or alpha.shape != srgb.shape[:2]:
-                alpha, source = auto_mask(srgb), "grabcut"
+                alpha, source = masking.auto_mask(srgb), "grabcut"
             if (alpha > 0.5).mean() < 1e-3:
                 raise MitextureError(
                     f"no foreground found in {p.name} ({source}): give it with --masks DIR"
                 )
-            for problem in mask_problems(alpha):
+            for problem in masking.mask_problems(alpha):
                 msg = f"{p.name}: automatic mask ({source}): {problem}"
                 warns.append(msg)
                 log.warning("mitexture: warning: %s", msg)
