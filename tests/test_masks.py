@@ -287,6 +287,57 @@ def test_mask_folder_wins_over_alpha_which_wins_over_auto(tmp_path, monkeypatch)
         np.testing.assert_array_equal(m, sentinel)
 
 
+@pytest.mark.parametrize("failure", ["import", "session", "inference", "size"])
+def test_a_broken_rembg_says_so_in_one_line_then_falls_back(tmp_path, monkeypatch, failure):
+    import importlib.machinery
+    import sys
+    import types
+
+    from PIL import Image
+
+    home = tmp_path / "u2net"
+    home.mkdir()
+    (home / "u2net.onnx").write_bytes(b"")
+    monkeypatch.setenv("U2NET_HOME", str(home))
+    fake = types.ModuleType("rembg")
+    fake.__spec__ = importlib.machinery.ModuleSpec("rembg", None)
+
+    def new_session(name):
+        if failure == "session":
+            raise RuntimeError("onnxruntime: cannot load u2net.onnx\n  (a long traceback)")
+        return name
+
+    def remove(im, session, only_mask):
+        if failure == "inference":
+            raise ValueError("input shape mismatch\nmore detail")
+        return Image.new("L", (7, 5) if failure == "size" else im.size, 255)
+
+    fake.new_session = new_session
+    if failure != "import":  # a broken install: the module is there, its API is not
+        fake.remove = remove
+    monkeypatch.setitem(sys.modules, "rembg", fake)
+    M._rembg_session.cache_clear()
+    img, truth = synthetic_photo(h=40, w=50)
+    monkeypatch.setattr(M, "auto_mask", lambda im, **kw: truth.astype(np.float32))
+    d = tmp_path / "p"
+    d.mkdir()
+    save_jpg(d / "a.jpg", img)
+    with pytest.warns(RuntimeWarning) as caught:
+        ph = load_photos(d)
+    M._rembg_session.cache_clear()
+    assert ph.mask_sources == ["grabcut"]
+    assert len(caught) == 1
+    msg = str(caught[0].message)
+    assert "\n" not in msg and "rembg" in msg and "GrabCut" in msg, msg
+    expect = {
+        "import": "ImportError: cannot import name 'remove'",
+        "session": "RuntimeError: onnxruntime: cannot load u2net.onnx",
+        "inference": "ValueError: input shape mismatch",
+        "size": "its mask is (7, 5) for a (50, 40) photo",
+    }[failure]
+    assert expect in msg, msg
+
+
 def test_mask_sheet_layout():
     """Photo | 4 px | mask pairs on white tiles, 12 px grey between pairs, ``cols`` a row."""
     h, w, tile = 20, 40, 32

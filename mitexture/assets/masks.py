@@ -43,12 +43,15 @@ from __future__ import annotations
 
 import functools
 import os
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Protocol
 
 import numpy as np
+
+from ..errors import one_line
 
 __all__ = [
     "MaskedPhotos",
@@ -343,26 +346,39 @@ def _rembg_session(model: str):
     return new_session(model)
 
 
+def _rembg_failed(model: str, what: str) -> None:
+    warnings.warn(f"rembg ({model}) failed, using GrabCut instead: {what}", RuntimeWarning, 3)
+
+
 def rembg_mask(image_srgb: np.ndarray) -> np.ndarray | None:
     """(H, W) float32 mask from ``rembg`` if it is installed and a model file is already on
-    disk (``$U2NET_HOME`` or ``~/.u2net``); ``None`` otherwise or if it fails, so the caller
-    falls back to :func:`auto_mask`. rembg is not a dependency and never downloads here."""
+    disk (``$U2NET_HOME`` or ``~/.u2net``); ``None`` otherwise, so the caller falls back to
+    :func:`auto_mask`. rembg is not a dependency and never downloads here.
+
+    A rembg that is there but fails (at import, loading its model or on the photo) or returns
+    a mask of another size also gives ``None``, after a one-line ``RuntimeWarning`` that says
+    so: an optional extra must never break loading the photos, nor fail unseen.
+    """
     model = _rembg_model()
     if model is None:
         return None
+    u8 = _to_u8(image_srgb)
     try:
         from PIL import Image
         from rembg import remove
 
-        pil = Image.fromarray(_to_u8(image_srgb))
         # one session per model for all the photos (loading the ONNX model is the slow part)
-        out = remove(pil, session=_rembg_session(model), only_mask=True)
+        out = remove(Image.fromarray(u8), session=_rembg_session(model), only_mask=True)
         m = np.asarray(out, dtype=np.float32)
-        if m.ndim == 3:
-            m = m[..., -1]
-        return np.clip(m / 255.0, 0.0, 1.0).astype(np.float32)
-    except Exception:  # an optional extra must never break loading the photos
+    except Exception as exc:
+        _rembg_failed(model, one_line(exc))
         return None
+    if m.ndim == 3:
+        m = m[..., -1]
+    if m.shape != u8.shape[:2]:
+        _rembg_failed(model, f"its mask is {m.shape[::-1]} for a {u8.shape[1::-1]} photo")
+        return None
+    return np.clip(m / 255.0, 0.0, 1.0).astype(np.float32)
 
 
 # --------------------------------------------------------------------------------------------

@@ -107,7 +107,7 @@ def load_photos(folder, masks_dir=None, *, require_mask: bool = True, auto: bool
             srgb = linear_to_srgb(np.clip(rgba[..., :3], 0.0, 1.0))
             alpha = masking.rembg_mask(srgb)
             source = "rembg"
-            if alpha is None or alpha.shape != srgb.shape[:2]:
+            if alpha is None:
                 alpha, source = masking.auto_mask(srgb), "grabcut"
             if (alpha > 0.5).mean() < 1e-3:
                 raise MitextureError(
