@@ -279,3 +279,51 @@ def test_thread_cap_covers_the_prior_training(data, tmp_path, monkeypatch):
         torch.set_num_threads(before[0])
         dr.set_thread_count(before[1])
     assert seen == [1]
+
+
+def test_contact_sheet_rows_labels_and_failed_runs(tmp_path):
+    """One row per run: a label column (2 x size), the first photo masked over white and
+    fitted with its aspect kept, the 4 views; a failed run's row is red, its missing tiles
+    too."""
+    import numpy as np
+    from PIL import Image
+
+    from mitexture.sweep.collect import VIEWS, write_contact_sheet
+
+    size = 32
+    photos = tmp_path / "photos"
+    photos.mkdir()
+    Image.new("RGB", (64, 32), (0, 0, 255)).save(photos / "a.png")  # wide, blue
+    run = tmp_path / "run"
+    (run / "renders").mkdir(parents=True)
+    (run / "inputs" / "masks").mkdir(parents=True)
+    mask = np.zeros((32, 64), np.uint8)
+    mask[:, 32:] = 255  # only the right half is the object
+    Image.fromarray(mask).save(run / "inputs" / "masks" / "00.png")
+    for i, v in enumerate(VIEWS):
+        Image.new("RGB", (48, 48), (10 * i, 200, 0)).save(run / "renders" / f"{v}.png")
+    records = [
+        {
+            "run_id": "good",
+            "status": "done",
+            "out": str(run),
+            "photos_dir": str(photos),
+            "scores": {"colour_ratio": 1.5, "patch_ratio": 1.2},
+        },
+        {"run_id": "bad", "status": "failed", "error": "boom", "out": str(tmp_path / "none")},
+    ]
+    path = write_contact_sheet(records, tmp_path / "sheet.png", size=size)
+    sheet = np.asarray(Image.open(path).convert("RGB")).astype(int)
+    assert sheet.shape == (2 * size, 7 * size, 3)
+    label = sheet[:size, : 2 * size]
+    assert (label.sum(-1) < 200).any() and (label == 255).mean() > 0.5  # black text on white
+    x = 2 * size  # the photo: 32 x 16 in the middle of its square, white above and below
+    assert (sheet[4, x + 4] == 255).all() and (sheet[size - 4, x + 24] == 255).all()
+    assert (sheet[16, x + 4] == 255).all()  # masked out: white
+    assert list(sheet[16, x + 24]) == [0, 0, 255]  # the object: blue
+    for i in range(4):  # the views, resized to fill their squares
+        assert np.abs(sheet[size // 2, x + (i + 1) * size + 16] - [10 * i, 200, 0]).max() <= 1
+    red = [255, 225, 225]
+    assert list(sheet[size + 2, 2 * size - 2]) == red  # the failed run's label cell
+    assert (sheet[size + 16, x + 16] == red).all()  # and its missing tiles
+    assert (sheet[size:, : 2 * size].sum(-1) < 300).any()  # its label is written

@@ -122,55 +122,61 @@ def summary_markdown(records: list[dict], title: str = "Sweep results") -> str:
     return "\n".join(lines) + "\n"
 
 
-def _tile(path: Path | None, size: int):
-    from PIL import Image
-
-    if path is not None and path.is_file():
-        try:
-            im = Image.open(path)
-            if im.mode == "RGBA":  # over white, as the metric sees it
-                bg = Image.new("RGB", im.size, "white")
-                bg.paste(im, mask=im.split()[3])
-                im = bg
-            return _square(im.convert("RGB"), size)
-        except OSError:
-            pass
-    return None
+FAILED_ROW = (1.0, 225 / 255, 225 / 255)
+"""The tint of a failed run's row in the contact sheet."""
 
 
-def contact_sheet(records: list[dict], path: Path, size: int = 128) -> Path:
-    """One row per run: its first photo, then the 4 standard views; a failed run's row is
-    red with its error, so a grid of hundreds of runs can be scanned at a glance."""
-    from PIL import Image, ImageDraw
+def _picture(path: Path | None) -> np.ndarray | None:
+    """An image file as an sRGB float array over white (as the metric sees it); None when it
+    is missing or unreadable."""
+    from PIL import Image, ImageOps
 
-    label_w = 2 * size
-    sheet = Image.new("RGB", (label_w + 5 * size, max(1, len(records)) * size), "white")
-    draw = ImageDraw.Draw(sheet)
-    for i, r in enumerate(records):
-        y = i * size
+    if path is None or not path.is_file():
+        return None
+    try:
+        with Image.open(path) as im:
+            rgba = np.asarray(ImageOps.exif_transpose(im).convert("RGBA"), np.float32) / 255.0
+    except OSError:
+        return None
+    a = rgba[..., 3:]
+    return rgba[..., :3] * a + (1.0 - a)
+
+
+def write_contact_sheet(records: list[dict], path: Path, size: int = 128) -> Path:
+    """One row per run: a label (run id, status, scores), its first photo, then the 4
+    standard views, each fitted on a white ``size`` square (photos keep their aspect); a
+    failed run's row is red with its error, so a grid of hundreds of runs can be scanned at a
+    glance. Written atomically; returns the path."""
+    from ..display import contact_sheet, save_picture
+
+    rows, labels, colours = [], [], []
+    for r in records:
         text = [r["run_id"], r.get("status", "")]
         s = r.get("scores") or {}
         if isinstance(s.get("colour_ratio"), (int, float)):
             text.append(f"colour {s['colour_ratio']:.2f} patch {s.get('patch_ratio', 0):.2f}")
-        if r.get("status") != "done":
-            draw.rectangle([0, y, label_w + 5 * size - 1, y + size - 1], fill=(255, 225, 225))
+        failed = r.get("status") != "done"
+        if failed:
             text.append((r.get("error") or "")[:60])
-        draw.multiline_text((4, y + 4), "\n".join(text), fill="black")
         out = Path(r.get("out") or "")
-        tiles = [_first_photo(r, size)] + [_tile(out / "renders" / f"{v}.png", size) for v in VIEWS]
-        for j, t in enumerate(tiles):
-            if t is not None:
-                sheet.paste(t, (label_w + j * size, y))
-    buf = io.BytesIO()
-    sheet.save(buf, format="PNG")
-    atomic_write_bytes(Path(path), buf.getvalue())
-    return Path(path)
+        rows.append([_first_photo(r)] + [_picture(out / "renders" / f"{v}.png") for v in VIEWS])
+        labels.append("\n".join(text))
+        colours.append(FAILED_ROW if failed else None)
+    sheet = contact_sheet(
+        rows,
+        cell=size,
+        pad=0,
+        row_labels=labels,
+        label_width=2 * size,
+        row_colours=colours,
+    )
+    return save_picture(path, sheet)
 
 
-def _first_photo(record: dict, size: int = 128):
+def _first_photo(record: dict) -> np.ndarray | None:
     """The run's first photo over white, masked with the mask transfer used (written to
     ``inputs/masks/00.png``)."""
-    from PIL import Image
+    import cv2
 
     from ..assets.photos import _images_in  # the order load_photos numbers the masks in
 
@@ -178,23 +184,14 @@ def _first_photo(record: dict, size: int = 128):
     photos = _images_in(folder) if folder.is_dir() else []
     if not photos:
         return None
-    try:
-        im = Image.open(photos[0]).convert("RGB")
-        mask_path = Path(record.get("out") or "") / "inputs" / "masks" / "00.png"
-        if mask_path.is_file():
-            mask = Image.open(mask_path).convert("L").resize(im.size)
-            im = Image.composite(im, Image.new("RGB", im.size, "white"), mask)
-        return _square(im, size)
-    except OSError:
-        return None
-
-
-def _square(im, size: int):
-    """``im`` scaled to fit a white ``size`` square, its aspect kept (photos are rarely
-    square; squashing them would misrepresent the input)."""
-    from PIL import ImageOps
-
-    return ImageOps.pad(im, (size, size), color="white")
+    im = _picture(photos[0])
+    mask = _picture(Path(record.get("out") or "") / "inputs" / "masks" / "00.png")
+    if im is None or mask is None:
+        return im
+    h, w = im.shape[:2]
+    m = cv2.resize(np.ascontiguousarray(mask[..., :1]), (w, h), interpolation=cv2.INTER_LINEAR)
+    m = m.reshape(h, w, 1)
+    return im * m + (1.0 - m)
 
 
 def collect(sweep_dir: Path, records: list[dict]) -> dict[str, Path]:
@@ -203,7 +200,7 @@ def collect(sweep_dir: Path, records: list[dict]) -> dict[str, Path]:
     sweep_dir = Path(sweep_dir)
     write_results_csv(sweep_dir / "results.csv", records)
     atomic_write_bytes(sweep_dir / "results.md", summary_markdown(records).encode())
-    contact_sheet(records, sweep_dir / "contact_sheet.png")
+    write_contact_sheet(records, sweep_dir / "contact_sheet.png")
     return {
         "csv": sweep_dir / "results.csv",
         "md": sweep_dir / "results.md",
