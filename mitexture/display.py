@@ -163,7 +163,8 @@ def contact_sheet(
     * Cells: with ``cell`` (an int for squares, or (h, w)) every image is scaled to fit its
       cell, aspect ratio kept, and centred on ``fill`` (a non-square photo keeps its shape).
       Without it each row is as tall as its tallest image and each column as wide as its
-      widest; a smaller image is centred on ``fill``, never scaled.
+      widest (a row or column without any image as the largest); a smaller image is centred
+      on ``fill``, never scaled.
     * Rows may differ in length; missing cells and ``None`` entries are ``fill``.
     * ``row_labels``: a text (newlines allowed) per row, in black, in a column
       ``label_width`` pixels wide (default: the widest text) before the images; a text
@@ -191,6 +192,9 @@ def contact_sheet(
             max((r[j].shape[1] for r in imgs if j < len(r) and r[j] is not None), default=0)
             for j in range(ncol)
         ]
+        # a row or column of empty cells only is as large as the largest one
+        heights = [h or max(heights, default=0) for h in heights]
+        widths = [w or max(widths, default=0) for w in widths]
     lw = 0
     if row_labels is not None:
         lw = _label_width(row_labels) if label_width is None else int(label_width)
