@@ -85,46 +85,37 @@ def _add(parent: ET.Element, tag: str, name: str | None = None, **attrs: str) ->
     return el
 
 
-def scene_xml_text(
-    mesh_file: str,
-    textures: Mapping[str, str],
-    *,
-    envmap_path: str | None = None,
-    envmap_scale: float = 1.0,
-    envmap_rotation_deg: float = 0.0,
-    to_world: np.ndarray | None = None,
-    fov: float = 40.0,
-    resolution: tuple[int, int] = (512, 512),
-    spp: int = 128,
-    max_depth: int = 2,
-) -> str:
-    """XML text of the scene; see ``write_scene_xml``."""
-    scene = ET.Element("scene", version="3.0.0")
-    integ = _add(scene, "integrator", type="prb")
-    _add(integ, "integer", "max_depth", value=str(int(max_depth)))
-    if to_world is not None:
-        sensor = _add(scene, "sensor", type="perspective", id="camera")
-        _add(sensor, "float", "fov", value=repr(float(fov)))
-        _add(sensor, "string", "fov_axis", value="x")
-        tr = _add(sensor, "transform", "to_world")
-        m = np.asarray(to_world, np.float64).reshape(4, 4)
-        _add(tr, "matrix", value=" ".join(repr(float(x)) for x in m.ravel()))
-        sampler = _add(sensor, "sampler", type="independent")
-        _add(sampler, "integer", "sample_count", value=str(int(spp)))
-        film = _add(sensor, "film", type="hdrfilm")
-        _add(film, "integer", "width", value=str(int(resolution[0])))
-        _add(film, "integer", "height", value=str(int(resolution[1])))
-        _add(film, "string", "pixel_format", value="rgba")
-    if envmap_path is not None:
-        em = _add(scene, "emitter", type="envmap", id="envmap")
-        _add(em, "string", "filename", value=str(envmap_path))
-        _add(em, "float", "scale", value=repr(float(envmap_scale)))
-        # about +Y, as the renderer turns it (render.scene.rotation_y: right-handed)
-        rot = _add(em, "transform", "to_world")
-        _add(rot, "rotate", y="1", angle=repr(float(envmap_rotation_deg)))
-    else:  # a uniform white sky, so the scene still renders
+def _add_sensor(
+    scene: ET.Element, to_world: np.ndarray, fov: float, resolution: tuple[int, int], spp: int
+) -> None:
+    sensor = _add(scene, "sensor", type="perspective", id="camera")
+    _add(sensor, "float", "fov", value=repr(float(fov)))
+    _add(sensor, "string", "fov_axis", value="x")
+    tr = _add(sensor, "transform", "to_world")
+    m = np.asarray(to_world, np.float64).reshape(4, 4)
+    _add(tr, "matrix", value=" ".join(repr(float(x)) for x in m.ravel()))
+    sampler = _add(sensor, "sampler", type="independent")
+    _add(sampler, "integer", "sample_count", value=str(int(spp)))
+    film = _add(sensor, "film", type="hdrfilm")
+    _add(film, "integer", "width", value=str(int(resolution[0])))
+    _add(film, "integer", "height", value=str(int(resolution[1])))
+    _add(film, "string", "pixel_format", value="rgba")
+
+
+def _add_emitter(scene: ET.Element, env: str | None, scale: float, rotation_deg: float) -> None:
+    if env is None:  # a uniform white sky, so the scene still renders
         em = _add(scene, "emitter", type="constant", id="envmap")
-        _add(em, "rgb", "radiance", value=repr(float(envmap_scale)))
+        _add(em, "rgb", "radiance", value=repr(float(scale)))
+        return
+    em = _add(scene, "emitter", type="envmap", id="envmap")
+    _add(em, "string", "filename", value=env)
+    _add(em, "float", "scale", value=repr(float(scale)))
+    # about +Y, as the renderer turns it (render.scene.rotation_y: right-handed)
+    rot = _add(em, "transform", "to_world")
+    _add(rot, "rotate", y="1", angle=repr(float(rotation_deg)))
+
+
+def _add_shape(scene: ET.Element, mesh_file: str, textures: Mapping[str, str]) -> None:
     ext = Path(mesh_file).suffix.lower().lstrip(".")
     # Fixed ids give stable mi.traverse keys: 'mesh.bsdf.brdf_0.base_color.data', 'envmap.data'
     shape = _add(scene, "shape", type=ext, id="mesh")
@@ -145,8 +136,6 @@ def scene_xml_text(
         _add(tex, "string", "filename", value=textures[key])
         if raw:
             _add(tex, "boolean", "raw", value="true")
-    ET.indent(scene)
-    return ET.tostring(scene, encoding="unicode") + "\n"
 
 
 def write_scene_xml(
@@ -184,16 +173,12 @@ def write_scene_xml(
             env = env_abs.relative_to(Path(path).resolve().parent).as_posix()
         except ValueError:
             env = str(env_abs)
-    text = scene_xml_text(
-        mesh_file,
-        textures,
-        envmap_path=env,
-        envmap_scale=envmap_scale,
-        envmap_rotation_deg=envmap_rotation_deg,
-        to_world=to_world,
-        fov=fov,
-        resolution=resolution,
-        spp=spp,
-        max_depth=max_depth,
-    )
-    return write_bytes(path, text.encode("utf-8"))
+    scene = ET.Element("scene", version="3.0.0")
+    integ = _add(scene, "integrator", type="prb")
+    _add(integ, "integer", "max_depth", value=str(int(max_depth)))
+    if to_world is not None:
+        _add_sensor(scene, to_world, fov, resolution, spp)
+    _add_emitter(scene, env, envmap_scale, envmap_rotation_deg)
+    _add_shape(scene, mesh_file, textures)
+    ET.indent(scene)
+    return write_bytes(path, (ET.tostring(scene, encoding="unicode") + "\n").encode("utf-8"))
