@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from mitexture import demo
+from mitexture.assets import sky as S
 
 
 @pytest.fixture(scope="module")
@@ -98,7 +99,7 @@ def test_maps_are_a_recognisable_pbr_pattern():
 
 
 def test_sky_orientation_sun_and_ground():
-    sky = demo.procedural_sky(128)
+    sky = S.procedural_sky(128)
     assert sky.shape == (64, 128, 3) and sky.dtype == np.float32 and sky.min() >= 0
     lum = sky @ np.array([0.2126, 0.7152, 0.0722], np.float32)
     row, col = np.unravel_index(np.argmax(lum), lum.shape)
@@ -106,22 +107,22 @@ def test_sky_orientation_sun_and_ground():
     assert lum[-4:].mean() < lum[:4].mean()  # ground darker than the zenith
     assert sky[:4, :, 2].mean() > sky[:4, :, 0].mean()  # blue sky
     # Mitsuba's mapping: u = atan2(x, -z) / 2 pi, v = acos(y) / pi
-    d = demo.SUN_DIRECTION
+    d = S.SUN_DIRECTION
     u = (np.arctan2(d[0], -d[2]) / (2 * np.pi)) % 1
     v = np.arccos(d[1]) / np.pi
     assert abs(col - u * 128) <= 2 and abs(row - v * 64) <= 2
-    assert np.array_equal(sky, demo.procedural_sky(128))  # deterministic
+    assert np.array_equal(sky, S.procedural_sky(128))  # deterministic
 
 
 def test_sky_sun_seen_by_mitsuba_in_its_direction():
     from mitexture.render import init
 
     mi = init("llvm_ad_rgb")
-    sky = demo.procedural_sky(128)
+    sky = S.procedural_sky(128)
     env = mi.load_dict({"type": "envmap", "bitmap": mi.Bitmap(sky)})
     si = mi.SurfaceInteraction3f()
     values = []
-    for d in (demo.SUN_DIRECTION, -demo.SUN_DIRECTION):
+    for d in (S.SUN_DIRECTION, -S.SUN_DIRECTION):
         si.wi = mi.Vector3f(*(-float(x) for x in d))  # a ray escaping along d has wi = -d
         values.append(float(np.asarray(env.eval(si))[1].item()))
     assert values[0] > 50 and values[1] < 1
@@ -139,7 +140,7 @@ def test_write_sample_files_and_views(small_sample):
     for key in ("mesh", "envmap", "views", "sheet"):
         assert s[key].exists(), key
     assert (s["views"] / "transforms.json").is_file()
-    assert np.allclose(load_envmap(s["envmap"]), demo.procedural_sky(64))
+    assert np.allclose(load_envmap(s["envmap"]), S.procedural_sky(64))
     for name, path in s["ground_truth"].items():
         assert np.allclose(load_exr(path)[..., : s["maps"][name].shape[-1]], s["maps"][name])
         assert path.with_suffix(".png").is_file()
@@ -165,14 +166,21 @@ def test_write_sample_files_and_views(small_sample):
     assert np.allclose(loaded.uv, md.uv, atol=1e-5)
 
 
-def test_contact_sheet_grid(small_sample):
+def test_views_sheet_grid(small_sample):
     from PIL import Image
+
+    from mitexture.assets.views import load_views
+    from mitexture.display import to_display, to_uint8
 
     sheet = np.asarray(Image.open(small_sample["sheet"]))
     assert sheet.shape == (2 * 34 + 2, 2 * 34 + 2, 3)  # 3 views -> 2 x 2 grid, 2 px padding
-    imgs = np.zeros((5, 8, 8, 4), np.float32)  # transparent -> white
-    grid = demo.contact_sheet(imgs, cols=5, pad=0)
-    assert grid.shape == (8, 40, 3) and np.all(grid == 255)
+    assert np.all(sheet[:2] == 200) and np.all(sheet[:, 34:36] == 200)  # grey padding
+    assert np.all(sheet[36:68, 36:68] == 200)  # the missing fourth view
+    # the views in reading order, each over white by DESIGN.md's display rule
+    views = load_views(small_sample["views"]).images
+    for view, (y, x) in zip(views, ((2, 2), (2, 36), (36, 2)), strict=True):
+        want = to_uint8(to_display(view, premultiplied=False)).astype(int)
+        assert np.abs(sheet[y : y + 32, x : x + 32].astype(int) - want).max() <= 1
 
 
 def test_transfer_demo_sample_and_report(tmp_path, monkeypatch):

@@ -206,7 +206,7 @@ def striped_maps(t: int = T) -> dict[str, np.ndarray]:
 @pytest.fixture(scope="module")
 def sphere_photos(sphere, grad_env):
     """3 "photos" of the striped sphere under ``grad_env``, from views unlike the standard 4."""
-    from mitexture.pipeline.render_io import to_display
+    from mitexture.display import to_display
     from mitexture.render.bridge import Renderer
     from mitexture.render.camera import framing_distance, orbit_camera
 

@@ -1,5 +1,5 @@
 """Automatic foreground masks: GrabCut on synthetic photos, the mask checks, load_photos'
-fallback order (alpha, --masks, automatic) and the mask report; the shared casual photos
+fallback order (--masks, alpha, automatic) and the mask report; the shared casual photos
 (/work/shared/data/photos) when they are present."""
 
 from __future__ import annotations
@@ -248,3 +248,114 @@ def test_shared_photos_get_plausible_masks():
             assert "mask is empty" not in probs, f
         n_ok += len(mine) - len(flagged)
     assert n_ok >= 0.8 * len(files), (n_ok, len(files))
+
+
+def test_mask_folder_wins_over_alpha_which_wins_over_auto(tmp_path, monkeypatch):
+    """The README's order: ``--masks DIR`` (asked for), else the alpha channel, else automatic."""
+    from mitexture.assets.images import load_image, save_png
+
+    auto_calls = []
+    sentinel = np.zeros((40, 48), np.float32)
+    sentinel[10:30, 12:36] = 1.0
+    monkeypatch.setattr(M, "auto_mask", lambda im, **kw: auto_calls.append(1) or sentinel)
+    rgba = write_photos(tmp_path / "rgba")  # discs on a transparent ground
+    md = tmp_path / "masks"
+    md.mkdir()
+    given = np.zeros((40, 48), np.float32)
+    given[:, :20] = 1.0  # the left strip: another shape than the discs' alpha
+    for p in sorted(rgba.glob("*.png")):
+        save_png(md / p.name, given, srgb=False)
+
+    ph = load_photos(rgba, md)
+    assert ph.mask_sources == ["file"] * 3
+    for m, im in zip(ph.masks, ph.images, strict=True):
+        np.testing.assert_allclose(m, given, atol=1e-6)
+        assert not np.allclose(im[20, 2], 1.0)  # transparent in the photo, kept by the mask
+        np.testing.assert_allclose(im[20, 30], 1.0)  # opaque in the photo, masked out: white
+    ph = load_photos(rgba)
+    assert ph.mask_sources == ["alpha"] * 3
+    for m, p in zip(ph.masks, ph.paths, strict=True):
+        np.testing.assert_allclose(m, load_image(p)[..., 3])
+    assert auto_calls == []
+    opaque = tmp_path / "opaque"
+    opaque.mkdir()
+    for p in sorted(rgba.glob("*.png")):
+        save_png(opaque / p.name, load_image(p)[..., :3])
+    ph = load_photos(opaque)
+    assert ph.mask_sources == ["grabcut"] * 3 and len(auto_calls) == 3
+    for m in ph.masks:
+        np.testing.assert_array_equal(m, sentinel)
+
+
+@pytest.mark.parametrize("failure", ["import", "session", "inference", "size"])
+def test_a_broken_rembg_says_so_in_one_line_then_falls_back(tmp_path, monkeypatch, failure):
+    import importlib.machinery
+    import sys
+    import types
+
+    from PIL import Image
+
+    home = tmp_path / "u2net"
+    home.mkdir()
+    (home / "u2net.onnx").write_bytes(b"")
+    monkeypatch.setenv("U2NET_HOME", str(home))
+    fake = types.ModuleType("rembg")
+    fake.__spec__ = importlib.machinery.ModuleSpec("rembg", None)
+
+    def new_session(name):
+        if failure == "session":
+            raise RuntimeError("onnxruntime: cannot load u2net.onnx\n  (a long traceback)")
+        return name
+
+    def remove(im, session, only_mask):
+        if failure == "inference":
+            raise ValueError("input shape mismatch\nmore detail")
+        return Image.new("L", (7, 5) if failure == "size" else im.size, 255)
+
+    fake.new_session = new_session
+    if failure != "import":  # a broken install: the module is there, its API is not
+        fake.remove = remove
+    monkeypatch.setitem(sys.modules, "rembg", fake)
+    M._rembg_session.cache_clear()
+    img, truth = synthetic_photo(h=40, w=50)
+    monkeypatch.setattr(M, "auto_mask", lambda im, **kw: truth.astype(np.float32))
+    d = tmp_path / "p"
+    d.mkdir()
+    save_jpg(d / "a.jpg", img)
+    with pytest.warns(RuntimeWarning) as caught:
+        ph = load_photos(d)
+    M._rembg_session.cache_clear()
+    assert ph.mask_sources == ["grabcut"]
+    assert len(caught) == 1
+    msg = str(caught[0].message)
+    assert "\n" not in msg and "rembg" in msg and "GrabCut" in msg, msg
+    expect = {
+        "import": "ImportError: cannot import name 'remove'",
+        "session": "RuntimeError: onnxruntime: cannot load u2net.onnx",
+        "inference": "ValueError: input shape mismatch",
+        "size": "its mask is (7, 5) for a (50, 40) photo",
+    }[failure]
+    assert expect in msg, msg
+
+
+def test_mask_sheet_layout():
+    """Photo | 4 px | mask pairs on white tiles, 12 px grey between pairs, ``cols`` a row."""
+    h, w, tile = 20, 40, 32
+    img = np.zeros((h, w, 3), np.float32)
+    img[..., 0] = 1.0  # red
+    mask = np.zeros((h, w), np.float32)
+    mask[:, :20] = 1.0
+    sheet = M.mask_sheet([img] * 3, [mask] * 3, tile=tile, cols=2)
+    pair = 2 * tile + 4
+    assert sheet.shape == (2 * tile + 12, 2 * pair + 12, 3)
+    # a 40 x 20 photo on a 32 tile: 32 x 16, centred (8 px white above and below)
+    np.testing.assert_allclose(sheet[2, 2], 1.0)
+    np.testing.assert_allclose(sheet[16, 4], [1.0, 0.0, 0.0])  # the masked-in red half
+    np.testing.assert_allclose(sheet[16, 28], 1.0)  # masked out: white
+    np.testing.assert_allclose(sheet[16, tile + 1], 1.0)  # the white gap in the pair
+    np.testing.assert_allclose(sheet[16, tile + 4 + 4], 1.0)  # the mask's white half
+    np.testing.assert_allclose(sheet[16, tile + 4 + 28], 0.0)  # and its black half
+    np.testing.assert_allclose(sheet[16, pair + 6], 0.85)  # grey between pairs
+    np.testing.assert_allclose(sheet[tile + 6, 10], 0.85)  # and between rows
+    np.testing.assert_allclose(sheet[tile + 12 + 16, pair + 12 + 4], 1.0)  # the missing pair
+    np.testing.assert_allclose(sheet[tile + 12 + 16, 4], [1.0, 0.0, 0.0])  # the third photo

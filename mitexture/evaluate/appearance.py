@@ -392,7 +392,7 @@ def _texture_res(maps: dict) -> tuple[int, int]:
 
 def _render_views(renderer, mesh: MeshData, maps: dict, res: int, spp: int) -> list[Pair]:
 
-    from ..pipeline.render_io import to_display
+    from ..display import to_display
     from ..render.camera import standard_views
 
     missing = [k for k in MAPS if k not in maps]

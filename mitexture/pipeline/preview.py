@@ -122,7 +122,7 @@ class ResultPreview:
         ``rotation_deg`` about +Y and scaled by ``scale`` (default: the run's
         ``envmap.scale``), seen from ``view`` (see :meth:`camera`): a (res, res, 3) uint8
         sRGB image over white, as ``relight`` writes them."""
-        from .render_io import to_display
+        from ..display import to_display, to_uint8
 
         rgba = self.render_linear(
             envmap,
@@ -133,7 +133,7 @@ class ResultPreview:
             view=view,
             seed=seed,
         )
-        return (np.clip(to_display(rgba), 0.0, 1.0) * 255 + 0.5).astype(np.uint8)
+        return to_uint8(to_display(rgba))
 
 
 _PREVIEWS: dict[tuple, ResultPreview] = {}
@@ -178,7 +178,7 @@ def envmap_choices(
     magnitude, and a dropdown that jumps from black to blown-out compares nothing.
     """
     from ..assets.envmap import load_envmap, normalize_envmap, studio_envmap
-    from ..demo import procedural_sky
+    from ..assets.sky import procedural_sky
 
     choices: dict[str, Path | np.ndarray] = {}
     try:

@@ -4,8 +4,6 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import numpy as np
-
 from ..errors import MitextureError
 from .result import load_result
 
@@ -27,8 +25,8 @@ def relight(
     from PIL import Image
 
     from ..assets.envmap import load_envmap
+    from ..display import contact_sheet, save_picture, save_render_png, to_display, to_uint8
     from ..render.camera import framing_distance, orbit_camera, standard_views
-    from .render_io import contact_sheet, save_render_png, to_display
 
     if not envmaps:
         raise MitextureError("relight needs at least one --envmap")
@@ -68,8 +66,7 @@ def relight(
             bar.update()
         rows.append(row)
     bar.close()
-    sheet = (np.clip(contact_sheet(rows), 0, 1) * 255 + 0.5).astype(np.uint8)
-    Image.fromarray(sheet).save(out / "contact_sheet.png")
+    save_picture(out / "contact_sheet.png", contact_sheet(rows))
     if turntable:
         r.set_envmap(envs[0][1], scale=scale, rotation_deg=rotation_deg)
         dist = framing_distance(mesh.radius, 40.0)
@@ -83,7 +80,7 @@ def relight(
         ):
             cam = orbit_camera(360.0 * i / turntable, 15.0, dist, mesh.center, 40.0, res)
             img = to_display(r.render_image(maps, cam, spp=max(4, spp // 4), seed=i))
-            frames.append(Image.fromarray((np.clip(img, 0, 1) * 255 + 0.5).astype(np.uint8)))
+            frames.append(Image.fromarray(to_uint8(img)))
         frames[0].save(
             out / "turntable.gif",
             save_all=True,
@@ -108,6 +105,8 @@ def export_result(result: str | Path, *, fmt: str = "all", texture_res: int | No
         maps,
         envmap_path=str(res.envmap_path),
         envmap_scale=res.config.envmap.scale,
+        envmap_rotation_deg=res.config.envmap.rotation_deg,
+        max_depth=res.config.render.max_depth,
         formats=formats,
         dilate_coverage=chart_mask(res.mesh, maps["albedo"].shape[0]),
     )

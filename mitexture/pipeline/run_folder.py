@@ -188,10 +188,10 @@ class RunFolder:
     ) -> None:
         """Write textures, exports, standard renders and config, then (last) metrics.json."""
         from ..config import save_config
+        from ..display import save_render_png
         from ..export import export_all
         from ..render.camera import standard_views
         from ..texture.dilate import chart_mask
-        from .render_io import save_render_png
 
         t0 = time.perf_counter()
         out = self.path
@@ -204,6 +204,8 @@ class RunFolder:
             maps,
             envmap_path=str(env_copy),
             envmap_scale=cfg.envmap.scale,
+            envmap_rotation_deg=cfg.envmap.rotation_deg,
+            max_depth=cfg.render.max_depth,
             dilate_coverage=chart_mask(mesh, cfg.texture.res),
         )
         rc = cfg.render
