@@ -50,7 +50,8 @@ class Photos:
         return h.hexdigest()
 
 
-def _images_in(folder: Path) -> list[Path]:
+def image_files(folder: Path) -> list[Path]:
+    """The image files of ``folder`` in the order ``load_photos`` numbers them (by name)."""
     return sorted(p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_EXTS)
 
 
@@ -74,7 +75,7 @@ def load_photos(folder, masks_dir=None, *, require_mask: bool = True, auto: bool
     folder = Path(folder)
     if not folder.is_dir():
         raise MitextureError(f"photo folder not found: {folder}")
-    paths = _images_in(folder)
+    paths = image_files(folder)
     if not paths:
         raise MitextureError(f"no images in {folder} (expected {', '.join(IMAGE_EXTS)})")
     mdir = Path(masks_dir) if masks_dir else None
@@ -86,7 +87,7 @@ def load_photos(folder, masks_dir=None, *, require_mask: bool = True, auto: bool
         alpha = rgba[..., 3]
         has_alpha = bool((alpha < 0.999).any())
         if mdir is not None:
-            cands = [q for q in _images_in(mdir) if q.stem == p.stem]
+            cands = [q for q in image_files(mdir) if q.stem == p.stem]
             if not cands:
                 raise MitextureError(f"no mask for {p.name} in {mdir} (expected {p.stem}.png)")
             m = load_image(cands[0])

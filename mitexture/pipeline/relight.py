@@ -26,6 +26,7 @@ def relight(
 
     from ..assets.envmap import load_envmap
     from ..display import contact_sheet, save_picture, save_render_png, to_display, to_uint8
+    from ..files import atomic_path
     from ..render.camera import framing_distance, orbit_camera, standard_views
 
     if not envmaps:
@@ -81,13 +82,15 @@ def relight(
             cam = orbit_camera(360.0 * i / turntable, 15.0, dist, mesh.center, 40.0, res)
             img = to_display(r.render_image(maps, cam, spp=max(4, spp // 4), seed=i))
             frames.append(Image.fromarray(to_uint8(img)))
-        frames[0].save(
-            out / "turntable.gif",
-            save_all=True,
-            append_images=frames[1:],
-            duration=max(20, 4000 // turntable),
-            loop=0,
-        )
+        with atomic_path(out / "turntable.gif") as tmp:
+            frames[0].save(
+                tmp,
+                format="GIF",
+                save_all=True,
+                append_images=frames[1:],
+                duration=max(20, 4000 // turntable),
+                loop=0,
+            )
     return out
 
 

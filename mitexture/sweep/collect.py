@@ -178,10 +178,10 @@ def _first_photo(record: dict) -> np.ndarray | None:
     ``inputs/masks/00.png``)."""
     import cv2
 
-    from ..assets.photos import _images_in  # the order load_photos numbers the masks in
+    from ..assets.photos import image_files  # the order load_photos numbers the masks in
 
     folder = Path(record.get("photos_dir") or "")
-    photos = _images_in(folder) if folder.is_dir() else []
+    photos = image_files(folder) if folder.is_dir() else []
     if not photos:
         return None
     im = _picture(photos[0])
