@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal, TypeVar
 
-from .errors import MitextureError
+from .errors import MitextureError, one_line
 
 T = TypeVar("T")
 
@@ -671,7 +671,7 @@ def load_config(
             loaded = yaml.safe_load(p.read_text()) or {}
         except yaml.YAMLError as exc:
             raise MitextureError(
-                f"config file {p} is not valid YAML: {str(exc).splitlines()[0]}"
+                f"config file {p} is not valid YAML ({one_line(exc)})"
             ) from None
         if not isinstance(loaded, dict):
             raise MitextureError(f"config file {p} must hold a mapping")

@@ -217,16 +217,18 @@ def test_experiments_runs_the_quick_sweep(tmp_path, monkeypatch):
 
 # --------------------------------------------------------------------------- preview module
 def small_result(folder: Path) -> Path:
-    """A result folder with what ``load_result`` reads: the mesh state, linear EXR maps and
-    the run's envmap (a sphere, half red half blue, lit by a one-sided light)."""
+    """A result folder with what ``load_result`` reads: the run's config, the mesh state,
+    linear EXR maps and the run's envmap (a sphere, half red half blue, lit by a one-sided
+    light)."""
     from conftest import uv_sphere
 
     from mitexture.assets.envmap import save_envmap_exr
     from mitexture.assets.images import save_exr
-    from mitexture.pipeline import result as R
+    from mitexture.config import FitConfig, save_config
+    from mitexture.pipeline import run_folder as F
 
-    (folder / R.CKPT).mkdir(parents=True)
-    R.save_mesh(folder / R.CKPT / "mesh.npz", uv_sphere(12, 24))
+    save_config(FitConfig(), folder / F.CONFIG)
+    F.save_mesh(folder / F.CKPT / F.MESH, uv_sphere(12, 24))
     albedo = np.full((16, 16, 3), 0.7, np.float32)
     albedo[:, :8] = (0.8, 0.1, 0.1)
     save_exr(folder / "textures" / "albedo.exr", albedo)

@@ -71,3 +71,67 @@ def test_product_code_never_imports_the_test_fixtures():
         if hits:
             offenders[str(path.relative_to(ROOT))] = hits
     assert not offenders, f"product modules import {FIXTURES}: {offenders}"
+
+
+def _imported_modules(path: Path, modules: set[str]) -> set[str]:
+    """The package's modules that the file ``path`` imports, at module level or inside a
+    function (a lazy import still ties the two modules together)."""
+    module = _module_name(path)
+    package = module if path.name == "__init__.py" else module.rpartition(".")[0]
+    found = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Import):
+            found |= {a.name for a in node.names}
+        elif isinstance(node, ast.ImportFrom):
+            if node.level:
+                base = package.split(".")
+                base = base[: len(base) - (node.level - 1)]
+                target = ".".join(base + ([node.module] if node.module else []))
+            else:
+                target = node.module or ""
+            found |= {target} | {f"{target}.{a.name}" for a in node.names}
+    return (found & modules) - {module}
+
+
+def import_cycles(edges: dict[str, set[str]]) -> list[list[str]]:
+    """The strongly connected components of more than one module (Tarjan)."""
+    index, low, stack, on, cycles = {}, {}, [], set(), []
+
+    def visit(v):
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        on.add(v)
+        for w in edges[v]:
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in on:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            comp = []
+            while True:
+                w = stack.pop()
+                on.discard(w)
+                comp.append(w)
+                if w == v:
+                    break
+            if len(comp) > 1:
+                cycles.append(sorted(comp))
+
+    for v in edges:
+        if v not in index:
+            visit(v)
+    return cycles
+
+
+def test_the_cycle_finder_finds_cycles():
+    assert import_cycles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == [["a", "b", "c"]]
+    assert import_cycles({"a": {"b"}, "b": set()}) == []
+
+
+def test_no_two_modules_import_each_other():
+    """Each module's dependencies go one way (masks and photos, preview and the demo
+    once imported each other)."""
+    files = {_module_name(p): p for p in ROOT.rglob("*.py")}
+    edges = {m: _imported_modules(p, set(files)) for m, p in files.items()}
+    assert import_cycles(edges) == []

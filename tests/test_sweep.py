@@ -244,9 +244,9 @@ def test_records_are_strict_json(tmp_path):
     strict JSON readers reject."""
     import math
 
-    from mitexture.pipeline.result import atomic_write_json
+    from mitexture.files import write_json
 
-    atomic_write_json(tmp_path / "r.json", {"a": math.nan, "b": [1.5, math.inf], "c": 2})
+    write_json(tmp_path / "r.json", {"a": math.nan, "b": [1.5, math.inf], "c": 2})
     text = (tmp_path / "r.json").read_text()
     assert "NaN" not in text and "Infinity" not in text
     assert json.loads(text) == {"a": None, "b": [1.5, None], "c": 2}

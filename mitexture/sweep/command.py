@@ -3,12 +3,12 @@ their results."""
 
 from __future__ import annotations
 
-import shutil
 import sys
 import time
 from pathlib import Path
 
 from ..errors import MitextureError
+from ..files import write_bytes
 from .grid import Grid, load_grid
 from .run import LOGS, RECORDS, RUNS, is_finished, new_record, read_record
 
@@ -63,7 +63,7 @@ def run_sweep(args) -> int:
     out.mkdir(parents=True, exist_ok=True)
     for d in (RUNS, RECORDS, LOGS):
         (out / d).mkdir(exist_ok=True)
-    shutil.copyfile(grid.path, out / "grid.yaml")  # what produced these results
+    write_bytes(out / "grid.yaml", Path(grid.path).read_bytes())  # what produced these results
     n_done = len(grid.runs) - len(todo)
     print(
         f"sweep: {len(grid.runs)} runs ({len(todo)} to do, {n_done} finished) on "

@@ -29,7 +29,7 @@ import re
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-from ..errors import MitextureError
+from ..errors import MitextureError, one_line
 
 STUDIO = "studio"
 """The envmap name that stands for the default studio light of ``transfer``."""
@@ -160,7 +160,7 @@ def load_grid(path: str | Path) -> Grid:
     try:
         data = yaml.safe_load(path.read_text())
     except yaml.YAMLError as exc:
-        raise MitextureError(f"grid {path} is not valid YAML: {str(exc).splitlines()[0]}") from None
+        raise MitextureError(f"grid {path} is not valid YAML ({one_line(exc)})") from None
     if not isinstance(data, dict):
         raise MitextureError(f"grid {path} must hold a mapping (photos:, meshes:, ...)")
     unknown = sorted(set(data) - KEYS)
