@@ -20,7 +20,12 @@ def _common_run_args(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--resume", action="store_true", help="continue a killed run from its checkpoint"
     )
-    p.add_argument("--overwrite", action="store_true", help="replace an existing result in --out")
+    p.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="replace the result in --out (only the files a result owns; never a folder that "
+        "holds the run's inputs or is not a result)",
+    )
     p.add_argument("--seed", type=int, help="random seed")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument("--help-config", action="store_true", help="list every config key and exit")
@@ -180,9 +185,28 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--out", default="demo_out", help="output folder (default: demo_out)")
     p.add_argument("--steps", type=int, help="distillation steps")
-    p.add_argument("--overwrite", action="store_true", help="replace an existing demo result")
+    p.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="accepted for symmetry: an earlier demo output in --out is always replaced, any "
+        "other folder never",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     return parser
+
+
+def _sigterm_as_interrupt() -> None:
+    """SIGTERM (``kill``, a scheduler, a sweep stopping its workers) unwinds like Ctrl-C: a
+    run checkpoints and cleans up, a sweep stops its workers. Main thread only."""
+    import signal
+    import threading
+
+    if threading.current_thread() is threading.main_thread():
+
+        def interrupt(signum, frame):
+            raise KeyboardInterrupt
+
+        signal.signal(signal.SIGTERM, interrupt)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -193,12 +217,17 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     from .errors import MitextureError, one_line
 
+    _sigterm_as_interrupt()
     try:
         from . import commands
 
         return getattr(commands, f"cmd_{args.command}")(args) or 0
     except MitextureError as exc:
         print(f"mitexture: error: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:  # disk full, read-only folder, permissions: the file and why
+        where = f" {exc.filename}" if exc.filename else ""
+        print(f"mitexture: error:{where}: {exc.strerror or one_line(exc)}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print(

@@ -20,8 +20,21 @@ def _positive_flag(name: str, value) -> None:
         raise MitextureError(f"{name} must be > 0, got {value}")
 
 
+def _resumed_base(args, command: str, cls) -> dict | None:
+    """With --resume, the run's own configuration: flags and --set then change it (and the
+    run refuses every change but optim.steps)."""
+    if not getattr(args, "resume", False) or not args.out:
+        return None
+    from .config import to_dict
+    from .pipeline.run_folder import RunFolder
+
+    saved = RunFolder(args.out, command).saved_config(cls)
+    return to_dict(saved) if saved is not None else None
+
+
 def fit_config_from_args(args):
-    """FitConfig from --config, the dedicated flags and --set overrides (in that order)."""
+    """FitConfig from --config, the dedicated flags and --set overrides (in that order), on
+    top of the run's own configuration when resuming."""
     from .config import FitConfig, load_config
 
     flags = {
@@ -41,7 +54,8 @@ def fit_config_from_args(args):
         overrides.append(f"seed={args.seed}")
     if args.texture:
         overrides.append(f"texture.kind={args.texture}")
-    return load_config(FitConfig, args.config, overrides + list(args.set))
+    base = _resumed_base(args, "fit", FitConfig)
+    return load_config(FitConfig, args.config, overrides + list(args.set), base=base)
 
 
 def cmd_fit(args) -> int:
@@ -74,8 +88,10 @@ def cmd_fit(args) -> int:
 
 
 def transfer_config_from_args(args, *, personalize_only: bool = False):
-    """TransferConfig from --config, the dedicated flags and --set overrides (in that order)."""
-    from .config import load_transfer_config
+    """TransferConfig from --config, the dedicated flags and --set overrides (in that order),
+    on top of the run's own configuration when resuming. With the tiny backend the
+    personalisation steps (--personalize-steps, personalize --steps) are its prior's."""
+    from .config import TransferConfig, load_config, load_transfer_config
 
     if personalize_only:
         flags = {"--steps": ("personalize.steps", args.steps)}
@@ -109,7 +125,25 @@ def transfer_config_from_args(args, *, personalize_only: bool = False):
             overrides.append("model.backend=diffusers")
     if args.device == "cuda":
         overrides += ["model.device=cuda", "render.variant=cuda_ad_rgb"]
-    return load_transfer_config(args.config, overrides + list(args.set))
+    overrides += list(args.set)
+    base = _resumed_base(args, "transfer", TransferConfig)
+
+    def build(extra=()):
+        if base is not None:  # fully resolved already: no backend defaults to layer in
+            return load_config(TransferConfig, args.config, [*overrides, *extra], base=base)
+        return load_transfer_config(args.config, [*overrides, *extra])
+
+    cfg = build()
+    steps = args.steps if personalize_only else args.personalize_steps
+    if steps is not None and cfg.model.resolved_backend == "tiny":
+        # the tiny prior is the personalisation stage: its training steps are the ones asked
+        if steps == 0:
+            raise MitextureError(
+                "the tiny backend trains its prior on the photos: it needs personalisation "
+                "steps > 0 (or use --model for a pretrained one)"
+            )
+        cfg = build([f"tiny.steps={steps}"])
+    return cfg
 
 
 def cmd_transfer(args) -> int:
@@ -225,10 +259,13 @@ def cmd_demo(args) -> int:
         "result",
         "report.html",
     }
-    # running the demo again replaces its own earlier output; anything else needs --overwrite
+    # running the demo again replaces its own earlier output; nothing else is ever removed
     if out.is_dir() and any(out.iterdir()):
-        if not (args.overwrite or previous_demo):
-            raise MitextureError(f"output folder {out} is not empty; use --overwrite to replace it")
+        if not previous_demo:
+            raise MitextureError(
+                f"output folder {out} is not empty and not a demo's output: choose an empty "
+                "or new --out"
+            )
         import shutil
 
         shutil.rmtree(out)

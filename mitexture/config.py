@@ -670,9 +670,7 @@ def load_config(
         try:
             loaded = yaml.safe_load(p.read_text()) or {}
         except yaml.YAMLError as exc:
-            raise MitextureError(
-                f"config file {p} is not valid YAML ({one_line(exc)})"
-            ) from None
+            raise MitextureError(f"config file {p} is not valid YAML ({one_line(exc)})") from None
         if not isinstance(loaded, dict):
             raise MitextureError(f"config file {p} must hold a mapping")
         from_dict(cls, loaded)  # reject unknown keys with their full names

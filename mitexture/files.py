@@ -108,3 +108,44 @@ def save_torch(path: PathLike, obj: Any) -> Path:
     buf = io.BytesIO()
     torch.save(obj, buf)
     return write_bytes(path, buf.getvalue())
+
+
+class Locked(Exception):
+    """The lock is held by another process (``holder``: what it wrote into the lock file)."""
+
+    def __init__(self, path: Path, holder: str):
+        super().__init__(f"{path} is locked by {holder or 'another process'}")
+        self.path, self.holder = path, holder
+
+
+@contextlib.contextmanager
+def lock(path: PathLike, *, wait: bool = True) -> Iterator[None]:
+    """Hold an exclusive advisory lock on the file ``path`` for the block (created if need
+    be; the holder's pid is written into it). ``wait=False`` raises :class:`Locked` at once
+    when another process holds it. The operating system releases the lock when its process
+    dies, however it dies, so a killed run never leaves a stale lock behind. A no-op where
+    ``fcntl`` does not exist (Windows)."""
+    try:
+        import fcntl
+    except ImportError:  # pragma: no cover - not on POSIX
+        yield
+        return
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fh = open(path, "a+")  # noqa: SIM115 - held open for the block
+    try:
+        try:
+            fcntl.flock(fh, fcntl.LOCK_EX | (0 if wait else fcntl.LOCK_NB))
+        except BlockingIOError:
+            fh.seek(0)
+            raise Locked(path, fh.read().strip()) from None
+        fh.seek(0)
+        fh.truncate()
+        fh.write(f"pid {os.getpid()}\n")
+        fh.flush()
+        try:
+            yield
+        finally:
+            fcntl.flock(fh, fcntl.LOCK_UN)
+    finally:
+        fh.close()

@@ -215,8 +215,9 @@ def test_teapot_gets_full_atlas_and_keeps_coordinates(cache):
     raw = np.array(
         [ln.split()[1:4] for ln in path.read_text().splitlines() if ln.startswith("v ")], np.float64
     )
-    raw32 = {tuple(r) for r in raw.astype(np.float32)}
-    assert all(tuple(v) in raw32 for v in m.vertices)  # split copies only, never moved
+    raw64 = {tuple(r) for r in raw}
+    assert m.vertices.dtype == np.float64
+    assert all(tuple(v) in raw64 for v in m.vertices)  # split copies only, never moved
     # Copies made at the new seams share one normal (normals computed before splitting).
     _, inverse = np.unique(m.vertices, axis=0, return_inverse=True)
     for g in np.unique(inverse.reshape(-1))[:200]:
@@ -329,7 +330,7 @@ def test_key_is_a_content_hash(tmp_path, cache):
     )
     b = load_mesh(tmp_path / "b.obj", cache_dir=cache)
     assert a1.key == a2.key and len(a1.key) == 40 and a1.key != b.key
-    assert a1.vertices.dtype == np.float32 and a1.faces.dtype == np.int32
+    assert a1.vertices.dtype == np.float64 and a1.faces.dtype == np.int32
     assert a1.uv.dtype == np.float32 and a1.normals.dtype == np.float32
 
 

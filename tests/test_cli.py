@@ -196,13 +196,15 @@ def test_fit_end_to_end_then_refuse_overwrite_resume_export_relight(sample, tmp_
     code, err = run_cli(fit_args(sample, out), capsys)
     assert code != 0 and "--overwrite" in err
 
-    # export regenerates from the checkpoint, at another resolution
+    # export regenerates from the checkpoint; at another resolution, beside the result's own
     (out / "model.glb").unlink()
+    code, err = run_cli(["export", out, "--format", "glb"], capsys)
+    assert code == 0 and (out / "model.glb").is_file(), err
     code, err = run_cli(["export", out, "--format", "glb", "--texture-res", "16"], capsys)
     assert code == 0, err
     import trimesh
 
-    glb = trimesh.load(out / "model.glb")
+    glb = trimesh.load(out / "exports" / "texture_16" / "model.glb")
     geom = next(iter(glb.geometry.values())) if hasattr(glb, "geometry") else glb
     assert geom.visual.material.baseColorTexture.size == (16, 16)
 

@@ -110,6 +110,32 @@ def test_transfer_without_a_model_uses_the_tiny_backend(tmp_path, monkeypatch, c
     )
 
 
+def test_the_tiny_backend_honours_the_personalisation_steps(tmp_path, monkeypatch, capsys):
+    """--personalize-steps (transfer) and --steps (personalize) are the tiny prior's training
+    steps; 0 cannot train a prior and is refused in one line."""
+    monkeypatch.setenv("MITEXTURE_CACHE", str(tmp_path / "cache"))
+    photos = write_photos(tmp_path / "photos", size=(72, 80))
+    mesh = save_obj(tmp_path / "vase.obj", procedural_mesh())
+    small = [
+        "--set", "tiny.size=16", "--set", "tiny.channels=[8, 16]", "--set", "tiny.photo_res=40",
+    ]  # fmt: skip
+    transfer = [
+        "transfer", "--images", photos, "--mesh", mesh, "--out", tmp_path / "r",
+        "--steps", "1", "--res", "48", "--texture-res", "32", "--quiet", *small,
+        "--set", "texture.levels=2", "--set", "render.views_res=32", "--set", "render.views_spp=2",
+    ]  # fmt: skip
+    assert main([str(a) for a in [*transfer, "--personalize-steps", "6"]]) == 0
+    m = json.loads((tmp_path / "r" / "metrics.json").read_text())
+    assert m["personalize"]["steps_trained"] == 6
+    assert main(["personalize", "--images", str(photos), "--steps", "4", "--quiet", *small]) == 0
+    assert "trained 4 steps" in capsys.readouterr().out
+    transfer[transfer.index(tmp_path / "r")] = tmp_path / "r0"
+    assert main([str(a) for a in [*transfer, "--personalize-steps", "0"]]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "tiny backend" in err
+    assert not (tmp_path / "r0").exists()
+
+
 def test_tiny_config_errors():
     from mitexture.config import load_transfer_config
     from mitexture.errors import MitextureError

@@ -20,7 +20,9 @@ class MeshData:
     """A triangle mesh ready for Mitsuba: one uv and one normal per vertex (seams split)."""
 
     vertices: np.ndarray
-    """(V, 3) float32, the input's own coordinates (multi-node scenes already merged)."""
+    """(V, 3) float64, the input's own coordinates (multi-node scenes already merged): kept
+    exact for meshes far from the origin or at any scale; the renderer works in a unit frame
+    (``assets.mesh.normalization``)."""
     faces: np.ndarray
     """(F, 3) int32 vertex indices."""
     uv: np.ndarray

@@ -67,12 +67,37 @@ def normalization(mesh: MeshData) -> tuple[np.ndarray, float]:
 
     The centre is the bounding-box centre; the farthest vertex lands on radius 1. Only vertices
     referenced by faces count (stray unreferenced vertices must not shrink the object).
+    Computed in float64.
     """
-    used = mesh.vertices[np.unique(mesh.faces)] if len(mesh.faces) else mesh.vertices
-    used = used.astype(np.float64)
+    return _frame(mesh.vertices, mesh.faces)
+
+
+def _frame(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, float]:
+    used = vertices[np.unique(faces)] if len(faces) else vertices
+    used = np.asarray(used, np.float64)
     center = (used.min(0) + used.max(0)) / 2
     radius = float(np.linalg.norm(used - center, axis=1).max())
     return center, (1.0 / radius if radius > 0 else 1.0)
+
+
+_UNWRAP_RADIUS = 100.0
+"""xatlas sees the mesh recentred and scaled to this radius: its tolerances are absolute,
+and at radius 1 the small faces of a coarse mesh (animal.obj) collapse in the atlas."""
+
+UNWRAP_WARN_FACES = 200_000
+"""Above this many faces, unwrapping (xatlas) takes minutes: say so before it starts."""
+
+
+def _warn_big_unwrap(n_faces: int, path: Path, notes: list[str]) -> None:
+    if n_faces > UNWRAP_WARN_FACES:
+        minutes = 1.5 * (n_faces / 375_000) ** 1.6  # measured: 375k faces 90 s, 1.5M 15+ min
+        _note(
+            notes,
+            f"{path.name} has {n_faces:,} faces and no usable uvs: generating them with xatlas "
+            f"takes about {minutes:.0f} min (once; cached). To skip it, give the mesh uvs "
+            "(e.g. Blender's Smart UV Project) or decimate it",
+            warn=True,
+        )
 
 
 def compute_vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
@@ -274,18 +299,10 @@ def generate_uv_atlas(
         except Exception as exc:  # a corrupt cache file is recomputed, never fatal
             log.warning("ignoring unreadable uv cache %s (%s)", cache_file, exc)
 
-    import xatlas
-
-    atlas = xatlas.Atlas()
-    atlas.add_mesh(v, f)
-    pack = xatlas.PackOptions()
-    pack.resolution = _ATLAS_RESOLUTION
-    pack.padding = _ATLAS_PADDING
-    atlas.generate(xatlas.ChartOptions(), pack)
-    vmap, idx, uv = atlas[0]
-    vmap = np.asarray(vmap, np.int64)
-    idx = np.asarray(idx, np.int64)
-    uv = np.asarray(uv, np.float32)
+    if len(f) <= _UNWRAP_IN_PROCESS_FACES:
+        vmap, idx, uv = _xatlas(v, f)
+    else:
+        vmap, idx, uv = _xatlas_in_child(v, f)
 
     try:
         cache_file.parent.mkdir(parents=True, exist_ok=True)
@@ -296,6 +313,72 @@ def generate_uv_atlas(
     except OSError as exc:
         log.warning("could not write uv cache %s (%s)", cache_file, exc)
     return vmap, idx, uv
+
+
+_UNWRAP_IN_PROCESS_FACES = 20_000
+"""Up to this many faces xatlas runs in-process (well under a second); larger meshes unwrap
+in a child process: a progress line with the time spent, Ctrl-C stops it at once, and a
+crash inside xatlas (it segfaults on some meshes) becomes a one-line error."""
+
+
+def _xatlas(v: np.ndarray, f: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    import xatlas
+
+    atlas = xatlas.Atlas()
+    atlas.add_mesh(v, f)
+    pack = xatlas.PackOptions()
+    pack.resolution = _ATLAS_RESOLUTION
+    pack.padding = _ATLAS_PADDING
+    atlas.generate(xatlas.ChartOptions(), pack)
+    vmap, idx, uv = atlas[0]
+    return np.asarray(vmap, np.int64), np.asarray(idx, np.int64), np.asarray(uv, np.float32)
+
+
+def _xatlas_child(src: str, dst: str) -> None:
+    """The child process's job: unwrap the mesh in ``src``, write the atlas to ``dst``."""
+    with np.load(src) as z:
+        vmap, idx, uv = _xatlas(z["v"], z["f"])
+    np.savez(dst, vmapping=vmap, faces=idx, uv=uv)
+
+
+def _xatlas_in_child(v: np.ndarray, f: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    import multiprocessing as mp
+    import tempfile
+    import time
+
+    from tqdm import tqdm
+
+    with tempfile.TemporaryDirectory(prefix="mitexture-uv-") as tmp:
+        src, dst = os.path.join(tmp, "in.npz"), os.path.join(tmp, "out.npz")
+        np.savez(src, v=v, f=f)
+        proc = mp.get_context("spawn").Process(target=_xatlas_child, args=(src, dst), daemon=True)
+        proc.start()
+        t0 = time.perf_counter()
+        bar = tqdm(
+            desc=f"generating uvs for {len(f):,} faces (xatlas)",
+            bar_format="{desc}: {elapsed}",
+            dynamic_ncols=True,
+        )
+        try:
+            while proc.is_alive():
+                proc.join(0.5)
+                bar.refresh()
+        finally:
+            bar.close()
+            if proc.is_alive():  # Ctrl-C: the unwrap stops with us
+                proc.kill()
+                proc.join()
+        if proc.exitcode != 0 or not os.path.isfile(dst):
+            how = (
+                f"signal {-proc.exitcode}" if (proc.exitcode or 0) < 0 else f"exit {proc.exitcode}"
+            )
+            raise MitextureError(
+                f"xatlas failed ({how}) generating uvs for a mesh of {len(f):,} faces after "
+                f"{time.perf_counter() - t0:.0f} s: give the mesh uvs of its own (e.g. Blender's "
+                "Smart UV Project) or decimate it"
+            )
+        with np.load(dst) as z:
+            return z["vmapping"].astype(np.int64), z["faces"].astype(np.int64), z["uv"]
 
 
 # --------------------------------------------------------------------------------------------
@@ -397,16 +480,21 @@ def load_mesh(
     else:
         # Weld the copies made at the old uv seams (same position and normal) so xatlas sees
         # one connected surface and is free to choose its own seams.
-        key = np.concatenate([vertices, normals], axis=1).astype(np.float32)
+        # Both in the unit sphere: float32 then resolves any mesh alike, whatever its scale
+        # or offset (a georeferenced scan at 4.5e6 m would otherwise weld at 0.5 m steps).
+        center, scale = _frame(vertices, faces)
+        unit = ((vertices - center) * (_UNWRAP_RADIUS * scale)).astype(np.float32)
+        key = np.concatenate([unit, normals.astype(np.float32)], axis=1)
         _, first, inverse = np.unique(key, axis=0, return_index=True, return_inverse=True)
-        weld_v = vertices[first].astype(np.float32)
         weld_f = inverse.reshape(-1)[faces]
-        vmap, faces, uv = generate_uv_atlas(weld_v, weld_f, cache_dir=cache_dir)
-        vertices = weld_v[vmap]
+        _warn_big_unwrap(len(weld_f), path, notes)
+        vmap, faces, uv = generate_uv_atlas(unit[first], weld_f, cache_dir=cache_dir)
+        vertices = vertices[first][vmap]
         normals = normals[first][vmap]
         _note(notes, f"generated a uv atlas with xatlas ({reason})")
 
-    vertices = np.ascontiguousarray(vertices, dtype=np.float32)
+    # float64: the input's own coordinates kept exactly; the renderer works in a unit frame
+    vertices = np.ascontiguousarray(vertices, dtype=np.float64)
     faces = np.ascontiguousarray(faces, dtype=np.int32)
     uv = np.ascontiguousarray(uv, dtype=np.float32)
     normals = np.ascontiguousarray(normals, dtype=np.float32)

@@ -89,7 +89,17 @@ def glb_bytes(mesh: MeshData, maps: Mapping[str, np.ndarray], *, name: str = "mi
     """The .glb file content for ``mesh`` textured with ``maps`` (albedo required)."""
     if "albedo" not in maps:
         raise MitextureError("glTF export needs an 'albedo' map")
-    v = np.ascontiguousarray(mesh.vertices, np.float32)
+    v64 = np.asarray(mesh.vertices, np.float64)
+    # float32 positions far from the origin lose their detail (a scan georeferenced at
+    # 4.5e6 m resolves to 0.5 m): there the positions are relative to the bounding-box
+    # centre and the node carries the centre, which glTF's JSON holds in double precision
+    offset = np.zeros(3)
+    if len(v64):
+        lo, hi = v64.min(0), v64.max(0)
+        centre = (lo + hi) / 2
+        if np.abs(centre).max() > 1e3 * max(float(np.abs(hi - lo).max()), 1e-30):
+            offset = centre
+    v = np.ascontiguousarray(v64 - offset, np.float32)
     f = np.ascontiguousarray(mesh.faces, np.uint32)
     uv = np.ascontiguousarray(mesh.uv, np.float32)  # glTF and MeshData share the top-left origin
     n = np.asarray(mesh.normals, np.float32)
@@ -150,7 +160,9 @@ def glb_bytes(mesh: MeshData, maps: Mapping[str, np.ndarray], *, name: str = "mi
         "asset": {"version": "2.0", "generator": "mitexture"},
         "scene": 0,
         "scenes": [{"nodes": [0]}],
-        "nodes": [{"mesh": 0, "name": name}],
+        "nodes": [
+            {"mesh": 0, "name": name} | ({"translation": offset.tolist()} if offset.any() else {})
+        ],
         "meshes": [
             {
                 "name": name,

@@ -36,14 +36,15 @@ def obj_text(mesh: MeshData, mtl_name: str, material: str = "mitexture") -> str:
     vt[:, 1] = 1.0 - vt[:, 1]
     n = np.asarray(mesh.normals, np.float64)
     f = np.asarray(mesh.faces, np.int64) + 1  # OBJ indices start at 1
-    # %.9g round-trips float32 exactly.
+    # positions in %.17g: the input's own float64 coordinates, exactly (a georeferenced
+    # mesh keeps its detail); %.9g round-trips the float32 uvs and normals
     faces = _rows("f %d/%d/%d %d/%d/%d %d/%d/%d", np.repeat(f, 3, axis=1))
     return "".join(
         [
             "# mitexture export; vt origin bottom-left (OBJ rule)\n",
             f"mtllib {mtl_name}\n",
             "o mitexture\n",
-            _rows("v %.9g %.9g %.9g", v),
+            _rows("v %.17g %.17g %.17g", v),
             _rows("vt %.9g %.9g", vt),
             _rows("vn %.9g %.9g %.9g", n),
             f"usemtl {material}\n",

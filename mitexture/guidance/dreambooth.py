@@ -14,7 +14,6 @@ transfer with the same photos loads it instead of training again.
 
 from __future__ import annotations
 
-import contextlib
 import copy
 import hashlib
 import json
@@ -122,25 +121,14 @@ def augment(photos: list, size: int, cfg: PersonalizeConfig, gen, batch: int):
     return torch.stack(out) * 2.0 - 1.0
 
 
-@contextlib.contextmanager
 def cache_lock(path: Path):
     """Hold an exclusive lock on the cache entry ``path`` (a ``.lock`` file beside it) while
     it is looked up and, on a miss, trained and saved. Runs of a sweep that share photos then
-    train the model once: the second waits, then finds it cached. A no-op where ``fcntl``
-    does not exist (Windows)."""
-    try:
-        import fcntl
-    except ImportError:  # pragma: no cover - not on POSIX
-        yield
-        return
+    train the model once: the second waits, then finds it cached."""
+    from ..files import lock
+
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with open(path.parent / f"{path.name}.lock", "w") as fh:
-        fcntl.flock(fh, fcntl.LOCK_EX)
-        try:
-            yield
-        finally:
-            fcntl.flock(fh, fcntl.LOCK_UN)
+    return lock(path.parent / f"{path.name}.lock")
 
 
 def personalize(

@@ -174,13 +174,17 @@ def run_fit(
     mesh_path: str | Path,
     envmap_path: str | Path,
     out: str | Path,
-    cfg: FitConfig,
+    cfg: FitConfig | None = None,
     *,
     resume: bool = False,
     overwrite: bool = False,
     progress: bool = True,
 ) -> dict:
-    """The whole ``mitexture fit`` command: load inputs, optimise, write the result folder."""
+    """The whole ``mitexture fit`` command: load inputs, optimise, write the result folder.
+
+    ``cfg`` None: the defaults, or with ``resume`` the run's own configuration (a resumed run
+    may change only ``optim.steps``; see :class:`~mitexture.pipeline.run_folder.RunFolder`).
+    """
     from ..assets.envmap import load_envmap
     from ..assets.mesh import load_mesh
     from ..assets.views import load_views
@@ -188,31 +192,30 @@ def run_fit(
     from ..render.camera import Camera
     from ..tensors import to_numpy
     from ..texture import make_texture
-    from .run_folder import RunFolder
+    from .run_folder import RunFolder, check_in_view, digest
 
     t_start = time.perf_counter()
     run = RunFolder(out, "fit")
-    run.check(resume=resume, overwrite=overwrite)
-    if resume:  # a resumed run continues with its own configuration
-        cfg = run.saved_config(FitConfig) or cfg
+    run.check(resume=resume, overwrite=overwrite, inputs=[views_dir, mesh_path, envmap_path])
+    if cfg is None:
+        cfg = (run.saved_config(FitConfig) if resume else None) or FitConfig()
     # every input is read and checked before anything is written
     views = load_views(views_dir)
     mesh = load_mesh(mesh_path)
     envmap = load_envmap(envmap_path)
-    state = run.load_state() if resume else None
+    digests = {
+        "views": digest(views.images, views.to_world, views.fov_x_deg),
+        "mesh": mesh.key,
+        "envmap": digest(envmap),
+    }
+    paths = {k: str(Path(p).resolve()) for k, p in
+             (("views", views_dir), ("mesh", mesh_path), ("envmap", envmap_path))}  # fmt: skip
     t_load = time.perf_counter() - t_start
 
     with run.writing(overwrite=overwrite and not resume):
-        run.record_inputs(
-            cfg,
-            mesh,
-            {
-                "views": str(Path(views_dir).resolve()),
-                "mesh": str(Path(mesh_path).resolve()),
-                "envmap": str(Path(envmap_path).resolve()),
-            },
-        )
+        state = run.start(cfg, mesh, paths, digests, resume=resume)
         renderer = make_renderer(mesh, envmap, cfg.render, cfg.envmap, texture_res=cfg.texture.res)
+        check_in_view(renderer, mesh)
         targets = resample_targets(premultiplied_targets(views.images), cfg.render.res)
         h, w = targets.shape[1:3]
         cameras = [Camera(m, views.fov_x_deg, w, h) for m in views.to_world]

@@ -4,8 +4,24 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
+
 from ..errors import MitextureError
 from .result import load_result
+
+
+def envmap_names(paths: list[Path]) -> list[str]:
+    """One folder name per envmap: its file stem, made unique when two share one
+    (``a/ok.exr`` and ``b/ok.exr`` -> ``a_ok``, ``b_ok``; then a counter)."""
+    stems = [p.stem for p in paths]
+    names = []
+    for p, stem in zip(paths, stems, strict=True):
+        name = stem if stems.count(stem) == 1 else f"{p.resolve().parent.name}_{stem}"
+        base, k = name, 2
+        while name in names:
+            name, k = f"{base}_{k}", k + 1
+        names.append(name)
+    return names
 
 
 def relight(
@@ -31,7 +47,13 @@ def relight(
 
     if not envmaps:
         raise MitextureError("relight needs at least one --envmap")
+    for name, value in (("--scale", scale), ("--rotation", rotation_deg)):
+        if not np.isfinite(value):
+            raise MitextureError(f"{name} must be a finite number, not {value}")
+    if scale <= 0:
+        raise MitextureError(f"--scale must be > 0, not {scale}")
     envs = [(Path(e), load_envmap(e)) for e in envmaps]  # all checked before rendering
+    names = envmap_names([p for p, _ in envs])
     loaded = load_result(result)
     mesh, maps = loaded.mesh, loaded.maps()
     out = Path(out) if out else Path(result) / "relight"
@@ -57,12 +79,12 @@ def relight(
         dynamic_ncols=True,
         disable=not progress,
     )
-    for path, env in envs:
+    for (_, env), folder in zip(envs, names, strict=True):
         r.set_envmap(env, scale=scale, rotation_deg=rotation_deg)
         row = []
         for name, cam in views.items():
             img = r.render_image(maps, cam, spp=spp, seed=3)
-            save_render_png(out / path.stem / f"{name}.png", img)
+            save_render_png(out / folder / f"{name}.png", img)
             row.append(to_display(img))
             bar.update()
         rows.append(row)
@@ -95,15 +117,21 @@ def relight(
 
 
 def export_result(result: str | Path, *, fmt: str = "all", texture_res: int | None = None) -> list:
-    """Regenerate a result's exports (and textures) from its checkpoint."""
+    """Regenerate a result's exports (and textures) from its checkpoint. At another
+    ``texture_res`` than the run's they go to ``RESULT/exports/texture_<T>/``, beside the
+    result's own files (which ``evaluate``, ``relight`` and the previews read), never over
+    them."""
     from ..export import export_all
     from ..texture.dilate import chart_mask
 
     res = load_result(result)
     maps = res.maps_from_checkpoint(texture_res)
     formats = ("glb", "obj", "mitsuba") if fmt == "all" else (fmt,)
+    folder = res.path
+    if texture_res is not None and int(texture_res) != res.config.texture.res:
+        folder = res.path / "exports" / f"texture_{int(texture_res)}"
     return export_all(
-        res.path,
+        folder,
         res.mesh,
         maps,
         envmap_path=str(res.envmap_path),

@@ -145,6 +145,42 @@ class PhaseTimings:
         self.steps = int(state.get("steps", 0))
 
 
+class _StopFlag:
+    """Truthy once a stop was asked for (SIGINT or SIGTERM)."""
+
+    def __init__(self):
+        self.signal = None
+
+    def __bool__(self) -> bool:
+        return self.signal is not None
+
+
+@contextlib.contextmanager
+def _stop_requests():
+    """While the block runs, Ctrl-C and SIGTERM ask the loop to stop at the end of the step
+    (which it then checkpoints) instead of tearing the step apart; a second one stops at
+    once. Outside the main thread (where signals cannot be caught) nothing changes."""
+    import signal
+    import threading
+
+    flag = _StopFlag()
+    if threading.current_thread() is not threading.main_thread():
+        yield flag
+        return
+
+    def ask(signum, frame):
+        if flag.signal is not None:
+            raise KeyboardInterrupt
+        flag.signal = signum
+
+    old = {s: signal.signal(s, ask) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield flag
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+
+
 def _finite(value) -> bool:
     try:
         return math.isfinite(float(value))
@@ -244,7 +280,8 @@ class Trainer:
         """Step ``objective`` from the current step to ``optim.steps`` with a progress bar,
         calling ``on_checkpoint`` when one is due. A checkpoint is never taken of
         non-finite parameters, nor do they become a result: the run stops instead, keeping
-        the last good checkpoint."""
+        the last good checkpoint. Ctrl-C or SIGTERM stop the run after the step in flight,
+        checkpointed (then KeyboardInterrupt)."""
         from tqdm import tqdm
 
         bar = tqdm(
@@ -257,23 +294,31 @@ class Trainer:
         )
         postfix = getattr(objective, "postfix", None)
         try:
-            while self.step < self.cfg.steps:
-                record = self.run_step(objective)
-                bar.update(1)
-                if postfix is not None:
-                    bar.set_postfix(postfix(record), refresh=False)
-                if self.checkpoint_due():
-                    # a NaN texel no view saw leaves the loss finite: caught here, before
-                    # it reaches a checkpoint or the result
-                    if not self.parameters_finite():
-                        raise MitextureError(
-                            f"{self.name} diverged: the texture holds non-finite values after "
-                            f"step {self.step - 1}"
-                        )
-                    if on_checkpoint is not None:
-                        on_checkpoint()
+            with _stop_requests() as stop:
+                self._loop(objective, on_checkpoint, bar, postfix, stop)
         finally:
             bar.close()
+
+    def _loop(self, objective, on_checkpoint, bar, postfix, stop) -> None:
+        while self.step < self.cfg.steps:
+            if stop:  # Ctrl-C or SIGTERM during the last step: keep it, then stop
+                if on_checkpoint is not None and self.parameters_finite():
+                    on_checkpoint()
+                raise KeyboardInterrupt
+            record = self.run_step(objective)
+            bar.update(1)
+            if postfix is not None:
+                bar.set_postfix(postfix(record), refresh=False)
+            if self.checkpoint_due():
+                # a NaN texel no view saw leaves the loss finite: caught here, before it
+                # reaches a checkpoint or the result
+                if not self.parameters_finite():
+                    raise MitextureError(
+                        f"{self.name} diverged: the texture holds non-finite values after "
+                        f"step {self.step - 1}"
+                    )
+                if on_checkpoint is not None:
+                    on_checkpoint()
 
     def final_texture(self):
         """The texture that becomes the result (the averaged parameters with optim.ema)."""

@@ -310,7 +310,7 @@ def run_transfer(
     mesh_path: str | Path,
     envmap_path: str | Path | None,
     out: str | Path,
-    cfg: TransferConfig,
+    cfg: TransferConfig | None = None,
     *,
     masks_dir: str | Path | None = None,
     resume: bool = False,
@@ -318,19 +318,26 @@ def run_transfer(
     progress: bool = True,
     models=None,
 ) -> dict:
-    """The whole ``mitexture transfer`` command; returns the metrics written to metrics.json."""
+    """The whole ``mitexture transfer`` command; returns the metrics written to metrics.json.
+
+    ``cfg`` None: the defaults, or with ``resume`` the run's own configuration (a resumed run
+    may change only ``optim.steps``; see :class:`~mitexture.pipeline.run_folder.RunFolder`).
+    """
     from ..assets.envmap import load_envmap, save_envmap_exr, studio_envmap
     from ..assets.mesh import load_mesh
     from ..assets.photos import load_photos
+    from ..config import load_transfer_config
     from ..render import init as render_init
     from ..render.bridge import make_renderer
-    from .run_folder import RunFolder
+    from .run_folder import RunFolder, check_in_view, digest
 
     t_start = time.perf_counter()
     run = RunFolder(out, "transfer")
-    run.check(resume=resume, overwrite=overwrite)
-    if resume:  # a resumed run continues with its own configuration
-        cfg = run.saved_config(TransferConfig) or cfg
+    run.check(
+        resume=resume, overwrite=overwrite, inputs=[images_dir, masks_dir, mesh_path, envmap_path]
+    )
+    if cfg is None:
+        cfg = (run.saved_config(TransferConfig) if resume else None) or load_transfer_config()
     # the variant and the thread cap now, not when the renderer is built: the prior's
     # training comes first and must keep to render.threads too (a sweep's runs share cores)
     render_init(cfg.render.variant, cfg.render.threads)
@@ -340,23 +347,23 @@ def run_transfer(
     envmap = load_envmap(envmap_path) if envmap_path else studio_envmap()
     if models is None and cfg.model.resolved_backend == "diffusers":
         models = load_models(cfg)
-    state = run.load_state() if resume else None
+    digests = {"images": photos.digest(), "mesh": mesh.key, "envmap": digest(envmap)}
     t_load = time.perf_counter() - t_start
 
     with run.writing(overwrite=overwrite and not resume):
         if envmap_path is None:
             envmap_path = run.ckpt / "envmap.exr"
-            save_envmap_exr(envmap_path, envmap)
-        run.record_inputs(
-            cfg,
-            mesh,
-            {
-                "images": str(Path(images_dir).resolve()),
-                "masks": str(Path(masks_dir).resolve()) if masks_dir else None,
-                "mesh": str(Path(mesh_path).resolve()),
-                "envmap": str(Path(envmap_path).resolve()),
-            },
-        )
+            if not envmap_path.is_file():
+                save_envmap_exr(envmap_path, envmap)
+        paths = {
+            "images": str(Path(images_dir).resolve()),
+            "masks": str(Path(masks_dir).resolve()) if masks_dir else None,
+            "mesh": str(Path(mesh_path).resolve()),
+            "envmap": str(Path(envmap_path).resolve()),
+        }
+        state = run.start(cfg, mesh, paths, digests, resume=resume)
+        renderer = make_renderer(mesh, envmap, cfg.render, cfg.envmap, texture_res=cfg.texture.res)
+        check_in_view(renderer, mesh)
         # the masks as used, for the user to check (automatic ones above all)
         from ..assets.masks import write_mask_report
 
@@ -364,7 +371,6 @@ def run_transfer(
         t0 = time.perf_counter()
         psi, models = personalize_stage(cfg, photos, models, progress=progress)
         t_personalize = time.perf_counter() - t0
-        renderer = make_renderer(mesh, envmap, cfg.render, cfg.envmap, texture_res=cfg.texture.res)
         prompt = cfg.guidance.prompt or psi.prompt
         dist = Distiller(cfg, renderer, mesh, models, psi.unet, prompt)
         photo_srgb = mean_photo_colour(photos)

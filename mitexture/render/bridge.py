@@ -14,7 +14,16 @@ from ..assets import MeshData
 from ..errors import MitextureError
 from . import init
 from .camera import Camera
-from .scene import BSDF_PARAM, CHANNELS, MAPS, build_scene, pad_envmap, rotation_y
+from .scene import (
+    BSDF_PARAM,
+    CHANNELS,
+    MAPS,
+    build_scene,
+    pad_envmap,
+    rotation_y,
+    to_scene,
+    unit_frame,
+)
 
 
 class Renderer:
@@ -42,6 +51,8 @@ class Renderer:
         self.mesh = mesh
         th, tw = (texture_res, texture_res) if isinstance(texture_res, int) else texture_res
         init_maps = {k: np.full((th, tw, CHANNELS[k]), 0.5, np.float32) for k in MAPS}
+        # the scene lives in the mesh's unit frame; cameras are mapped into it
+        self.frame = unit_frame(mesh)
         self.scene = build_scene(
             mi,
             mesh,
@@ -51,6 +62,7 @@ class Renderer:
             envmap_rotation_deg=envmap_rotation_deg,
             max_depth=max_depth,
             rfilter=rfilter,
+            frame=self.frame,
         )
         self.params = mi.traverse(self.scene)
         self._keys = {}
@@ -92,7 +104,7 @@ class Renderer:
         mi, p = self.mi, self.params
         if self._camera is camera:
             return
-        p["sensor.to_world"] = mi.AffineTransform4f(np.asarray(camera.to_world, np.float64))
+        p["sensor.to_world"] = mi.AffineTransform4f(to_scene(camera.to_world, self.frame))
         p["sensor.x_fov"] = float(camera.fov_x_deg)
         if self._camera is None or (self._camera.width, self._camera.height) != (
             camera.width,
@@ -176,7 +188,9 @@ class Renderer:
         a = np.array(img, dtype=np.float32)
         mask = np.clip(a[..., 3], 0.0, 1.0)
         safe = np.maximum(mask, 1e-6)[..., None]
-        depth = np.where(mask > 1e-6, a[..., 4] / safe[..., 0], 0.0).astype(np.float32)
+        depth = np.where(mask > 1e-6, a[..., 4] / safe[..., 0] / self.frame[1], 0.0).astype(
+            np.float32
+        )
         n = a[..., 5:8]
         n = n / np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-8)
         rot = np.asarray(camera.to_world, np.float64)[:3, :3]  # columns: left, up, forward

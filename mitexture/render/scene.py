@@ -26,8 +26,28 @@ def rotation_y(deg: float) -> np.ndarray:
     return m
 
 
-def mitsuba_mesh(mi, mesh: MeshData, bsdf, name: str = "mesh"):
-    """An in-memory ``mi.Mesh`` (no v flip: MeshData.uv already follows Mitsuba's rule)."""
+def unit_frame(mesh: MeshData) -> tuple[np.ndarray, float]:
+    """(center, scale) of the frame the scene is built in: x_scene = (x - center) * scale puts
+    the mesh in the unit sphere. Computed in float64 before anything is cast to Mitsuba's
+    float32, so a mesh 1e-5 across (closer than the camera's near clip) or 1e7 from the
+    origin (past its far clip, and rounded to metres in float32) renders as the same mesh
+    at the origin does; a uniform scale and a shift change no image."""
+    from ..assets.mesh import normalization
+
+    return normalization(mesh)
+
+
+def to_scene(matrix: np.ndarray, frame: tuple[np.ndarray, float]) -> np.ndarray:
+    """A rigid camera-to-world matrix of the mesh's own coordinates, in the scene's frame."""
+    center, scale = frame
+    m = np.array(matrix, np.float64)
+    m[:3, 3] = (m[:3, 3] - center) * scale
+    return m
+
+
+def mitsuba_mesh(mi, mesh: MeshData, bsdf, name: str = "mesh", frame=None):
+    """An in-memory ``mi.Mesh`` (no v flip: MeshData.uv already follows Mitsuba's rule), in
+    ``frame`` (:func:`unit_frame`; None: the mesh's own coordinates)."""
     import drjit as dr
 
     props = mi.Properties()
@@ -42,7 +62,10 @@ def mitsuba_mesh(mi, mesh: MeshData, bsdf, name: str = "mesh"):
     )
     p = mi.traverse(m)
     c = np.ascontiguousarray
-    p["vertex_positions"] = dr.ravel(mi.Point3f(c(mesh.vertices.T, dtype=np.float32)))
+    v = np.asarray(mesh.vertices, np.float64)
+    if frame is not None:
+        v = (v - frame[0]) * frame[1]
+    p["vertex_positions"] = dr.ravel(mi.Point3f(c(v.T, dtype=np.float32)))
     p["faces"] = dr.ravel(mi.Vector3u(c(mesh.faces.T, dtype=np.uint32)))
     p["vertex_normals"] = dr.ravel(mi.Normal3f(c(mesh.normals.T, dtype=np.float32)))
     p["vertex_texcoords"] = dr.ravel(mi.Point2f(c(mesh.uv.T, dtype=np.float32)))
@@ -78,8 +101,10 @@ def build_scene(
     height: int = 256,
     fov_x_deg: float = 40.0,
     rfilter: str = "box",
+    frame=None,
 ):
-    """The Mitsuba scene of a textured mesh lit by an envmap (emitters hidden from the camera).
+    """The Mitsuba scene of a textured mesh lit by an envmap (emitters hidden from the camera),
+    the mesh in ``frame`` (:func:`unit_frame`; None: its own coordinates).
 
     ``max_depth`` 2 = direct lighting only, 3 = one indirect bounce (``prb`` integrator).
     The surface is a two-sided principled BSDF over the bitmaps ``maps``, or ``bsdf`` when
@@ -124,7 +149,7 @@ def build_scene(
                 "scale": float(envmap_scale),
                 "to_world": mi.ScalarTransform4f(rotation_y(envmap_rotation_deg).tolist()),
             },
-            "mesh": mitsuba_mesh(mi, mesh, bsdf),
+            "mesh": mitsuba_mesh(mi, mesh, bsdf, frame=frame),
             "sensor": sensor,
         }
     )

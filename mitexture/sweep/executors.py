@@ -26,6 +26,35 @@ def default_workers(runs: list[RunSpec]) -> int:
     return max(1, available_cpus() // cpus)
 
 
+def die_with_parent() -> None:
+    """In a worker process: have the kernel send it SIGTERM when the sweep that started it
+    dies, even by SIGKILL (Linux; elsewhere the sweep's own clean-up is all there is)."""
+    import ctypes
+    import signal
+
+    try:
+        libc = ctypes.CDLL(None)
+        libc.prctl(1, int(signal.SIGTERM))  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):  # pragma: no cover - not Linux
+        pass
+
+
+def stop_workers(procs, grace_s: float = 20.0) -> None:
+    """SIGTERM every live worker (a run checkpoints the step in flight, then exits), then
+    SIGKILL what is still alive after ``grace_s``."""
+    import time
+
+    for p in procs:
+        if p.is_alive():
+            p.terminate()
+    deadline = time.monotonic() + grace_s
+    for p in procs:
+        p.join(max(0.0, deadline - time.monotonic()))
+        if p.is_alive():
+            p.kill()
+            p.join()
+
+
 def _crashed(spec: RunSpec, sweep_dir: str, why: str) -> dict:
     """The record of a run whose worker died without reporting (killed, out of memory,
     crashed in native code); written so that results.csv and --resume see it."""
@@ -63,7 +92,9 @@ class LocalExecutor:
         from concurrent.futures.process import BrokenProcessPool
 
         kw = {"max_tasks_per_child": 1} if sys.version_info >= (3, 11) else {}
-        pool = ProcessPoolExecutor(self.workers, mp_context=mp.get_context("spawn"), **kw)
+        pool = ProcessPoolExecutor(
+            self.workers, mp_context=mp.get_context("spawn"), initializer=die_with_parent, **kw
+        )
         try:
             futures = {pool.submit(execute_run, r.as_dict(), sweep_dir): r for r in runs}
             for fut in as_completed(futures):
@@ -74,6 +105,11 @@ class LocalExecutor:
                     yield _crashed(spec, sweep_dir, str(exc) or "the process pool broke")
                 except Exception as exc:
                     yield _crashed(spec, sweep_dir, f"{type(exc).__name__}: {exc}")
+        except BaseException:
+            # Ctrl-C / SIGTERM / an error here: the runs stop with the sweep (SIGTERM lets
+            # each checkpoint its step first), so no orphan keeps writing its folder
+            stop_workers(list(getattr(pool, "_processes", {}).values()))
+            raise
         finally:
             pool.shutdown(wait=True, cancel_futures=True)
 
@@ -145,6 +181,13 @@ class RayExecutor:
                         yield ray.get(ref)
                     except Exception as exc:  # the worker died (RayTaskError, WorkerCrashed)
                         yield _crashed(spec, sweep_dir, one_line(exc))
+        except BaseException:
+            for ref in pending:  # the runs stop with the sweep, on a remote cluster too
+                try:
+                    ray.cancel(ref, force=True)
+                except Exception:  # noqa: S110 - already finished or gone: nothing to stop
+                    pass
+            raise
         finally:
             if self._started:
                 ray.shutdown()

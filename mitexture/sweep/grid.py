@@ -138,6 +138,16 @@ def _named(value, key: str, base: Path, *, allow_special=()) -> dict[str, str | 
     return out
 
 
+def _open_envmap(path, what: str) -> None:
+    """Read the envmap now (corrupt, NaN, negative): every run would fail on it later."""
+    from ..assets.envmap import load_envmap
+
+    try:
+        load_envmap(path)
+    except MitextureError as exc:
+        raise MitextureError(f"{what}: {exc}") from None
+
+
 def _positive_int(value, key: str) -> int:
     if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
         raise MitextureError(f"grid key '{key}' must be a positive integer, not {value!r}")
@@ -173,9 +183,13 @@ def load_grid(path: str | Path) -> Grid:
     photos = _named(data.get("photos"), "photos", base)
     if not photos:
         raise MitextureError(f"grid {path} names no photo sets (photos:)")
+    from ..assets.photos import image_files
+
     for name, p in photos.items():
         if p is None or not Path(p).is_dir():
             raise MitextureError(f"grid photos '{name}': folder not found: {p}")
+        if not image_files(Path(p)):
+            raise MitextureError(f"grid photos '{name}': no images in {p}")
     masks = _named(data.get("masks") or {}, "masks", base)
     for name, p in masks.items():
         if name not in photos:
@@ -198,6 +212,8 @@ def load_grid(path: str | Path) -> Grid:
             raise MitextureError(f"grid envmaps '{name}': give a file or '{STUDIO}'")
         if p != STUDIO and (not Path(p).is_file() or Path(p).suffix.lower() not in _ENV_SUFFIXES):
             raise MitextureError(f"grid envmaps '{name}': no .hdr/.exr file at {p}")
+        if p != STUDIO:
+            _open_envmap(p, f"grid envmaps '{name}'")
 
     here = path.parent.resolve()  # presets and out: relative to the grid file, not root
     base_preset = data.get("base")
@@ -246,6 +262,7 @@ def load_grid(path: str | Path) -> Grid:
     for name, p in eval_env.items():
         if p is None or not Path(p).is_file() or Path(p).suffix.lower() not in _ENV_SUFFIXES:
             raise MitextureError(f"grid evaluate.envmaps '{name}': no .hdr/.exr file at {p}")
+        _open_envmap(p, f"grid evaluate.envmaps '{name}'")
 
     res = data.get("resources") or {}
     if not isinstance(res, dict):
