@@ -296,7 +296,7 @@ def test_hashgrid_export_rebakes_the_field_at_any_resolution(sample, tmp_path, c
     coarse = read_textures(out / "textures")
     code, err = run_cli(["export", out, "--texture-res", "128"], capsys)
     assert code == 0, err
-    fine = read_textures(out / "textures")["albedo"]
+    fine = read_textures(out / "exports" / "texture_128" / "textures")["albedo"]
     assert fine.shape == (128, 128, 3)
     t = torch.from_numpy(fine).permute(2, 0, 1)[None]
     boxed = F.interpolate(t, size=(32, 32), mode="area")[0].permute(1, 2, 0).numpy()

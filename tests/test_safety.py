@@ -447,3 +447,40 @@ def test_a_crash_inside_xatlas_is_a_one_line_error(tmp_path):
     v = np.asarray(tm.vertices, np.float32) * 100
     with pytest.raises(MitextureError, match="xatlas failed"):
         M.generate_uv_atlas(v, np.asarray(tm.faces, np.uint32), cache_dir=tmp_path)
+
+
+def test_an_inverted_mask_is_named_in_one_line(tmp_path, capsys):
+    from conftest import write_photos
+
+    from mitexture.assets.images import load_image, save_png
+    from mitexture.demo import procedural_mesh, save_obj
+
+    photos = write_photos(tmp_path / "photos", size=(72, 80))
+    masks = tmp_path / "masks"
+    for f in sorted(photos.iterdir()):
+        a = 1.0 - load_image(f)[..., 3]  # the background marked white
+        save_png(masks / f.name, np.dstack([a, a, a]).astype(np.float32), srgb=False)
+    mesh = save_obj(tmp_path / "vase.obj", procedural_mesh())
+    argv = [
+        "transfer",
+        "--images",
+        photos,
+        "--masks",
+        masks,
+        "--mesh",
+        mesh,
+        "--out",
+        tmp_path / "r",
+    ]
+    code, err = run(argv, capsys)
+    assert code == 2 and len(err.splitlines()) == 1 and "00.png looks inverted" in err, err
+    assert not (tmp_path / "r").exists()
+
+
+def test_a_result_without_its_envmap_copy_says_so(sample, tmp_path, capsys):
+    """No quiet fall-back to the path the run once read its envmap from."""
+    out = tmp_path / "r"
+    assert run(fit_argv(sample, out, "--steps", "1"), capsys)[0] == 0
+    (out / "envmap.exr").unlink()
+    code, err = run(["export", out], capsys)
+    assert code == 2 and "no envmap" in err, err

@@ -60,6 +60,7 @@ __all__ = [
     "auto_mask",
     "mask_problems",
     "mask_sheet",
+    "looks_inverted",
     "rembg_mask",
     "write_mask_report",
 ]
@@ -108,6 +109,17 @@ fewest (ties: the earlier seeding)."""
 # --------------------------------------------------------------------------------------------
 # Checks
 # --------------------------------------------------------------------------------------------
+
+
+def looks_inverted(mask: np.ndarray) -> bool:
+    """A mask whose foreground runs round nearly all of the image border and covers most of
+    it: the background was marked white (a photo of an object never has it everywhere at
+    its edges)."""
+    fg = np.asarray(mask) > 0.5
+    if fg.ndim != 2 or fg.size == 0:
+        return False
+    border = np.concatenate([fg[0], fg[-1], fg[1:-1, 0], fg[1:-1, -1]])
+    return float(border.mean()) > 0.97 and float(fg.mean()) > 0.5
 
 
 def mask_problems(mask: np.ndarray) -> list[str]:

@@ -102,6 +102,15 @@ def load_photos(folder, masks_dir=None, *, require_mask: bool = True, auto: bool
                 )
             alpha = np.clip(mask, 0.0, 1.0)
             source = "file"
+            if masking.looks_inverted(alpha):
+                raise MitextureError(
+                    f"mask {cands[0]} looks inverted: white must be the object, and here it "
+                    "is the photo's whole border; invert the mask"
+                )
+            for problem in masking.mask_problems(alpha):
+                msg = f"{p.name}: mask {cands[0].name}: {problem}"
+                warns.append(msg)
+                log.warning("mitexture: warning: %s", msg)
         elif has_alpha:
             source = "alpha"
         elif auto:
