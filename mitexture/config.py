@@ -51,6 +51,24 @@ class RenderConfig:
 
 
 @dataclass
+class TransferRenderConfig(RenderConfig):
+    """How transfer renders: the differentiable render the gradient flows through, and the
+    image the denoisers see."""
+
+    forward_spp: int = 0
+    """Samples per pixel of the image the denoisers see (0 = spp). Above spp, the step
+    renders that image without gradients and swaps it in for the value of the spp render,
+    whose gradient is kept (an unbiased estimate): the prior sees little Monte Carlo noise,
+    which it would read as texture, and only the cheap spp render pays for the backward
+    pass (measured in benchmarks/README.md, render_noise.py)."""
+
+    def validate(self) -> None:
+        super().validate()
+        if self.forward_spp < 0:
+            raise MitextureError("render.forward_spp must be >= 0 (0 = render.spp)")
+
+
+@dataclass
 class TextureConfig:
     """The optimised texture maps (albedo, roughness, metallic)."""
 
@@ -211,6 +229,10 @@ class FitConfig:
 
 
 # --------------------------------------------------------------------------- transfer (PGSD)
+FORWARD_SPP = 32
+"""transfer's default ``render.forward_spp`` (Stable Diffusion): at 512 px the image the
+prior sees then carries Monte Carlo noise of about 0.13 of the texture contrast, against
+0.56 at the 2 spp of the gradient's render (benchmarks/README.md, render_noise.py)."""
 DEFAULT_MODEL = "stable-diffusion-v1-5/stable-diffusion-v1-5"
 DEFAULT_CONTROLNET = "lllyasviel/control_v11p_sd15_normalbae"
 DEPTH_CONTROLNET = "lllyasviel/control_v11f1p_sd15_depth"
@@ -333,9 +355,13 @@ class PersonalizeConfig:
     """Random crops of the shorter-edge-resized photo: side = crop_scale * resolution
     resized back to resolution (1 = plain random crops as in DreamBooth)."""
     adam_beta1: float = 0.9
+    """AdamW beta1."""
     adam_beta2: float = 0.999
+    """AdamW beta2."""
     weight_decay: float = 1e-2
+    """AdamW weight decay."""
     adam_eps: float = 1e-8
+    """AdamW epsilon."""
     max_grad_norm: float = 1.0
     """Gradient-norm clip (diffusers' example default)."""
     cache_dir: str = ""
@@ -366,8 +392,10 @@ class GuidanceConfig:
     """0: the whole render goes to the denoiser (resized to its resolution, as SD); N > 0:
     N random crops of the denoiser's size lying on the object (the tiny backend)."""
     camera_encoder: Literal["train", "frozen", "none"] = "train"
-    """The camera encoder rho added to eps_phi's time embedding: train (lr camera_lr),
-    frozen (stays at its zero output) or none."""
+    """The camera encoder rho added to eps_phi's time embedding: train (its output layer
+    starts at zero, so eps_phi starts as its UNet; lr camera_lr), frozen (randomly
+    initialised as torch's linear layers are, as threestudio's camera embedding, and never
+    trained: the paper's "w/o rho updated") or none."""
     camera_lr: float = 1e-4
     """Adam learning rate of rho (and of the LoRA when lora is on)."""
     camera_hidden: int = 0
@@ -379,9 +407,12 @@ class GuidanceConfig:
     phi_updates: int = 1
     """Denoising-loss updates of rho (and LoRA) per step."""
     cfg: float = 1.0
-    """Classifier-free guidance scale (1 = one conditional pass per model)."""
-    cfg_phi: float = 0.0
-    """Guidance scale of eps_phi in VSD (0 = the same as cfg)."""
+    """Classifier-free guidance scale of the personalised score eps_psi (1 = one conditional
+    pass; otherwise a conditional and an unconditional pass, eps_u + cfg (eps_c - eps_u))."""
+    cfg_phi: float = 1.0
+    """Guidance scale of eps_phi in VSD, independent of cfg (1 = one conditional pass, as in
+    ProlificDreamer's VSD). Otherwise its unconditional pass sees neither the prompt nor the
+    camera (no rho offset)."""
     prompt: str = ""
     """Prompt for distillation ("" = the personalisation prompt)."""
     negative_prompt: str = ""
@@ -391,26 +422,31 @@ class GuidanceConfig:
     t_min: float = 0.02
     """Lowest diffusion time (fraction of the schedule)."""
     t_max: float = 0.98
-    """Highest diffusion time at the start."""
+    """Highest diffusion time at the start (t ~ U[t_min, t_max], threestudio's range; the
+    paper gives none)."""
     t_max_final: float = 0.0
-    """Highest diffusion time at the end (0 = no annealing); linear in between."""
+    """Highest diffusion time at the last distillation step (0 = no annealing), reached
+    linearly from t_max over optim.steps. Annealing t_max is the usual companion of VSD
+    (ProlificDreamer lowers it from 0.98 to 0.5 after its first stage); the paper does not
+    say, so it is off. rho is always trained over [t_min, t_max]."""
     weighting: Literal["1-alpha_bar", "sqrt-alpha_bar-1-alpha_bar", "uniform"] = "1-alpha_bar"
-    """w(t): 1-alpha_bar (the paper's), sqrt-alpha_bar-1-alpha_bar or uniform."""
+    """w(t): 1-alpha_bar (DreamFusion's and threestudio's choice; the paper gives no w(t)),
+    sqrt-alpha_bar-1-alpha_bar or uniform."""
     grad_clip: float = 0.0
     """Clip the latent gradient's magnitude element-wise (0 = off)."""
     encode_res: int = 0
     """Resolution the render is resized to before the VAE (0 = the model's native size)."""
 
     def validate(self) -> None:
-        _positive(self, "camera_lr", "lora_rank", "phi_updates", "cfg")
+        _positive(self, "camera_lr", "lora_rank", "phi_updates", "cfg", "cfg_phi")
         if self.phi_lr <= 0 or self.patches < 0:
             raise MitextureError("guidance.phi_lr must be > 0 and guidance.patches >= 0")
         if not 0.0 < self.t_min < self.t_max <= 1.0:
             raise MitextureError("guidance.t_min/t_max must satisfy 0 < t_min < t_max <= 1")
         if self.t_max_final and not self.t_min < self.t_max_final <= 1.0:
             raise MitextureError("guidance.t_max_final must be in (t_min, 1] (or 0 = off)")
-        if self.cfg_phi < 0 or self.grad_clip < 0 or self.encode_res < 0:
-            raise MitextureError("guidance.cfg_phi, grad_clip and encode_res must be >= 0")
+        if self.grad_clip < 0 or self.encode_res < 0:
+            raise MitextureError("guidance.grad_clip and encode_res must be >= 0")
         if self.camera_hidden < 0:
             raise MitextureError("guidance.camera_hidden must be >= 0")
 
@@ -475,7 +511,9 @@ class TransferConfig:
 
     seed: int = 0
     """Random seed (cameras, diffusion times, noise, Monte Carlo samples)."""
-    render: RenderConfig = field(default_factory=lambda: RenderConfig(res=512, spp=2))
+    render: TransferRenderConfig = field(
+        default_factory=lambda: TransferRenderConfig(res=512, spp=2, forward_spp=FORWARD_SPP)
+    )
     texture: TextureConfig = field(default_factory=TextureConfig)
     hashgrid: HashGridConfig = field(default_factory=HashGridConfig)
     envmap: EnvmapConfig = field(default_factory=EnvmapConfig)
@@ -496,6 +534,57 @@ class TransferConfig:
                 "set model.controlnet=none"
             )
 
+    def check_backend(self) -> None:
+        """Refuse settings that the resolved backend cannot compute as they say (one line).
+
+        The tiny backend has one model, its prior trained on the photos: no original model
+        for eps_phi beside it (``phi`` base or personalized would make eps_phi eps_psi
+        itself, and the PGSD gradient zero up to rho), no ControlNet, no prompt (classifier-
+        free guidance changes nothing) and no attention layers for a LoRA. A preset that
+        asks for any of these is a diffusers experiment: it needs ``--model``.
+        """
+        if self.model.resolved_backend != "tiny":
+            return
+        g = self.guidance
+        why = None
+        if g.mode == "vsd" and g.phi != "copy":
+            why = (
+                f"guidance.phi {g.phi} needs the original model beside the personalised one; "
+                "the tiny backend has only its prior (use guidance.phi=copy)"
+            )
+        elif g.lora:
+            why = "guidance.lora needs attention layers, which the tiny prior has none of"
+        elif g.cfg != 1.0 or g.cfg_phi != 1.0:
+            why = "classifier-free guidance needs a prompt, which the tiny prior does not take"
+        elif self.model.condition != "normal":
+            why = f"model.condition {self.model.condition} feeds a ControlNet; the tiny backend has none"
+        if why:
+            raise MitextureError(
+                f"{why}: this is a Stable Diffusion experiment, run it with --model ID|DIR "
+                "(or model.backend=diffusers)"
+            )
+
+    def summary(self) -> dict[str, str]:
+        """What a run computes, in the paper's terms: backend, eps_phi, rho, the guidance
+        scales of eps_psi and eps_phi, the geometry condition and the texture (for
+        ``sweep --dry-run``, so a grid can be read before it runs)."""
+        m, g = self.model, self.guidance
+        vsd = g.mode == "vsd"
+        if vsd:
+            phi = {"base": "base", "personalized": "personalized", "copy": "copy (trained)"}
+            eps_phi = phi[g.phi] + (" + LoRA" if g.lora else "")
+        else:
+            eps_phi = "noise (SDS)"
+        return {
+            "backend": m.resolved_backend,
+            "eps_phi": eps_phi,
+            "rho": g.camera_encoder if vsd else "-",
+            "cfg_psi": f"{g.cfg:g}",
+            "cfg_phi": f"{g.cfg_phi:g}" if vsd else "-",
+            "condition": f"{m.condition} ControlNet" if m.use_controlnet else "none",
+            "texture": self.texture.kind,
+        }
+
 
 def _validate_sections(cfg) -> None:
     for f in dataclasses.fields(cfg):
@@ -513,6 +602,7 @@ def _positive(obj, *names: str) -> None:
 
 _SECTION = {
     RenderConfig: "render",
+    TransferRenderConfig: "render",
     TextureConfig: "texture",
     HashGridConfig: "hashgrid",
     EnvmapConfig: "envmap",
@@ -650,8 +740,11 @@ def load_config(
     yaml_path: str | Path | list | tuple | None = None,
     overrides: list[str] | None = None,
     base: dict | None = None,
+    *,
+    validate: bool = True,
 ) -> T:
-    """Defaults <- ``base`` dict <- YAML file(s) <- ``key=value`` overrides, then validated."""
+    """Defaults <- ``base`` dict <- YAML file(s) <- ``key=value`` overrides, then validated
+    (unless ``validate`` is False: types and choices are still checked)."""
     import yaml
 
     data = to_dict(cls())
@@ -679,7 +772,8 @@ def load_config(
         path, value = parse_override(text)
         apply_override(data, path, value, cls)
     cfg = from_dict(cls, data)
-    cfg.validate()
+    if validate:
+        cfg.validate()
     return cfg
 
 
@@ -687,7 +781,7 @@ TINY_TRANSFER_DEFAULTS = {
     # 16 spp: with fewer the prior reads Monte Carlo noise as texture, and the cheapest way
     # to remove it is to saturate the albedo to white (measured: 2 spp -> ratios ~3.0,
     # 16 spp -> ~0.5 on bear_plushie -> teddy)
-    "render": {"res": 128, "spp": 16, "views_res": 512},
+    "render": {"res": 128, "spp": 16, "forward_spp": 0, "views_res": 512},
     "texture": {"res": 512, "levels": 5, "init_from_photos": True},
     "guidance": {
         "phi": "copy",
@@ -709,12 +803,39 @@ backend is tiny; any of it can still be set by a preset or --set."""
 def load_transfer_config(
     yaml_path: str | Path | list | tuple | None = None, overrides: list[str] | None = None
 ) -> TransferConfig:
-    """TransferConfig from a preset (or several, applied in order) and overrides, on top of the defaults of the backend they
-    select (:data:`TINY_TRANSFER_DEFAULTS` under the tiny backend)."""
-    first = load_config(TransferConfig, yaml_path, overrides)
-    if first.model.resolved_backend != "tiny":
-        return first
-    return load_config(TransferConfig, yaml_path, overrides, base=TINY_TRANSFER_DEFAULTS)
+    """TransferConfig from a preset (or several, applied in order) and overrides, on top of
+    the defaults of the backend they select (:data:`TINY_TRANSFER_DEFAULTS` under the tiny
+    backend), checked against that backend (:meth:`TransferConfig.check_backend`)."""
+    first = load_config(TransferConfig, yaml_path, overrides, validate=False)
+    if first.model.resolved_backend == "tiny":
+        cfg = load_config(TransferConfig, yaml_path, overrides, base=TINY_TRANSFER_DEFAULTS)
+    else:
+        cfg = load_config(TransferConfig, yaml_path, overrides)
+    cfg.check_backend()
+    return cfg
+
+
+def load_saved_config(cls: type[T], path: str | Path) -> T:
+    """A run's own saved configuration (``checkpoints/config.yaml``), in today's terms, so
+    that a run saved by an earlier version resumes as it started: ``guidance.cfg_phi`` 0
+    meant "the same as guidance.cfg" before it became eps_phi's own scale, and a transfer
+    saved before ``render.forward_spp`` existed showed the denoisers its spp render."""
+    import yaml
+
+    p = Path(path)
+    try:
+        data = yaml.safe_load(p.read_text()) or {}
+    except yaml.YAMLError as exc:
+        raise MitextureError(f"config file {p} is not valid YAML ({one_line(exc)})") from None
+    if not isinstance(data, dict):
+        raise MitextureError(f"config file {p} must hold a mapping")
+    guidance, render = data.get("guidance"), data.get("render")
+    if isinstance(guidance, dict) and guidance.get("cfg_phi") == 0:
+        guidance["cfg_phi"] = guidance.get("cfg", 1.0)
+    if cls is TransferConfig and isinstance(render, dict) and "forward_spp" not in render:
+        render["forward_spp"] = 0
+    from_dict(cls, data)  # unknown keys with their full names
+    return load_config(cls, base=data)
 
 
 def _merge(dst: dict, src: dict) -> None:

@@ -64,3 +64,101 @@ def test_every_field_has_a_docstring():
     assert len(docs) > 15
     missing = [k for k, _, d in docs if not d]
     assert not missing, f"fields without docstrings: {missing}"
+
+
+def test_transfer_fields_have_docstrings_too():
+    from mitexture.config import TransferConfig
+
+    missing = [k for k, _, d in field_docs(TransferConfig) if not d]
+    assert not missing, f"fields without docstrings: {missing}"
+
+
+def test_eps_phi_has_its_own_guidance_scale():
+    """cfg_phi is eps_phi's scale (1: one conditional pass, as ProlificDreamer's VSD), not
+    "the same as cfg"; 0 is refused instead of meaning something else."""
+    from mitexture.config import TransferConfig, load_transfer_config
+
+    cfg = load_transfer_config(None, ["model.backend=diffusers", "guidance.cfg=7.5"])
+    assert (cfg.guidance.cfg, cfg.guidance.cfg_phi) == (7.5, 1.0)
+    with pytest.raises(MitextureError, match="guidance.cfg_phi must be > 0"):
+        load_config(TransferConfig, overrides=["guidance.cfg_phi=0"])
+
+
+@pytest.mark.parametrize(
+    "sets, words",
+    [
+        (["guidance.phi=base"], "guidance.phi base"),
+        (["guidance.phi=personalized"], "guidance.phi personalized"),
+        (["guidance.lora=true"], "guidance.lora"),
+        (["guidance.cfg=7.5"], "classifier-free guidance"),
+        (["guidance.cfg_phi=2"], "classifier-free guidance"),
+        (["model.condition=depth"], "model.condition depth"),
+    ],
+)
+def test_the_tiny_backend_refuses_what_only_stable_diffusion_computes(sets, words):
+    """The tiny backend has one model (no original one for eps_phi, no ControlNet, no prompt,
+    no attention): such a setting stops in one line that names --model."""
+    from mitexture.config import load_transfer_config
+
+    assert load_transfer_config(None, []).model.resolved_backend == "tiny"  # fine as it is
+    with pytest.raises(MitextureError, match=words) as err:
+        load_transfer_config(None, sets)
+    assert "--model" in str(err.value) and "\n" not in str(err.value)
+    load_transfer_config(None, [*sets, "model.backend=diffusers"])  # there it means what it says
+
+
+def test_a_saved_run_resumes_as_it_started(tmp_path):
+    """A transfer saved before cfg_phi became eps_phi's own scale (0 = "as cfg") and before
+    render.forward_spp existed reads back with the meaning it ran with."""
+    import yaml
+
+    from mitexture.config import TransferConfig, load_saved_config, to_dict
+
+    data = to_dict(TransferConfig())
+    data["guidance"].update(cfg=7.5, cfg_phi=0.0)
+    del data["render"]["forward_spp"]
+    p = tmp_path / "config.yaml"
+    p.write_text(yaml.safe_dump(data))
+    cfg = load_saved_config(TransferConfig, p)
+    assert (cfg.guidance.cfg, cfg.guidance.cfg_phi) == (7.5, 7.5)
+    assert cfg.render.forward_spp == 0
+    save_config(cfg, p)
+    assert load_saved_config(TransferConfig, p) == cfg
+
+
+def test_the_denoisers_render_defaults_per_backend():
+    """Stable Diffusion sees a 32-spp render (benchmarks/README.md, render_noise.py) while the
+    gradient's stays at 2 spp; the tiny backend keeps its one 16-spp render; a negative
+    forward_spp is one line."""
+    from mitexture.config import FORWARD_SPP, TransferConfig, load_transfer_config
+
+    sd = load_transfer_config(None, ["model.backend=diffusers"]).render
+    assert (sd.spp, sd.forward_spp, sd.res) == (2, FORWARD_SPP, 512) and FORWARD_SPP == 32
+    tiny = load_transfer_config(None, []).render
+    assert (tiny.spp, tiny.forward_spp) == (16, 0)
+    with pytest.raises(MitextureError, match="render.forward_spp must be >= 0") as err:
+        load_config(TransferConfig, overrides=["render.forward_spp=-1"])
+    assert "\n" not in str(err.value)
+
+
+@pytest.mark.parametrize("value", ["0.01", "1.5"])
+def test_t_max_final_out_of_range_is_one_line(value):
+    from mitexture.config import TransferConfig
+
+    with pytest.raises(MitextureError, match="guidance.t_max_final must be in"):
+        load_config(TransferConfig, overrides=[f"guidance.t_max_final={value}"])
+
+
+def test_the_committed_transfer_defaults_are_stable_diffusions():
+    """configs/transfer.yaml spells out the diffusers defaults: loading it changes nothing."""
+    from pathlib import Path
+
+    from mitexture.config import load_transfer_config, to_dict
+
+    path = Path(__file__).resolve().parents[1] / "configs" / "transfer.yaml"
+    spelled = load_transfer_config(path)
+    assert spelled.model.resolved_backend == "diffusers"
+    defaults = load_transfer_config(
+        None, ["model.backend=diffusers", f"model.model={spelled.model.model}"]
+    )
+    assert to_dict(spelled) == to_dict(defaults)

@@ -218,6 +218,24 @@ def test_camera_encoder_starts_at_zero_and_reaches_the_time_embedding(tiny_model
     assert torch.equal(e0, e2)  # ... only while it is attached
 
 
+def test_a_frozen_camera_encoder_is_random_and_a_trained_one_starts_at_zero(tiny_models):
+    """Only the output layer's start differs: zero for a rho to be trained (eps_phi starts as
+    its UNet), torch's random default for a frozen one (else it would be no rho at all)."""
+    x = torch.randn(4, 16)
+    train = PGSD(tiny_models, tiny_models.unet, gcfg(), "p", seed=3)
+    frozen = PGSD(tiny_models, tiny_models.unet, gcfg(camera_encoder="frozen"), "p", seed=3)
+    assert torch.count_nonzero(train.rho(x)) == 0
+    assert torch.count_nonzero(frozen.rho(x)) == frozen.rho(x).numel()
+    assert torch.equal(train.rho.fc1.weight, frozen.rho.fc1.weight)
+    assert all(p.requires_grad for p in train.rho.parameters())
+    assert not any(p.requires_grad for p in frozen.rho.parameters())
+    assert frozen.phi_optimizer is None
+    # a perturbation of the time embedding of the order of the embedding's own spread
+    t_emb = tiny_models.unet.time_embedding(tiny_models.unet.time_proj(torch.tensor([500.0])))
+    ratio = float(frozen.rho(x).std() / t_emb.std())
+    assert 0.01 < ratio < 10, ratio
+
+
 def test_camera_features_are_scale_invariant():
     cam = orbit_camera(30, 20, 3.0, (1, 2, 3))
     big = orbit_camera(30, 20, 30.0, (10, 20, 30))

@@ -121,6 +121,77 @@ def test_bad_preset_fails_before_any_run(data, tmp_path, capsys):
     assert not (tmp_path / "s").exists()  # nothing written
 
 
+def test_dry_run_shows_what_each_run_computes(data, tmp_path, capsys):
+    """--dry-run prints, per run, the backend, eps_phi, rho, the guidance scales of eps_psi
+    and eps_phi, the geometry condition and the texture, and writes nothing."""
+    ablations = ROOT / "configs" / "ablations"
+    presets = {
+        "vsd": None,
+        "sds": str(ROOT / "configs" / "tiny_sds.yaml"),
+        **{n: str(ablations / f"{n}.yaml") for n in ("full", "cfg7_5", "sds_cfg100")},
+        **{n: str(ablations / f"{n}.yaml") for n in ("frozen_camera_encoder", "keep_lora")},
+        **{n: str(ablations / f"{n}.yaml") for n in ("depth_controlnet", "no_controlnet")},
+        "phi_psi": str(ablations / "personalized_phi.yaml"),
+    }
+    grid = tmp_path / "g.yaml"
+    grid.write_text(
+        yaml.safe_dump(
+            {
+                "photos": [str(data / "discs")],
+                "meshes": [str(data / "vase.obj")],
+                "presets": presets,
+                "seeds": [0, 1],
+            }
+        )
+    )
+    out = tmp_path / "s"
+    capsys.readouterr()
+    assert main(["sweep", str(grid), "--dry-run", "--out", str(out)]) == 0
+    lines = capsys.readouterr().out.strip().splitlines()
+    header = lines[0].split()
+    assert header == [
+        "status", "run", "backend", "eps_phi", "rho", "cfg_psi", "cfg_phi", "condition", "texture"
+    ]  # fmt: skip
+    assert lines[-1].startswith(f"{2 * len(presets)} runs, {2 * len(presets)} to do")
+    rows = {}
+    for line in lines[1:-1]:
+        cells = [c for c in line.split("  ") if c.strip()]
+        assert len(cells) == len(header), line
+        rows[cells[1].strip()] = [c.strip() for c in cells]
+    assert len(rows) == 2 * len(presets)
+
+    def row(preset):
+        return rows[f"discs-vase-studio-{preset}-s1"][2:]
+
+    normal = "normal ControlNet"
+    assert row("vsd") == ["tiny", "copy (trained)", "train", "1", "1", "none", "bitmap"]
+    assert row("sds") == ["tiny", "noise (SDS)", "-", "1", "-", "none", "bitmap"]
+    assert row("full") == ["diffusers", "base", "train", "1", "1", normal, "hashgrid"]
+    assert row("cfg7_5") == ["diffusers", "base", "train", "7.5", "1", normal, "hashgrid"]
+    assert row("sds_cfg100") == ["diffusers", "noise (SDS)", "-", "100", "-", normal, "hashgrid"]
+    assert row("frozen_camera_encoder")[1:3] == ["base", "frozen"]
+    assert row("keep_lora")[1] == "base + LoRA"
+    assert row("depth_controlnet")[5] == "depth ControlNet"
+    assert row("no_controlnet")[5] == "none"
+    assert row("phi_psi")[1] == "personalized"
+    assert not out.exists()
+
+
+@pytest.mark.skipif(
+    not (ROOT.parent / "shared" / "data" / "photos").is_dir(), reason="no shared data"
+)
+@pytest.mark.parametrize("name, runs", [("paper", 100), ("ablations", 90)])
+def test_the_committed_grids_dry_run(name, runs, tmp_path, capsys):
+    out = tmp_path / "s"
+    grid = ROOT / "configs" / "sweeps" / f"{name}.yaml"
+    assert main(["sweep", str(grid), "--dry-run", "--out", str(out)]) == 0
+    lines = capsys.readouterr().out.strip().splitlines()
+    assert len(lines) == runs + 2 and lines[-1].startswith(f"{runs} runs")
+    backends = {line.split()[2] for line in lines[1:-1]}
+    assert backends == ({"tiny"} if name == "paper" else {"diffusers"})
+    assert not out.exists()
+
+
 def test_cache_lock_trains_a_shared_prior_once(tmp_path, monkeypatch):
     """Two runs with the same photos at once: one trains, the other waits and loads it."""
     from mitexture.assets.photos import load_photos

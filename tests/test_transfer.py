@@ -192,11 +192,14 @@ def test_a_nan_in_the_denoisers_stops_the_run(
 
 @pytest.mark.parametrize("preset", sorted(p.stem for p in ABLATIONS.glob("*.yaml")))
 def test_every_ablation_preset_runs(preset, inputs, tiny_sd_dirs, cache, tmp_path):
+    """Each preset end to end through the CLI with the random SD folder (what each row
+    computes: tests/test_ablations.py)."""
     from mitexture.config import TransferConfig, load_config
 
     cfg = load_config(TransferConfig, ABLATIONS / f"{preset}.yaml")
     extra = ["--config", ABLATIONS / f"{preset}.yaml"]
-    args = transfer_args(inputs, tiny_sd_dirs, tmp_path / preset, *extra, sets=["optim.steps=2"])
+    small = ["optim.steps=2", "hashgrid.log2_table=12", "render.forward_spp=2"]  # test size
+    args = transfer_args(inputs, tiny_sd_dirs, tmp_path / preset, *extra, sets=small)
     has_controlnet = cfg.model.controlnet.strip().lower() not in ("", "none")
     if not has_controlnet:  # keep the preset's "none"
         i = args.index("--controlnet")
@@ -206,6 +209,46 @@ def test_every_ablation_preset_runs(preset, inputs, tiny_sd_dirs, cache, tmp_pat
     assert m["timings"]["steps"] == 2
     assert all(np.isfinite(r["grad_norm"]) for r in m["curve"])
     assert (m["controlnet"] is None) == (not has_controlnet)
+    assert m["backend"] == "diffusers"
+    saved = load_config(TransferConfig, tmp_path / preset / "config.yaml")
+    assert saved.texture.kind == "hashgrid" == cfg.texture.kind
+
+
+def test_the_prior_sees_the_clean_render_and_the_gradient_is_the_cheap_ones(sphere, grad_env):
+    """render.forward_spp: the value handed on is the forward_spp render (its own samples),
+    the gradient into the maps exactly that of the spp render alone."""
+    from mitexture.pipeline.transfer import render_for_prior
+    from mitexture.render.bridge import Renderer
+    from mitexture.render.camera import orbit_camera
+
+    renderer = Renderer(sphere, grad_env, texture_res=16)
+    cam = orbit_camera(20, 15, 3.2, (0, 0, 0), 40, 24)
+    g = torch.Generator().manual_seed(0)
+    maps = {
+        "albedo": (0.2 + 0.6 * torch.rand(16, 16, 3, generator=g)).requires_grad_(True),
+        "roughness": (0.3 + 0.4 * torch.rand(16, 16, 1, generator=g)).requires_grad_(True),
+        "metallic": (0.1 * torch.rand(16, 16, 1, generator=g)).requires_grad_(True),
+    }
+    w = torch.rand(24, 24, 4, generator=g)
+
+    def grads(img):
+        for m in maps.values():
+            m.grad = None
+        (img * w).sum().backward()
+        return {k: m.grad.clone() for k, m in maps.items()}
+
+    split = render_for_prior(renderer, maps, cam, spp=2, forward_spp=32, seed=5)
+    got = grads(split)
+    clean = renderer.render_image(maps, cam, spp=32, seed=5 + (1 << 30))
+    np.testing.assert_allclose(split.detach().numpy(), clean, atol=1e-6)
+    cheap = renderer.render(maps, cam, spp=2, seed=5)
+    assert np.abs(cheap.detach().numpy() - clean).max() > 1e-3  # the two values differ
+    want = grads(cheap)
+    for k in maps:
+        assert torch.count_nonzero(want[k]) > 0, k
+        torch.testing.assert_close(got[k], want[k], rtol=1e-5, atol=1e-7)
+    same = render_for_prior(renderer, maps, cam, spp=2, forward_spp=0, seed=5)
+    np.testing.assert_array_equal(same.detach().numpy(), cheap.detach().numpy())
 
 
 def test_personalize_command_fills_the_cache(inputs, tiny_sd_dirs, cache, capsys):

@@ -1,7 +1,12 @@
-# Ablation: a depth ControlNet on the rendered inverse depth instead of the normal map.
+# Ablation: full.yaml with the depth ControlNet fed the rendered inverse depth (normalised
+# over the object, near = bright, background black, as MiDaS's maps) instead of the normal
+# ControlNet and map. Stable Diffusion only: needs --model.
 model:
+  backend: diffusers
   controlnet: lllyasviel/control_v11f1p_sd15_depth
   condition: depth
+texture:
+  kind: hashgrid
 guidance:
   mode: vsd
   phi: base

@@ -1,5 +1,10 @@
-# Ablation: VSD as ProlificDreamer: a LoRA in eps_phi's attention, trained on the renders
-# together with the camera encoder.
+# Ablation: full.yaml with VSD as ProlificDreamer's: a rank-4 LoRA in eps_phi's attention,
+# trained on the renders together with the camera encoder. Stable Diffusion only: needs
+# --model.
+model:
+  backend: diffusers
+texture:
+  kind: hashgrid
 guidance:
   mode: vsd
   phi: base

@@ -2,6 +2,9 @@
 # against SDS, two seeds, evaluated under the studio light and relit under two HDRIs.
 # 5 sets x 5 meshes x 2 presets x 2 seeds = 100 runs (~5 min each on 2 CPU cores).
 #   mitexture sweep configs/sweeps/paper.yaml --executor ray [--address ray://HEAD:10001]
+# Read what each run computes first (backend, eps_phi, rho, CFG of psi and phi, condition,
+# texture): mitexture sweep configs/sweeps/paper.yaml --dry-run. The paper's Table 3 rows
+# on Stable Diffusion are configs/sweeps/ablations.yaml.
 root: ../../../shared/data   # data paths start here; presets and out from this file
 photos: [photos/backpack, photos/bear_plushie, photos/berry_bowl, photos/colorful_sneaker,
          photos/teapot]

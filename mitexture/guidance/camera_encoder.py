@@ -1,8 +1,11 @@
 """The learnable camera encoder rho of PGSD.
 
 Two linear layers map the camera extrinsics to a vector added to eps_phi's UNet time
-embedding (through diffusers' ``class_embedding`` hook, as threestudio's VSD does). The output
-layer starts at zero, so at initialisation eps_phi is exactly the model it wraps.
+embedding (through diffusers' ``class_embedding`` hook, as threestudio's VSD does). A rho that
+is trained starts with its output layer at zero, so at initialisation eps_phi is exactly the
+model it wraps; a frozen one (the paper's "w/o rho updated" ablation) keeps torch's default
+initialisation of both layers, as threestudio's camera embedding starts, and stays there: a
+zero rho that is never trained would be no rho at all.
 """
 
 from __future__ import annotations
@@ -13,17 +16,20 @@ from torch import nn
 
 
 class CameraEncoder(nn.Module):
-    """rho: (B, in_dim) camera features -> (B, out_dim) time-embedding offsets."""
+    """rho: (B, in_dim) camera features -> (B, out_dim) time-embedding offsets.
 
-    def __init__(self, out_dim: int, hidden: int = 0, in_dim: int = 16):
+    ``zero_output``: the output layer starts at zero (rho to be trained); False keeps torch's
+    default initialisation (a random, non-zero rho, for the frozen ablation)."""
+
+    def __init__(self, out_dim: int, hidden: int = 0, in_dim: int = 16, zero_output: bool = True):
         super().__init__()
         hidden = hidden or out_dim
         self.fc1 = nn.Linear(in_dim, hidden)
         self.act = nn.SiLU()
         self.fc2 = nn.Linear(hidden, out_dim)
-        # zero output at the start: eps_phi begins as the unconditioned model
-        nn.init.zeros_(self.fc2.weight)
-        nn.init.zeros_(self.fc2.bias)
+        if zero_output:  # eps_phi begins as the unconditioned model
+            nn.init.zeros_(self.fc2.weight)
+            nn.init.zeros_(self.fc2.bias)
 
     def forward(self, cams: torch.Tensor) -> torch.Tensor:
         return self.fc2(self.act(self.fc1(cams)))

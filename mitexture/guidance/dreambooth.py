@@ -1,9 +1,10 @@
 """DreamBooth personalisation: fine-tune the whole UNet on the photos.
 
-As the paper (and diffusers' ``examples/dreambooth/train_dreambooth.py``): the instance prompt
-"a photo of [V] object", photos over white with the shorter edge resized to the model's
-resolution, random crops and horizontal flips, no prior-preservation loss, text encoder and VAE
-frozen, AdamW (lr 5e-6, betas 0.9/0.999, weight decay 1e-2, eps 1e-8, grad-norm clip 1).
+As the paper: the instance prompt "a photo of [V] object", photos over white with the shorter
+edge resized to the model's resolution, random crops, no prior-preservation loss, the text
+encoder frozen. The rest is diffusers' ``examples/dreambooth/train_dreambooth.py`` (the paper
+gives no more): horizontal flips, the VAE frozen, AdamW (lr 5e-6, betas 0.9/0.999, weight
+decay 1e-2, eps 1e-8, grad-norm clip 1).
 
 The result is cached on disk in the diffusers layout (``<cache>/dreambooth/<key>/unet/`` with
 safetensors weights), keyed by a hash of the photos and masks, every component of the base

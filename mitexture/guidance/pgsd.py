@@ -11,7 +11,11 @@ One step, given a differentiable render ``x`` (sRGB over white) and its geometry
 eps_psi is the personalised (DreamBooth) UNet, eps_phi the ORIGINAL UNet plus the camera
 encoder rho (no LoRA: the paper's choice); both see the same ControlNet. rho is trained with
 the ordinary denoising loss on the renders (``update_phi``). SDS replaces eps_phi by the noise;
-the other ablations swap eps_phi's UNet, add a LoRA to it, or freeze rho.
+the other ablations swap eps_phi's UNet, add a LoRA to it, or freeze rho (a random one).
+
+Classifier-free guidance: ``cfg`` guides eps_psi, ``cfg_phi`` (1 by default, one conditional
+pass, as ProlificDreamer's VSD) eps_phi. An unconditional pass sees the empty prompt and no
+camera: rho adds nothing to it.
 """
 
 from __future__ import annotations
@@ -99,8 +103,13 @@ class PGSD:
         self.lora = None
         with seeded(seed):  # rho's and the LoRA's initial weights, the caller's RNG untouched
             if cfg.mode == "vsd" and cfg.camera_encoder != "none":
-                self.rho = CameraEncoder(models.time_embed_dim, cfg.camera_hidden).to(self.device)
-                self.rho.requires_grad_(cfg.camera_encoder == "train")
+                # trained: from a zero output (eps_phi starts as its UNet); frozen: a random
+                # rho that stays as initialised (a zero one would be no rho at all)
+                train = cfg.camera_encoder == "train"
+                self.rho = CameraEncoder(
+                    models.time_embed_dim, cfg.camera_hidden, zero_output=train
+                ).to(self.device)
+                self.rho.requires_grad_(train)
             if cfg.mode == "vsd" and cfg.lora:
                 self.lora = LoRA(self.unet_phi, cfg.lora_rank)
         groups = []
@@ -188,10 +197,12 @@ class PGSD:
         return c.to(self.dtype)
 
     @contextlib.contextmanager
-    def _phi_mode(self, unet, camera: torch.Tensor | None, active: bool):
+    def _phi_mode(self, unet, camera: torch.Tensor | None, active: bool, keep=None):
         """eps_phi's extras on ``unet`` for the duration of a call: rho as the UNet's
         ``class_embedding`` and the LoRA switched on; both removed afterwards so that the
-        same UNet object can also serve as eps_psi (the personalised-phi ablation)."""
+        same UNet object can also serve as eps_psi (the personalised-phi ablation).
+        ``keep``: (B,) 1 for the rows that see the camera, 0 for those that do not (an
+        unconditional half); None = every row."""
         if not active:
             yield
             return
@@ -200,7 +211,7 @@ class PGSD:
         if use_rho:
             if previous is not None:
                 raise ValueError("this UNet already has a class embedding; rho cannot hook in")
-            unet.class_embedding = self.rho
+            unet.class_embedding = self.rho if keep is None else _RowMasked(self.rho, keep)
         if self.lora is not None:
             self.lora.enabled = True
         try:
@@ -243,10 +254,11 @@ class PGSD:
         return list(down), mid
 
     def _unet(
-        self, unet, z_t, t, text, cond, camera=None, phi: bool = False, residuals=None
+        self, unet, z_t, t, text, cond, camera=None, phi: bool = False, residuals=None, keep=None
     ) -> torch.Tensor:
         """One (batched) noise prediction as epsilon, with the ControlNet's residuals
-        (computed here unless given); ``phi``: as eps_phi (rho fed ``camera``, the LoRA on)."""
+        (computed here unless given, else their first B rows); ``phi``: as eps_phi (rho fed
+        ``camera`` in the rows ``keep`` marks, the LoRA on)."""
         z = z_t.to(self.dtype)
         b = z.shape[0]
         if residuals is None and self.controlnet is not None and cond is not None:
@@ -267,7 +279,7 @@ class PGSD:
                 "mid_block_additional_residual": mid[:b],
             }
         labels = camera if (phi and self.rho is not None) else None
-        with self._phi_mode(unet, labels, phi):
+        with self._phi_mode(unet, labels, phi, keep):
             out = unet(
                 z, t, encoder_hidden_states=text, class_labels=labels, return_dict=False, **kwargs
             )[0].float()
@@ -290,14 +302,16 @@ class PGSD:
         phi: bool = False,
         residuals=None,
     ) -> torch.Tensor:
-        """Guided epsilon: one conditional pass at scale 1, otherwise cond + uncond batched.
-        ``residuals`` from :meth:`residuals` (the conditional half is used at scale 1)."""
+        """Guided epsilon: one conditional pass at scale 1, otherwise cond + uncond batched
+        (the unconditional half without the camera: rho adds nothing to it). ``residuals``
+        from :meth:`residuals` (the conditional half is used at scale 1)."""
         two = scale != 1.0
         z, tt, text, c = self._batch(z_t, t, view, cond, two)
-        cam = camera
+        cam, keep = camera, None
         if two and camera is not None:
             cam = torch.cat([camera, camera])
-        out = self._unet(unet, z, tt, text, c, cam, phi, residuals)
+            keep = torch.cat([torch.ones(len(camera)), torch.zeros(len(camera))])
+        out = self._unet(unet, z, tt, text, c, cam, phi, residuals, keep)
         if not two:
             return out
         e_c, e_u = out.chunk(2)
@@ -329,7 +343,7 @@ class PGSD:
         lo, hi = self.t_range(step, steps)
         t = torch.randint(lo, hi + 1, (b,), generator=generator).to(self.device)
         noise = torch.randn(latents.shape, generator=generator).to(self.device)
-        phi_scale = c.cfg_phi or c.cfg
+        phi_scale = c.cfg_phi
         two = c.cfg != 1.0 or (c.mode == "vsd" and phi_scale != 1.0)
         with torch.no_grad():
             z_t = self.add_noise(latents.detach(), noise, t)
@@ -389,6 +403,20 @@ class PGSD:
             self.phi_optimizer.step()
             losses.append(float(loss.detach()))
         return float(np.mean(losses))
+
+
+class _RowMasked(torch.nn.Module):
+    """rho for a batch in which only the rows ``keep`` marks see the camera: the others (an
+    unconditional half) get no offset, whatever rho's biases give for any input."""
+
+    def __init__(self, rho, keep: torch.Tensor):
+        super().__init__()
+        self.rho = rho
+        self.keep = keep
+
+    def forward(self, cams: torch.Tensor) -> torch.Tensor:
+        out = self.rho(cams)
+        return out * self.keep.to(out.device, out.dtype)[:, None]
 
 
 def _non_finite_error(g: torch.Tensor, latents: torch.Tensor, t: int, step: int):

@@ -249,10 +249,10 @@ class RunFolder:
 
     def saved_config(self, cls):
         """The configuration a run was started with (None when there is none)."""
-        from ..config import load_config
+        from ..config import load_saved_config
 
         saved = self.ckpt / CONFIG
-        return load_config(cls, saved) if saved.is_file() else None
+        return load_saved_config(cls, saved) if saved.is_file() else None
 
     def saved_inputs(self) -> dict:
         """checkpoints/run.json (empty when there is none)."""

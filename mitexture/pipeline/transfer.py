@@ -50,6 +50,27 @@ def sample_camera(cfg: TransferConfig, mesh, step: int, res: int):
     return orbit_camera(az, el, dist, mesh.center, fov, res), az, el
 
 
+def render_for_prior(renderer, maps: dict, camera, *, spp: int, forward_spp: int, seed: int):
+    """The render a distillation step hands the denoisers: linear RGBA (H, W, 4) with the
+    value of a ``forward_spp`` render and the gradient of an ``spp`` one.
+
+    The value is what the prior judges, and Monte Carlo noise in it reads as texture; the
+    gradient only has to be right on average, so its render can be cheap. With
+    ``forward_spp`` <= ``spp`` (or 0) it is simply the ``spp`` render.
+
+    The clean render comes first: Mitsuba's backward pass re-renders with the scene's
+    parameters as they are when it runs, so the differentiable render must be the last one
+    to set the maps before the backward."""
+    if forward_spp <= spp:
+        return renderer.render(maps, camera, spp=spp, seed=seed)
+    import torch
+
+    with torch.no_grad():  # samples of their own, not the gradient render's
+        clean = renderer.render(maps, camera, spp=forward_spp, seed=seed + (1 << 30))
+    rgba = renderer.render(maps, camera, spp=spp, seed=seed)
+    return clean + (rgba - rgba.detach())
+
+
 def condition_map(renderer, camera, kind: str) -> np.ndarray:
     """(H, W, 3) ControlNet input for ``camera``: the normal map (DESIGN.md's convention) or
     normalised inverse depth."""
@@ -140,8 +161,13 @@ class Distiller:
         with timings.phase("render"):
             camera, az, el = sample_camera(cfg, self.mesh, step, cfg.render.res)
             maps = self.texture.maps()
-            rgba = self.renderer.render(
-                maps, camera, spp=cfg.render.spp, seed=cfg.seed * 7_919 + step
+            rgba = render_for_prior(
+                self.renderer,
+                maps,
+                camera,
+                spp=cfg.render.spp,
+                forward_spp=cfg.render.forward_spp,
+                seed=cfg.seed * 7_919 + step,
             )
             image = srgb_over_white(rgba)
         cond = None
@@ -338,6 +364,7 @@ def run_transfer(
     )
     if cfg is None:
         cfg = (run.saved_config(TransferConfig) if resume else None) or load_transfer_config()
+    cfg.check_backend()  # e.g. a diffusers preset forced onto the tiny backend: one line
     # the variant and the thread cap now, not when the renderer is built: the prior's
     # training comes first and must keep to render.threads too (a sweep's runs share cores)
     render_init(cfg.render.variant, cfg.render.threads)

@@ -41,6 +41,30 @@ def _line(rec: dict) -> str:
     return f"FAILED {rec['run_id']}: {rec.get('error')}"
 
 
+DRY_RUN_COLUMNS = ("backend", "eps_phi", "rho", "cfg_psi", "cfg_phi", "condition", "texture")
+"""What ``--dry-run`` shows of each run's configuration (``TransferConfig.summary``)."""
+
+
+def dry_run_table(grid: Grid, todo: list) -> list[str]:
+    """One aligned line per run: to do or finished, its id, and what it computes (backend,
+    eps_phi, rho, the guidance scales of eps_psi and eps_phi, condition, texture), after a
+    header line."""
+    from .grid import run_config
+
+    summaries: dict = {}
+    rows = [("status", "run", *DRY_RUN_COLUMNS)]
+    for s in grid.runs:
+        key = (s.config_files, s.overrides)  # the seed changes none of the columns
+        if key not in summaries:
+            summaries[key] = run_config(s).summary()
+        info = summaries[key]
+        rows.append(
+            ("todo" if s in todo else "finished", s.run_id, *(info[c] for c in DRY_RUN_COLUMNS))
+        )
+    widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
+    return ["  ".join(c.ljust(w) for c, w in zip(r, widths, strict=True)).rstrip() for r in rows]
+
+
 def run_sweep(args) -> int:
     """The command: check the grid, run what is not finished, write the summaries. Exits 1
     when any run failed (each failure is in results.csv and ``logs/``), else 0."""
@@ -54,9 +78,8 @@ def run_sweep(args) -> int:
     _check_out(out, args.resume)
     todo = [s for s in grid.runs if not (args.resume and is_finished(out, s.run_id))]
     if args.dry_run:
-        for s in grid.runs:
-            mark = "todo" if s in todo else "finished"
-            print(f"{mark:8s} {s.run_id}")
+        for line in dry_run_table(grid, todo):
+            print(line)
         print(f"{len(grid.runs)} runs, {len(todo)} to do -> {out}")
         return 0
     executor = make_executor(args.executor, address=args.address, workers=args.workers, runs=todo)
