@@ -8,6 +8,7 @@ render:
 texture:
   res: 1024
   levels: 5         # multi-resolution bitmap pyramid
+  detail_skip: auto # leave out the levels finer than a pixel of the views (see README)
 optim:
   steps: 600
   batch: 1

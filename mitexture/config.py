@@ -83,7 +83,14 @@ class TextureConfig:
     (1 = a plain bitmap)."""
     material_skip: int = 2
     """Finest pyramid levels that hold albedo only: roughness and metallic vary at
-    res / 2**material_skip at most (a prior; they are far less observable than albedo)."""
+    res / 2**(detail_skip + material_skip) at most (a prior; they are far less observable
+    than albedo)."""
+    detail_skip: int | Literal["auto"] = "auto"
+    """Finest levels of res, res/2, ... left out of the bitmap pyramid (the maps are the
+    bilinear upsampling of the rest). ``auto``: fit measures how many texels one pixel of
+    its training views covers (the mip level those views sample) and leaves out the levels
+    no pixel resolves, whose texels would otherwise collect Monte Carlo noise as speckle;
+    transfer keeps every level (its prior, not its pixels, decides the detail)."""
     init_albedo: float = 0.5
     """Initial linear albedo (grey)."""
     init_roughness: float = 0.5
@@ -102,10 +109,15 @@ class TextureConfig:
         _positive(self, "res", "levels")
         if self.material_skip < 0:
             raise MitextureError("texture.material_skip must be >= 0")
+        if self.detail_skip != "auto" and self.detail_skip < 0:
+            raise MitextureError("texture.detail_skip must be 'auto' or >= 0")
         if not 0.0 <= self.roughness_min < self.roughness_max <= 1.0:
             raise MitextureError("texture.roughness_min/max must satisfy 0 <= min < max <= 1")
-        if self.res >> (self.levels - 1) < 4:
-            raise MitextureError("texture.levels too many for texture.res (coarsest level < 4)")
+        skip = 0 if self.detail_skip == "auto" else self.detail_skip
+        if self.res >> (self.levels - 1 + skip) < 4:
+            raise MitextureError(
+                "texture.levels (+ detail_skip) too many for texture.res (coarsest level < 4)"
+            )
 
 
 @dataclass

@@ -144,10 +144,25 @@ def fit_textures(renderer, cameras, targets, cfg: FitConfig, *, mesh=None, progr
     ``fit`` command adds the result folder, checkpoints and resume around the same loop."""
     from ..texture import make_texture
 
-    texture = make_texture(cfg, renderer.device, mesh=mesh)
+    skip, _ = measured_detail_skip(cfg, renderer, cameras)
+    texture = make_texture(cfg, renderer.device, mesh=mesh, detail_skip=skip)
     trainer = make_trainer(cfg, texture)
     trainer.run(FitObjective(cfg, renderer, texture, cameras, targets), progress=progress)
     return trainer
+
+
+def measured_detail_skip(cfg: FitConfig, renderer, cameras) -> tuple[int | None, float]:
+    """``texture.detail_skip`` ``auto`` resolved from the training views' texel footprint
+    (:mod:`~mitexture.texture.footprint`): (levels to leave out, measured mip level). None
+    and NaN when the configuration names the count itself or uses another texture kind."""
+    if cfg.texture.kind != "bitmap" or cfg.texture.detail_skip != "auto":
+        return None, float("nan")
+    from ..texture.footprint import detail_skip_for, texel_lod
+
+    # eight views spread over the set measure the median footprint as well as all of them
+    picks = np.unique(np.linspace(0, len(cameras) - 1, min(8, len(cameras))).astype(int))
+    lod = texel_lod(renderer, [cameras[i] for i in picks], cfg.texture.res)
+    return detail_skip_for(lod), lod
 
 
 def make_trainer(cfg: FitConfig, texture):
@@ -219,7 +234,8 @@ def run_fit(
         targets = resample_targets(premultiplied_targets(views.images), cfg.render.res)
         h, w = targets.shape[1:3]
         cameras = [Camera(m, views.fov_x_deg, w, h) for m in views.to_world]
-        texture = make_texture(cfg, renderer.device, mesh=mesh)
+        skip, lod = measured_detail_skip(cfg, renderer, cameras)
+        texture = make_texture(cfg, renderer.device, mesh=mesh, detail_skip=skip)
         trainer = make_trainer(cfg, texture)
         if state is not None:
             trainer.load_state_dict(state)
@@ -243,6 +259,9 @@ def run_fit(
             "command": "fit",
             "final_loss": curve[-1]["loss"] if curve else float("nan"),
             "train_psnr_db": float(np.mean(train_psnr)),
+            # the pyramid's finest level: res / 2**detail_skip (texel_lod: the views' mip level)
+            "detail_skip": int(getattr(texture, "detail_skip", 0)),
+            "texel_lod": lod,
             "curve": curve,
             "timings": {"load_s": t_load, "optimize_s": t_opt, **trainer.timings.as_dict()},
         }

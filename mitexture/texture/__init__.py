@@ -4,9 +4,13 @@ dilation; :func:`make_texture` builds the one a run's configuration names."""
 from __future__ import annotations
 
 
-def make_texture(cfg, device: str = "cpu", mesh=None):
+def make_texture(cfg, device: str = "cpu", mesh=None, *, detail_skip: int | None = None):
     """The texture parameterisation named by ``cfg.texture.kind`` (``cfg``: a FitConfig or
-    TransferConfig; the hash-grid field needs ``mesh``, whose surface it is queried on)."""
+    TransferConfig; the hash-grid field needs ``mesh``, whose surface it is queried on).
+
+    ``detail_skip``: the bitmap pyramid's resolved ``texture.detail_skip`` (``fit`` measures
+    it from its views, see :func:`~mitexture.texture.footprint.detail_skip_for`); None uses
+    the configured value, with ``auto`` meaning 0."""
     from ..errors import MitextureError
 
     tc = cfg.texture
@@ -43,5 +47,15 @@ def make_texture(cfg, device: str = "cpu", mesh=None):
         init_metallic=tc.init_metallic,
         roughness_range=(tc.roughness_min, tc.roughness_max),
         material_skip=tc.material_skip,
+        detail_skip=resolve_detail_skip(tc, detail_skip),
         device=device,
     )
+
+
+def resolve_detail_skip(tc, measured: int | None = None) -> int:
+    """``texture.detail_skip`` as a level count: the configured integer, else ``measured``
+    (0 when nothing was measured), capped so the coarsest pyramid level keeps >= 4 texels."""
+    skip = tc.detail_skip if tc.detail_skip != "auto" else (measured or 0)
+    while skip > 0 and tc.res >> (tc.levels - 1 + skip) < 4:
+        skip -= 1
+    return int(skip)

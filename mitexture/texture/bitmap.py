@@ -1,9 +1,14 @@
 """Bitmap texture parameters: albedo (3), roughness (1), metallic (1) as torch tensors.
 
 The maps are the sum of ``levels`` bitmaps at res, res/2, res/4, ..., each coarser level
-upsampled bilinearly into the next (a Laplacian-pyramid parameterisation). With one level this is a plain bitmap; with more,
-coarse levels are shared by many texels, so texels that few pixels observe still converge
-and Monte Carlo gradient noise is averaged over neighbourhoods. Values are kept in range by
+upsampled bilinearly into the next (a Laplacian-pyramid parameterisation). With one level
+this is a plain bitmap; with more, coarse levels are shared by many texels, so texels that
+few pixels observe still converge and Monte Carlo gradient noise is averaged over
+neighbourhoods. ``detail_skip`` leaves the finest levels out: the pyramid then starts at
+res / 2**detail_skip and the maps are its bilinear upsampling to res. Texels finer than
+what any pixel resolves are otherwise a null space of the photometric loss (only their
+average over a pixel's footprint is observed), in which Adam's per-texel normalisation
+turns Monte Carlo noise into a random walk: texel speckle. Values are kept in range by
 a straight-through clamp: the forward pass clamps, the backward pass lets gradients through,
 so a texel pushed past a bound can still come back.
 """
@@ -62,18 +67,20 @@ class BitmapTexture(PackedTexture):
         init_metallic: float = 0.0,
         roughness_range: tuple[float, float] = (0.05, 1.0),
         material_skip: int = 0,
+        detail_skip: int = 0,
         device: str = "cpu",
     ):
         super().__init__()
         self.res = int(res)
         self.levels = max(1, int(levels))
+        self.detail_skip = max(0, int(detail_skip))
         # the finest `material_skip` levels carry albedo only: roughness and metallic vary at
         # res / 2**material_skip at most, a prior against fitting Monte Carlo noise into them
         self.material_skip = min(max(0, int(material_skip)), self.levels - 1)
         init = torch.tensor([init_albedo] * 3 + [init_roughness, init_metallic])
         pyr = []
         for lvl in range(self.levels):
-            r = max(1, self.res >> lvl)
+            r = max(1, self.res >> (lvl + self.detail_skip))
             t = torch.zeros(3 if lvl < self.material_skip else 5, r, r)
             if lvl == self.levels - 1:  # the coarsest level holds the initial values
                 t += init[:, None, None]
@@ -100,6 +107,10 @@ class BitmapTexture(PackedTexture):
                 )[0]
                 + level
             )
+        if self.detail_skip:
+            total = F.interpolate(
+                total[None], size=(self.res, self.res), mode="bilinear", align_corners=False
+            )[0]
         return _ClampST.apply(total, self.lo, self.hi)
 
     @torch.no_grad()
@@ -118,14 +129,16 @@ class BitmapTexture(PackedTexture):
 
     @torch.no_grad()
     def set_maps(self, maps: dict[str, np.ndarray]) -> None:
-        """Make the texture equal to ``maps`` (finest level holds the detail, the rest zero)."""
-        full = torch.zeros(5, self.res, self.res)
+        """Make the texture equal to ``maps`` (finest level holds the detail, the rest zero;
+        with ``detail_skip`` the maps are area-averaged to the finest level's resolution)."""
+        r0 = self.res >> self.detail_skip
+        full = torch.zeros(5, r0, r0)
         for k in MAPS:
             arr = np.asarray(maps[k], np.float32)
             arr = arr[..., None] if arr.ndim == 2 else arr
             m = torch.from_numpy(np.ascontiguousarray(arr)).permute(2, 0, 1)
-            if tuple(m.shape[1:]) != (self.res, self.res):
-                m = F.interpolate(m[None], size=(self.res, self.res), mode="area")[0]
+            if tuple(m.shape[1:]) != (r0, r0):
+                m = F.interpolate(m[None], size=(r0, r0), mode="area")[0]
             full[SLICES[k]] = m
         for level in self.pyramid:
             level.zero_()
