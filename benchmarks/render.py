@@ -31,7 +31,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-DATA = Path("/work/shared/data")
+DATA = ROOT.parent / "shared" / "data"  # the shared data beside the repository
 SPOT = DATA / "meshes/spot/spot.obj"
 HDRI = DATA / "hdri/mud_road_puresky_1k.hdr"
 LR = 0.01

@@ -15,6 +15,7 @@ import argparse
 import os
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -27,7 +28,7 @@ DATA = ROOT.parent / "shared" / "data"
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--executors", default="local,ray")
-    ap.add_argument("--work", default="/tmp/mitexture_sweep_bench")
+    ap.add_argument("--work", default=str(Path(tempfile.gettempdir()) / "mitexture_sweep_bench"))
     ap.add_argument("--sets", default="backpack,teapot")
     args = ap.parse_args()
     if not (DATA / "photos").is_dir():

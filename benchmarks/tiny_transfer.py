@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -33,7 +34,7 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sets", default="", help="photo sets (default: all)")
     ap.add_argument("--meshes", default="teddy,spot")
-    ap.add_argument("--work", default="/tmp/mitexture_tiny_bench")
+    ap.add_argument("--work", default=str(Path(tempfile.gettempdir()) / "mitexture_tiny_bench"))
     ap.add_argument("--config", default=None, help="a preset, e.g. configs/tiny_sds.yaml")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     args = ap.parse_args()

@@ -181,7 +181,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
     p = sub.add_parser(
-        "demo", help="generate a sample (photos, a mesh, a sky), transfer it, write a report"
+        "demo",
+        help="transfer the bundled photos (scenes/) onto a bundled mesh, relight, write a report",
     )
     p.add_argument("--out", default="demo_out", help="output folder (default: demo_out)")
     p.add_argument("--steps", type=int, help="distillation steps")

@@ -242,56 +242,24 @@ def cmd_sweep(args) -> int:
 
 
 def cmd_demo(args) -> int:
-    """Generate a sample (photos of a textured vase, a pebble to texture, a sky), transfer
-    it with the defaults (the tiny backend), relight it and write ``OUT/report.html``."""
-    import time
+    """Transfer the bundled real photos onto a bundled mesh (the tiny backend's defaults),
+    relight the result under a second bundled envmap and write ``OUT/report.html``."""
+    from .pipeline.demo import DEMO, run_demo
 
-    from .config import load_transfer_config
-    from .demo import write_transfer_sample
-    from .pipeline.relight import relight
-    from .pipeline.report import write_report
-    from .pipeline.transfer import run_transfer
-
-    t0 = time.perf_counter()
-    out = Path(args.out)
-    previous_demo = out.is_dir() and {p.name for p in out.iterdir()} <= {
-        "inputs",
-        "result",
-        "report.html",
-    }
-    # running the demo again replaces its own earlier output; nothing else is ever removed
-    if out.is_dir() and any(out.iterdir()):
-        if not previous_demo:
-            raise MitextureError(
-                f"output folder {out} is not empty and not a demo's output: choose an empty "
-                "or new --out"
-            )
-        import shutil
-
-        shutil.rmtree(out)
     _positive_flag("--steps", args.steps)
-    print("generating the sample (photos of a textured vase, a pebble mesh, an HDR sky)...")
-    sample = write_transfer_sample(out / "inputs")
-    overrides = [f"optim.steps={args.steps}"] if args.steps else []
-    cfg = load_transfer_config(None, overrides)
-    res = out / "result"
-    metrics = run_transfer(
-        sample["photos"], sample["mesh"], sample["envmap"], res, cfg, progress=not args.quiet
+    print(
+        f"demo: scenes/photos/{DEMO.photos} onto the {DEMO.mesh} mesh under "
+        f"{DEMO.envmap}, relit under {DEMO.relight_envmap}"
     )
-    relit = relight(res, [sample["relight_envmap"]], res=256, spp=32, progress=not args.quiet)
-    scores = None
-    try:
-        from .evaluate.appearance import evaluate_result
-
-        scores = evaluate_result(res, sample["photos"], res=192, spp=16)
-    except Exception as exc:  # the report is still useful without the metric
-        print(f"(appearance metric skipped: {exc})")
-    report = write_report(out, res, sample["photos"], relit, metrics, scores)
-    msg = f"demo done in {time.perf_counter() - t0:.0f} s: {report}"
+    done = run_demo(Path(args.out), steps=args.steps, progress=not args.quiet)
+    msg = f"demo done in {done['seconds']:.0f} s: {done['report']}"
+    scores = done["scores"]
     if scores:
+        bc = scores["baseline_block_copy"]
         msg += (
-            f" (appearance vs mean colour: colour {scores['colour_ratio']:.2f}, "
-            f"patch {scores['patch_ratio']:.2f})"
+            f"\nappearance ratios to the mean-colour texture (< 1 is better): colour "
+            f"{scores['colour_ratio']:.2f}, patch {scores['patch_ratio']:.2f} (block copy of "
+            f"a photo: {bc['colour_ratio']:.2f}, {bc['patch_ratio']:.2f})"
         )
     print(msg)
     return 0

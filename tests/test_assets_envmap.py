@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from mitexture import scenes
 from mitexture.assets.envmap import (
     envmap_mean_luminance,
     load_envmap,
@@ -15,8 +16,6 @@ from mitexture.assets.envmap import (
 )
 from mitexture.assets.images import save_exr
 from mitexture.errors import MitextureError
-
-HDRI = Path(__file__).resolve().parents[2] / "shared" / "data" / "hdri"
 
 
 def _rgbe(rgb: np.ndarray) -> np.ndarray:
@@ -93,20 +92,19 @@ def test_hdr_bottom_up_orientation_is_flipped(tmp_path):
 
 
 @pytest.mark.parametrize(
-    "name, peak", [("mud_road_puresky_1k", 0.926), ("studio_small_03_1k", 3568.0)]
+    "name, peak, mean", [("mud_road_puresky", 0.918, 0.3661), ("studio_small_03", 3520.0, 2.2137)]
 )
-def test_shared_hdri_known_values(name, peak):
-    path = HDRI / f"{name}.hdr"
-    if not path.exists():
-        pytest.skip(f"shared data absent: {path}")
-    env = load_envmap(path)
-    assert env.shape == (512, 1024, 3)
+def test_bundled_hdri_known_values(name, peak, mean):
+    """The bundled Poly Haven HDRIs (run-length encoded RGBE, 2x2 box-filtered from 1k)."""
+    env = load_envmap(scenes.envmap(name))
+    assert env.shape == (256, 512, 3)
     # mud_road is a soft sky (no value above 1); studio_small_03 has lamps in the thousands.
     assert env.max() == pytest.approx(peak, rel=1e-3)
+    assert envmap_mean_luminance(env) == pytest.approx(mean, rel=1e-3)
     assert env.min() >= 0 and np.isfinite(env).all()
     # Row 0 is the +Y pole: the sky is brighter than the ground.
     if name.startswith("mud_road"):
-        assert env[:100].mean() > env[-100:].mean()
+        assert env[:50].mean() > env[-50:].mean()
 
 
 def test_exr_round_trip(tmp_path):
@@ -140,10 +138,8 @@ def test_normalize_envmap_constant_and_weighting():
     assert envmap_mean_luminance(pole) < 1e-3
 
 
-def test_normalize_shared_hdri():
-    path = HDRI / "st_fagans_interior_1k.hdr"
-    if not path.exists():
-        pytest.skip(f"shared data absent: {path}")
+def test_normalize_bundled_hdri():
+    path = scenes.envmap("st_fagans_interior")
     assert envmap_mean_luminance(normalize_envmap(load_envmap(path))) == pytest.approx(
         1.0, rel=1e-5
     )

@@ -4,15 +4,13 @@ from __future__ import annotations
 
 import struct
 import zlib
-from pathlib import Path
 
 import numpy as np
 import pytest
 
+from mitexture import scenes
 from mitexture.assets import images as im
 from mitexture.errors import MitextureError
-
-DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 
 
 def _pil():
@@ -167,11 +165,8 @@ def test_exif_orientation_is_applied(tmp_path):
 
 
 def test_real_photo_loads(tmp_path):
-    photo = DATA / "photos" / "teapot" / "03.jpg"
-    if not photo.exists():
-        pytest.skip(f"shared data absent: {photo}")
-    out = im.load_image(photo)
-    assert out.shape == (703, 703, 4) and 0.0 <= out.min() and out.max() <= 1.0
+    out = im.load_image(scenes.photos("bear_plushie") / "03.jpg")
+    assert out.shape == (768, 768, 4) and 0.0 <= out.min() and out.max() <= 1.0
 
 
 # ------------------------------------------------------------------------------ save_png

@@ -11,18 +11,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from mitexture import scenes
 from mitexture.assets import mesh as mesh_mod
 from mitexture.assets.mesh import compute_vertex_normals, load_mesh, normalization
 from mitexture.errors import MitextureError
-
-MESHES = Path(__file__).resolve().parents[2] / "shared" / "data" / "meshes"
-
-
-def shared(rel: str) -> Path:
-    path = MESHES / rel
-    if not path.exists():
-        pytest.skip(f"shared data absent: {path}")
-    return path
 
 
 @pytest.fixture
@@ -189,7 +181,7 @@ def test_glb_scene_built_by_trimesh_keeps_node_transform(tmp_path, cache):
 
 
 def test_evo_bowl_uv_equals_raw_gltf_texcoords(cache):
-    gltf_path = shared("evo_bowl/evo_bowl.gltf")
+    gltf_path = scenes.mesh("evo_bowl")
     g = json.loads(gltf_path.read_text())
     acc = g["accessors"][g["meshes"][0]["primitives"][0]["attributes"]["TEXCOORD_0"]]
     view = g["bufferViews"][acc["bufferView"]]
@@ -207,7 +199,7 @@ def test_evo_bowl_uv_equals_raw_gltf_texcoords(cache):
 
 
 def test_teapot_gets_full_atlas_and_keeps_coordinates(cache):
-    path = shared("teapot_newell/teapot.obj")
+    path = scenes.mesh("teapot")
     m = load_mesh(path, cache_dir=cache)
     assert_full_atlas(m)
     assert len(m.faces) == 6320
@@ -224,23 +216,43 @@ def test_teapot_gets_full_atlas_and_keeps_coordinates(cache):
         assert np.ptp(m.normals[inverse.reshape(-1) == g], axis=0).max() < 1e-6
 
 
-def test_teddy_partial_uvs_are_replaced(cache):
-    m = load_mesh(shared("teddy/teddy.obj"), cache_dir=cache)
+def _sphere_obj(path: Path, *, uv_faces: float = 1.0, uv_scale: float = 1.0) -> Path:
+    """An icosphere OBJ whose first ``uv_faces`` share of faces has vt (spherical uvs times
+    ``uv_scale``, so > 1 tiles) and the rest none, in a second object with its own material,
+    as Blender writes a mesh only partly unwrapped."""
+    import trimesh
+
+    s = trimesh.creation.icosphere(subdivisions=2)
+    v = np.asarray(s.vertices)
+    uv = np.stack([np.arctan2(v[:, 0], v[:, 2]) / (2 * np.pi) + 0.5, v[:, 1] * 0.5 + 0.5], 1)
+    lines = [f"v {a:.6f} {b:.6f} {c:.6f}" for a, b, c in v]
+    lines += [f"vt {a:.6f} {b:.6f}" for a, b in uv * uv_scale]
+    n_uv = int(round(uv_faces * len(s.faces)))
+    for k, (a, b, c) in enumerate(np.asarray(s.faces) + 1):
+        if k in (0, n_uv):
+            lines += [f"o part{k}", f"usemtl m{k}"]
+        lines.append(f"f {a}/{a} {b}/{b} {c}/{c}" if k < n_uv else f"f {a} {b} {c}")
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def test_partial_uvs_are_replaced(tmp_path, cache):
+    m = load_mesh(_sphere_obj(tmp_path / "partial.obj", uv_faces=1 / 3), cache_dir=cache)
     assert_full_atlas(m)
-    assert len(m.faces) == 5760
+    assert len(m.faces) == 320
     assert any("partial uvs" in n for n in m.notes)
 
 
-def test_spot_keeps_file_uvs_and_animal_tiling_uvs_are_replaced(cache):
-    spot = load_mesh(shared("spot/spot.obj"), cache_dir=cache)
+def test_spot_keeps_file_uvs_and_tiling_uvs_are_replaced(tmp_path, cache):
+    spot = load_mesh(scenes.mesh("spot"), cache_dir=cache)
     assert spot.notes == [] and len(spot.faces) == 5856
     assert not (cache / "uv").exists()
-    animal_path = shared("animal/animal.obj")
-    animal = load_mesh(animal_path, cache_dir=cache)
-    assert_full_atlas(animal)
-    assert any("outside [0, 1]" in n for n in animal.notes)
-    kept = load_mesh(animal_path, cache_dir=cache, uv_mode="keep")
-    assert kept.uv.min() < -1  # the tiling layout, as the file has it
+    tiling = _sphere_obj(tmp_path / "tiling.obj", uv_scale=4.0)
+    m = load_mesh(tiling, cache_dir=cache)
+    assert_full_atlas(m)
+    assert any("outside [0, 1]" in n for n in m.notes)
+    kept = load_mesh(tiling, cache_dir=cache, uv_mode="keep")
+    assert kept.uv.max() > 3  # the tiling layout, as the file has it
 
 
 def test_atlas_cache_is_written_and_hit(tmp_path, cache, monkeypatch):
@@ -334,8 +346,13 @@ def test_key_is_a_content_hash(tmp_path, cache):
     assert a1.uv.dtype == np.float32 and a1.normals.dtype == np.float32
 
 
-def test_normalization_maps_into_unit_sphere(cache):
-    m = load_mesh(shared("animal/animal.obj"), cache_dir=cache)  # ~115 units across
+def test_normalization_maps_into_unit_sphere(tmp_path, cache):
+    import trimesh
+
+    big = trimesh.load(scenes.mesh("spot"), process=False, force="mesh")
+    big.vertices = big.vertices * 60.0 + [40.0, -7.0, 3.0]  # ~115 units across, off-centre
+    big.export(tmp_path / "big.obj")
+    m = load_mesh(tmp_path / "big.obj", cache_dir=cache)
     center, scale = normalization(m)
     x = (m.vertices - center) * scale
     assert np.linalg.norm(x, axis=1).max() == pytest.approx(1.0, abs=1e-6)

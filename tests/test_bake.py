@@ -2,17 +2,16 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 import pytest
 
+from mitexture import scenes
 from mitexture.assets import MeshData
 from mitexture.errors import MitextureError
 from mitexture.texture.bake import bake_texels, rasterize_uv
 from mitexture.texture.dilate import chart_mask, dilate, texel_coverage_from_uv
 
-SPOT = Path("/work/shared/data/meshes/spot/spot.obj")
+SPOT = scenes.mesh("spot")
 
 
 def quad(uv_max_v: float = 1.0) -> MeshData:
@@ -41,8 +40,6 @@ def uv_sphere(n_lat: int = 12, n_lon: int = 24) -> MeshData:
 
 
 def load_spot() -> MeshData:
-    if not SPOT.exists():
-        pytest.skip("spot test mesh not available")
     import trimesh
 
     m = trimesh.load(SPOT, process=False)

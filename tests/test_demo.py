@@ -1,4 +1,5 @@
-"""The built-in demo sample: procedural vase, its PBR maps, the HDR sky and a small written sample."""
+"""The procedural sample (vase, its PBR maps, the HDR sky; test data) and ``mitexture demo``
+(the bundled real photos onto a bundled mesh) at a small size."""
 
 from __future__ import annotations
 
@@ -233,3 +234,73 @@ def test_transfer_demo_sample_and_report(tmp_path, monkeypatch):
         c["loss_phi"] = c["colour_err"] = None
     page = write_report(tmp_path, res, sample["photos"], relit, back, None).read_text()
     assert page.count("<polyline") == 3
+
+
+SMALL = (
+    "optim.steps=3",
+    "render.res=48",
+    "texture.res=32",
+    "texture.levels=2",
+    "tiny.size=16",
+    "tiny.channels=[8, 16]",
+    "tiny.steps=4",
+    "tiny.photo_res=40",
+    "render.views_res=48",
+    "render.views_spp=4",
+)
+
+
+def test_demo_runs_the_bundled_photos_and_writes_the_report(tmp_path, monkeypatch):
+    """``mitexture demo``'s run at a small size: the real photos land in OUT/inputs/photos,
+    the report shows photos, masks, the 4 views, relit views, the turntable GIF, curves, the
+    metric with both baselines and timings; a rerun replaces the demo's own files only."""
+    import dataclasses
+    import re
+
+    from mitexture import scenes
+    from mitexture.errors import MitextureError
+    from mitexture.pipeline.demo import DEMO, run_demo
+
+    monkeypatch.setenv("MITEXTURE_CACHE", str(tmp_path / "cache"))
+    settings = dataclasses.replace(
+        DEMO,
+        overrides=SMALL,
+        turntable=3,
+        relight_res=32,
+        relight_spp=4,
+        eval_res=64,
+        eval_spp=4,
+    )
+    out = tmp_path / "demo"
+    done = run_demo(out, settings, progress=False)
+    photos = sorted(p.name for p in (out / "inputs" / "photos").iterdir())
+    assert photos == sorted(p.name for p in scenes.photos(DEMO.photos).iterdir())
+    assert all(p.endswith(".jpg") for p in photos)  # the real photos, not renders
+    assert (out / "result" / "metrics.json").is_file()
+    relit = out / "result" / "relight"
+    assert (relit / "turntable.gif").is_file()
+    assert len(list((relit / "studio_small_03").glob("*.png"))) == 4
+    page = done["report"].read_text()
+    srcs = re.findall(r'src="([^"]+)"', page)
+    for src in srcs:
+        assert (out / src).is_file(), src
+    assert sum(s.startswith("inputs/photos/") for s in srcs) == 5
+    assert any(s.endswith("photos_masked.png") for s in srcs)
+    assert sum("/renders/" in s for s in srcs) == 4
+    assert sum("/relight/studio_small_03/" in s for s in srcs) == 4
+    assert any(s.endswith("turntable.gif") for s in srcs)
+    assert page.count("<svg") == 3
+    for row in ("result", "mean-colour texture (baseline)", "block copy of a photo (baseline)"):
+        assert f">{row}</td>" in page, row
+    assert "relight_s" in page and "evaluate_s" in page and "personalize_s" in page
+    scores = done["scores"]
+    assert scores["colour_ratio"] > 0 and scores["baseline_block_copy"]["patch_ratio"] > 0
+
+    # again into the same folder: the demo's own output is replaced, a stranger's refused
+    (out / "result" / "relight" / "stale.txt").write_text("x")
+    run_demo(out, dataclasses.replace(settings, turntable=0), progress=False)
+    assert not (out / "result" / "relight" / "stale.txt").exists()
+    (out / "notes.txt").write_text("mine")
+    with pytest.raises(MitextureError, match="not a demo's output"):
+        run_demo(out, settings, progress=False)
+    assert (out / "notes.txt").read_text() == "mine"

@@ -10,13 +10,14 @@ import numpy as np
 import pytest
 from PIL import Image
 
+from mitexture import scenes
 from mitexture.assets import MeshData
 from mitexture.assets.images import load_exr, save_exr
 from mitexture.errors import MitextureError
 from mitexture.export import export_all, read_textures, write_glb, write_obj, write_textures
 from mitexture.export.mitsuba_xml import look_at, write_ply, write_scene_xml
 
-SPOT = Path("/work/shared/data/meshes/spot/spot.obj")
+SPOT = scenes.mesh("spot")
 
 
 def quad() -> MeshData:
@@ -28,8 +29,6 @@ def quad() -> MeshData:
 
 
 def load_spot() -> MeshData:
-    if not SPOT.exists():
-        pytest.skip("spot test mesh not available")
     import trimesh
 
     m = trimesh.load(SPOT, process=False)
@@ -189,9 +188,20 @@ def test_glb_albedo_only_is_dielectric(tmp_path):
 # ----------------------------------------------------------------------------- OBJ
 
 
-def test_obj_roundtrip(tmp_path):
-    import trimesh
+def _obj_lists(path: Path) -> tuple[dict[str, np.ndarray], np.ndarray]:
+    """The v/vt/vn lists of an OBJ and its faces as (F, 3 corners, 3 indices) zero-based."""
+    lists: dict[str, list] = {"v": [], "vt": [], "vn": []}
+    faces = []
+    for line in path.read_text().splitlines():
+        tag, *rest = line.split() or [""]
+        if tag in lists:
+            lists[tag].append([float(x) for x in rest])
+        elif tag == "f":
+            faces.append([[int(i) - 1 for i in corner.split("/")] for corner in rest])
+    return {k: np.array(v) for k, v in lists.items()}, np.array(faces)
 
+
+def test_obj_roundtrip(tmp_path):
     mesh = load_spot()
     maps = block_maps(32, 4)
     write_obj(tmp_path, mesh, maps)
@@ -205,14 +215,59 @@ def test_obj_roundtrip(tmp_path):
         assert line in mtl.splitlines()
     for name in ("albedo", "roughness", "metallic"):
         assert (tmp_path / "textures" / f"{name}.png").exists()
+    lists, faces = _obj_lists(tmp_path / "model.obj")
+    # every face corner: its position, uv (OBJ: bottom-left) and normal, as MeshData has them
+    corners = mesh.faces.reshape(-1)
+    f = faces.reshape(-1, 3)
+    np.testing.assert_array_equal(lists["v"][f[:, 0]].astype(np.float32), mesh.vertices[corners])
+    np.testing.assert_allclose(lists["vt"][f[:, 1], 0], mesh.uv[corners, 0], atol=1e-7)
+    np.testing.assert_allclose(1 - lists["vt"][f[:, 1], 1], mesh.uv[corners, 1], atol=1e-6)
+    np.testing.assert_allclose(lists["vn"][f[:, 2]], mesh.normals[corners], atol=1e-6)
+    # trimesh (which splits the corners back into vertices) reads the same mesh and albedo
+    import trimesh
+
     m = trimesh.load(tmp_path / "model.obj", process=False)
-    np.testing.assert_array_equal(m.vertices.astype(np.float32), mesh.vertices)  # %.9g is exact
-    np.testing.assert_array_equal(m.faces, mesh.faces)
-    np.testing.assert_allclose(m.visual.uv[:, 0], mesh.uv[:, 0], atol=1e-7)
-    np.testing.assert_allclose(1 - m.visual.uv[:, 1], mesh.uv[:, 1], atol=1e-6)  # OBJ: bottom-left
-    np.testing.assert_allclose(m.vertex_normals, mesh.normals, atol=1e-5)
+    assert len(m.faces) == len(mesh.faces)
+    np.testing.assert_allclose(m.vertices[m.faces], mesh.vertices[mesh.faces], atol=1e-6)
     img = np.asarray(m.visual.material.image.convert("RGB"))
     np.testing.assert_array_equal(img, srgb8(maps["albedo"]))
+
+
+def test_obj_keeps_a_closed_mesh_closed(tmp_path):
+    """Positions are written once, uvs separately: Spot (split at its uv seams in MeshData)
+    comes out as one closed part, as Blender's importer sees it (edges by position index)."""
+    mesh = load_spot()
+    write_obj(tmp_path, mesh, block_maps(16, 4))
+    lists, faces = _obj_lists(tmp_path / "model.obj")
+    assert len(lists["v"]) == len(np.unique(mesh.vertices, axis=0)) == 2930
+    assert len(lists["vt"]) == len(mesh.vertices) > len(lists["v"])
+    tri = faces[:, :, 0]
+    edges = np.sort(np.concatenate([tri[:, [0, 1]], tri[:, [1, 2]], tri[:, [2, 0]]]), axis=1)
+    _, counts = np.unique(edges, axis=0, return_counts=True)
+    assert np.all(counts == 2)  # no open edge, none shared by three faces
+    import scipy.sparse as sp
+    from scipy.sparse.csgraph import connected_components
+
+    n = len(lists["v"])
+    graph = sp.coo_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])), shape=(n, n))
+    assert connected_components(graph, directed=False)[0] == 1
+
+
+def test_mtl_matches_the_principled_bsdf_and_warns_about_blender(tmp_path):
+    from mitexture.export.obj import phong_exponent
+
+    write_obj(tmp_path, quad(), block_maps(8, 2))
+    mtl = (tmp_path / "model.mtl").read_text()
+    lines = mtl.splitlines()
+    # Blender turns the mean of Ks into Specular IOR Level: 0.5 is Mitsuba's default specular
+    assert "Ks 0.5 0.5 0.5" in lines and "Pr 1" in lines and "Pm 1" in lines
+    comments = " ".join(line for line in lines if line.startswith("#"))
+    assert "Non-Color" in comments and "model.glb" in comments and "three.js" in comments
+    assert all(line.startswith("#") for line in lines[: lines.index("newmtl mitexture")])
+    rough = read_textures(tmp_path / "textures")["roughness"].mean()
+    ns = float(next(line for line in lines if line.startswith("Ns ")).split()[1])
+    assert ns == pytest.approx(phong_exponent(rough), rel=1e-3)
+    assert phong_exponent(0.0) == 1000 and phong_exponent(1.0) == 0
 
 
 # ----------------------------------------------------------------------------- Mitsuba
@@ -347,7 +402,7 @@ def test_spot_export_renders_like_the_original_asset(tmp_path, mi):
     ref = mi.load_dict(
         {
             "type": "scene",
-            "integrator": {"type": "prb", "max_depth": 3},
+            "integrator": {"type": "prb", "max_depth": 3, "hide_emitters": True},
             "light": {"type": "constant"},
             "mesh": {
                 "type": "obj",
@@ -401,7 +456,7 @@ def test_scene_xml_renders_as_the_runs_renderer(tmp_path, mi):
     camera = Camera(default_camera(bowl), 40.0, 48, 48)  # the exported scene's own view
     renderer = Renderer(bowl, env, texture_res=16, envmap_rotation_deg=70.0, max_depth=2)
     run = renderer.render(maps, camera, spp=256, seed=0).numpy()
-    inside = run[..., 3] > 0.999  # the background is hidden by the run, shown by scene.xml
+    inside = run[..., 3] > 0.999  # the object, not its fringe
     assert inside.mean() > 0.3
     sensor = mi.load_dict(
         {
@@ -423,6 +478,8 @@ def test_scene_xml_renders_as_the_runs_renderer(tmp_path, mi):
         out = tmp_path / str(len(list(tmp_path.iterdir())))
         export_all(out, bowl, maps, envmap_path=env_path, formats=("mitsuba",), **export_args)
         img = np.array(mi.render(mi.load_file(str(out / "scene.xml")), sensor=sensor, spp=256))
+        # the envmap lights the object but is hidden behind it, as in the run's renders
+        assert np.abs(img[..., :3][run[..., 3] == 0]).max() == 0
         rgb, ref = img[..., :3][inside], run[..., :3][inside]
         return float(np.abs(rgb - ref).mean() / ref.mean())
 

@@ -2,14 +2,10 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 import pytest
 
 from mitexture.config import FitConfig, load_config
-
-DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 
 
 def _fit(views_dir, mesh_path, env_path, out, overrides):
@@ -21,39 +17,29 @@ def _fit(views_dir, mesh_path, env_path, out, overrides):
 
 @pytest.fixture(scope="module")
 def spot_small(tmp_path_factory):
-    """Spot with its albedo (box-filtered to 128), striped roughness, metallic 0: 12 views."""
-    mesh_path = DATA / "meshes" / "spot" / "spot.obj"
-    if not mesh_path.is_file():
-        pytest.skip("shared data (spot) not available")
-    import torch
-    import torch.nn.functional as F
-
-    from mitexture.assets.envmap import load_envmap, normalize_envmap, save_envmap_exr
-    from mitexture.assets.images import load_image
+    """The bundled Spot with its albedo (box-filtered to 128), striped roughness, metallic 0:
+    12 calibrated views under the bundled sky (``scenes.write_fit_views``), the studio for
+    relighting."""
+    from mitexture import scenes
     from mitexture.assets.mesh import load_mesh
-    from mitexture.pipeline.synthetic import striped_roughness, write_fit_case
+    from mitexture.pipeline.synthetic import striped_roughness
 
     work = tmp_path_factory.mktemp("spot")
-    mesh = load_mesh(mesh_path)
-    alb = load_image(DATA / "meshes" / "spot" / "spot_texture.png")[..., :3]
-    alb = (
-        F.interpolate(torch.from_numpy(alb).permute(2, 0, 1)[None], size=(128, 128), mode="area")[0]
-        .permute(1, 2, 0)
-        .numpy()
-    )
+    mesh_path = scenes.mesh("spot")
     gt = {
-        "albedo": alb,
+        "albedo": scenes.setup_maps("spot_sky", 128)["albedo"],
         "roughness": striped_roughness(128),
         "metallic": np.zeros((128, 128, 1), np.float32),
     }
-    envs = {}
-    for tag, name in (("train", "mud_road_puresky_1k.hdr"), ("test", "studio_small_03_1k.hdr")):
-        envs[tag] = work / f"{tag}.exr"
-        save_envmap_exr(envs[tag], normalize_envmap(load_envmap(DATA / "hdri" / name))[::4, ::4])
-    write_fit_case(
-        work / "views", mesh, gt, load_envmap(envs["train"]), n_views=12, res=96, spp=32, fmt="exr"
-    )
-    return {"work": work, "mesh": mesh, "mesh_path": mesh_path, "gt": gt, "envs": envs}
+    scenes.write_fit_views(work / "views", "spot_sky", maps=gt, n_views=12, res=96, spp=32)
+    envs = {"train": scenes.envmap("mud_road_puresky"), "test": scenes.envmap("studio_small_03")}
+    return {
+        "work": work,
+        "mesh": load_mesh(mesh_path),
+        "mesh_path": mesh_path,
+        "gt": gt,
+        "envs": envs,
+    }
 
 
 @pytest.mark.parametrize(

@@ -12,14 +12,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from conftest import gradient_envmap, uv_sphere
+from conftest import gradient_envmap
 
+from mitexture import scenes
 from mitexture.assets import MeshData
 from mitexture.render.bridge import Renderer
 from mitexture.render.camera import orbit_camera
 from mitexture.texture.bitmap import BitmapTexture
 
-SPOT = Path("/work/shared/data/meshes/spot/spot.obj")
+SPOT = scenes.mesh("spot")
 STEPS = 2000
 WARMUP = 200
 RES = 64
@@ -36,9 +37,7 @@ def rss_mb() -> float:
 
 
 def load_mesh() -> MeshData:
-    """Spot (a real mesh with uv seams) when the shared data is there, else a fine uv-sphere."""
-    if not SPOT.exists():
-        return uv_sphere(64, 128)
+    """Spot (a real mesh with uv seams), scaled to radius ~1."""
     import trimesh
 
     m = trimesh.load(SPOT, process=False, force="mesh")

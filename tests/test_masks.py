@@ -1,6 +1,6 @@
 """Automatic foreground masks: GrabCut on synthetic photos, the mask checks, load_photos'
-fallback order (--masks, alpha, automatic) and the mask report; the shared casual photos
-(/work/shared/data/photos) when they are present."""
+fallback order (--masks, alpha, automatic) and the mask report; the bundled casual photos
+(scenes/photos), and all of the shared ones (../shared/data/photos) in the slow set."""
 
 from __future__ import annotations
 
@@ -12,10 +12,11 @@ import numpy as np
 import pytest
 from conftest import write_photos
 
+from mitexture import scenes
 from mitexture.assets import masks as M
 from mitexture.assets.photos import load_photos
 
-SHARED = Path("/work/shared/data/photos")
+SHARED = Path(__file__).resolve().parents[2] / "shared" / "data" / "photos"
 
 
 def synthetic_photo(h=192, w=256, seed=0, centre=(0.5, 0.52)):
@@ -228,14 +229,12 @@ def _shared_mask(path):
     return float((m > 0.5).mean()), M.mask_problems(m)
 
 
-@pytest.mark.skipif(not SHARED.is_dir(), reason="shared casual photos not present")
-def test_shared_photos_get_plausible_masks():
+def _check_plausible_masks(files: list[Path]) -> None:
     """Every casual photo gets a non-empty mask; >= 80 % do not touch most of the border.
     (auto_mask works at 512 px anyway, so the photos are decoded reduced, for speed; OpenCV
     releases the GIL, so a thread per core shares the ~1 s a photo.)"""
     from concurrent.futures import ThreadPoolExecutor
 
-    files = sorted(SHARED.glob("*/*.jpg"))
     assert files
     with ThreadPoolExecutor(max_workers=max(1, min(4, os.cpu_count() or 1))) as pool:
         results = dict(zip(files, pool.map(_shared_mask, files), strict=True))
@@ -248,6 +247,17 @@ def test_shared_photos_get_plausible_masks():
             assert "mask is empty" not in probs, f
         n_ok += len(mine) - len(flagged)
     assert n_ok >= 0.8 * len(files), (n_ok, len(files))
+
+
+def test_bundled_photos_get_plausible_masks():
+    _check_plausible_masks(sorted(scenes.ROOT.glob("photos/*/*.jpg")))
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not SHARED.is_dir(), reason="real-data benchmark: needs ../shared/data/photos")
+def test_shared_photos_get_plausible_masks():
+    """All 27 shared casual photos (5 sets), at full size (decoded reduced)."""
+    _check_plausible_masks(sorted(SHARED.glob("*/*.jpg")))
 
 
 def test_mask_folder_wins_over_alpha_which_wins_over_auto(tmp_path, monkeypatch):

@@ -122,14 +122,6 @@ def test_quickstart(tmp_path):
     check_quickstart(execute("quickstart.ipynb", tmp_path), tmp_path)
 
 
-@pytest.mark.slow
-def test_quickstart_demo_sample(tmp_path):
-    """The branch taken where the shared data is absent: the demo's generated sample."""
-    nb = execute("quickstart.ipynb", tmp_path, MITEXTURE_DATA=str(tmp_path / "no_shared_data"))
-    assert "generated the demo sample" in stream_text(cell_containing(nb, "PHOTO_SET ="))
-    check_quickstart(nb, tmp_path)
-
-
 # --------------------------------------------------------------------------- experiments
 def write_handmade_sweep(folder: Path) -> Path:
     """A sweep folder in the layout ``mitexture sweep`` writes (results.csv, results.md,

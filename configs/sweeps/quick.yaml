@@ -1,10 +1,11 @@
-# A 2-preset smoke grid in about two minutes on a laptop CPU: the shared backpack photos onto
-# Spot, VSD (the default) against SDS, at the quick preset's size. Paths are relative to
-# this file. Run it with:  mitexture sweep configs/sweeps/quick.yaml --out sweep_quick
+# A 2-preset smoke grid in about two minutes on a laptop CPU: the bundled bear_plushie photos
+# onto the bundled Spot, VSD (the default) against SDS, at the quick preset's size. Paths are
+# relative to this file (the data ships in scenes/). Run it with:
+#   mitexture sweep configs/sweeps/quick.yaml --out sweep_quick
 photos:
-  backpack: ../../../shared/data/photos/backpack
+  bear_plushie: ../../scenes/photos/bear_plushie
 meshes:
-  spot: ../../../shared/data/meshes/spot/spot.obj
+  spot: ../../scenes/meshes/spot/spot.obj
 envmaps: [studio]
 base: ../quick.yaml
 presets:

@@ -100,6 +100,7 @@ def _add_sensor(
     _add(film, "integer", "width", value=str(int(resolution[0])))
     _add(film, "integer", "height", value=str(int(resolution[1])))
     _add(film, "string", "pixel_format", value="rgba")
+    _add(film, "rfilter", type="box")  # the renderer's pixel filter
 
 
 def _add_emitter(scene: ET.Element, env: str | None, scale: float, rotation_deg: float) -> None:
@@ -115,7 +116,9 @@ def _add_emitter(scene: ET.Element, env: str | None, scale: float, rotation_deg:
     _add(rot, "rotate", y="1", angle=repr(float(rotation_deg)))
 
 
-def _add_shape(scene: ET.Element, mesh_file: str, textures: Mapping[str, str]) -> None:
+def _add_shape(
+    scene: ET.Element, mesh_file: str, textures: Mapping[str, str | float | Sequence[float]]
+) -> None:
     ext = Path(mesh_file).suffix.lower().lstrip(".")
     # Fixed ids give stable mi.traverse keys: 'mesh.bsdf.brdf_0.base_color.data', 'envmap.data'
     shape = _add(scene, "shape", type=ext, id="mesh")
@@ -132,8 +135,19 @@ def _add_shape(scene: ET.Element, mesh_file: str, textures: Mapping[str, str]) -
     ):
         if key not in textures:
             continue
+        value = textures[key]
+        if not isinstance(value, (str, os.PathLike)):  # a constant: linear RGB or a scalar
+            v = np.atleast_1d(np.asarray(value, np.float64))
+            if key == "albedo":
+                rgb = v if v.size == 3 else np.repeat(v[:1], 3)
+                _add(bsdf, "rgb", param, value=" ".join(repr(float(x)) for x in rgb))
+            else:
+                _add(bsdf, "float", param, value=repr(float(v[0])))
+            continue
         tex = _add(bsdf, "texture", param, type="bitmap")
-        _add(tex, "string", "filename", value=textures[key])
+        _add(tex, "string", "filename", value=Path(value).as_posix())
+        # the renderer's lookup: bilinear, clamped (uv charts do not tile)
+        _add(tex, "string", "wrap_mode", value="clamp")
         if raw:
             _add(tex, "boolean", "raw", value="true")
 
@@ -141,7 +155,7 @@ def _add_shape(scene: ET.Element, mesh_file: str, textures: Mapping[str, str]) -
 def write_scene_xml(
     path: str | os.PathLike,
     mesh_file: str,
-    textures: Mapping[str, str],
+    textures: Mapping[str, str | float | Sequence[float]],
     *,
     envmap_path: str | os.PathLike | None = None,
     envmap_scale: float = 1.0,
@@ -151,12 +165,14 @@ def write_scene_xml(
     resolution: tuple[int, int] = (512, 512),
     spp: int = 128,
     max_depth: int = 2,
+    hide_emitters: bool = True,
 ) -> Path:
     """Write a Mitsuba 3 scene: the mesh with a principled BSDF fed by bitmap textures, an
     envmap (or a constant white emitter when ``envmap_path`` is None) and the prb integrator.
 
     ``mesh_file`` and the ``textures`` paths ({'albedo'|'roughness'|'metallic': path}, linear EXR
-    recommended) are written as given -- relative paths resolve against the XML's folder when
+    recommended; a number or an RGB triple instead of a path is a constant: linear RGB for
+    albedo) are written as given -- relative paths resolve against the XML's folder when
     loaded with ``mi.load_file``. ``envmap_path`` is written relative when it lies inside the
     XML's folder (a self-contained, relocatable result), absolute otherwise. ``to_world`` (4x4,
     Mitsuba camera frame) and ``fov`` (degrees, horizontal) add a perspective sensor; without
@@ -164,7 +180,8 @@ def write_scene_xml(
 
     To reproduce a run, pass what its renderer used: ``envmap_rotation_deg`` (the envmap's
     rotation about +Y, ``envmap.rotation_deg``) and ``max_depth`` (``render.max_depth``: 2 =
-    direct light only, 3 = one bounce).
+    direct light only, 3 = one bounce). ``hide_emitters`` (default, as the renderer) keeps
+    the envmap out of the background: black with alpha 0, ready to composite; False shows it.
     """
     env = None
     if envmap_path is not None:
@@ -176,6 +193,8 @@ def write_scene_xml(
     scene = ET.Element("scene", version="3.0.0")
     integ = _add(scene, "integrator", type="prb")
     _add(integ, "integer", "max_depth", value=str(int(max_depth)))
+    # as the renderer: the envmap lights the object but is not seen behind it (alpha 0)
+    _add(integ, "boolean", "hide_emitters", value="true" if hide_emitters else "false")
     if to_world is not None:
         _add_sensor(scene, to_world, fov, resolution, spp)
     _add_emitter(scene, env, envmap_scale, envmap_rotation_deg)

@@ -43,6 +43,39 @@ def _img(src: Path, base: Path, width: int = 192, title: str = "") -> str:
     return f'<figure><img src="{html.escape(rel)}" width="{width}">{cap}</figure>'
 
 
+def _scores_table(scores: dict) -> list[str]:
+    """The appearance metric: the result against both baselines, as SWDs and as ratios."""
+    mc = scores.get("baseline_mean_colour", {})
+    bc = scores.get("baseline_block_copy", {})
+    rows = [
+        ("result", scores, scores.get("colour_ratio"), scores.get("patch_ratio")),
+        ("mean-colour texture (baseline)", mc, 1.0 if mc else None, 1.0 if mc else None),
+        ("block copy of a photo (baseline)", bc, bc.get("colour_ratio"), bc.get("patch_ratio")),
+    ]
+
+    def cell(x) -> str:
+        return f"{x:.3f}" if isinstance(x, (int, float)) and np.isfinite(x) else "-"
+
+    out = [
+        "<h2>Appearance metric</h2><p>Sliced Wasserstein distances (SWD) between the photos' "
+        "and the 4 views' foreground colours and 7x7 patches, and the same as ratios to the "
+        "mean-colour texture's (&lt; 1 is better than painting the object one colour). A "
+        "method should beat both baselines on both ratios.</p><table>",
+        "<tr><th></th><th>colour SWD</th><th>patch SWD</th><th>colour ratio</th>"
+        "<th>patch ratio</th></tr>",
+    ]
+    for name, d, cr, pr in rows:
+        if not d:
+            continue
+        out.append(
+            f"<tr><td style='text-align:left'>{html.escape(name)}</td>"
+            f"<td>{cell(d.get('colour_swd'))}</td><td>{cell(d.get('patch_swd'))}</td>"
+            f"<td>{cell(cr)}</td><td>{cell(pr)}</td></tr>"
+        )
+    out.append("</table>")
+    return out
+
+
 def write_report(
     out: Path,
     result: Path,
@@ -50,10 +83,18 @@ def write_report(
     relight_dir: Path | None,
     metrics: dict,
     scores: dict | None = None,
+    *,
+    extra_timings: dict | None = None,
+    about: dict | None = None,
 ) -> Path:
-    """Write ``out/report.html`` for the transfer in ``result`` (paths inside ``out``)."""
+    """Write ``out/report.html`` for the transfer in ``result`` (paths inside ``out``).
+
+    ``extra_timings``: more ``name_s`` seconds for the timings table (relight, evaluation);
+    ``about``: what went in (name -> text), listed at the top."""
+    from ..assets.photos import image_files
+
     out, result = Path(out), Path(result)
-    photos = sorted(p for p in Path(photos_dir).glob("*.png"))
+    photos = image_files(Path(photos_dir))
     parts = [
         "<!doctype html><html><head><meta charset='utf-8'><title>mitexture demo</title>",
         "<style>body{font-family:sans-serif;margin:24px;max-width:1100px}"
@@ -61,12 +102,20 @@ def write_report(
         "figcaption{font-size:12px;color:#555}table{border-collapse:collapse}"
         "td,th{border:1px solid #ccc;padding:3px 8px;font-size:13px;text-align:right}</style>",
         "</head><body><h1>mitexture: texture transfer demo</h1>",
-        "<p>Photos of a procedurally textured vase (rendered by mitexture) are transferred onto "
-        "a different mesh with the default <b>tiny</b> backend: a small denoiser trained on "
-        "the photos, score-distilled into the texture (PGSD).</p>",
-        "<h2>Inputs</h2>",
-        "".join(_img(p, out, 160, p.name) for p in photos),
+        "<p>Casual photos of an object are transferred onto a different mesh with the default "
+        "<b>tiny</b> backend: a small denoiser trained from scratch on the photos, "
+        "score-distilled into the mesh's albedo, roughness and metallic maps (PGSD). No "
+        "pretrained weights are involved.</p>",
     ]
+    if about:
+        parts.append("<table>")
+        parts += [
+            f"<tr><th style='text-align:left'>{html.escape(k)}</th>"
+            f"<td style='text-align:left'>{html.escape(str(v))}</td></tr>"
+            for k, v in about.items()
+        ]
+        parts.append("</table>")
+    parts += ["<h2>Inputs</h2>", "".join(_img(p, out, 160, p.name) for p in photos)]
     sheet = result / "inputs" / "photos_masked.png"
     if sheet.is_file():
         parts += ["<h3>Photos with their masks, as used</h3>", _img(sheet, out, 800)]
@@ -78,13 +127,27 @@ def write_report(
             if (result / "renders" / f"{v}.png").is_file()
         )
     )
-    albedo = result / "textures" / "albedo.png"
-    if albedo.is_file():
-        parts += ["<h3>Albedo map</h3>", _img(albedo, out, 256)]
+    maps = [result / "textures" / f"{k}.png" for k in ("albedo", "roughness", "metallic")]
+    if any(m.is_file() for m in maps):
+        parts += [
+            "<h3>Texture maps</h3>",
+            "".join(_img(m, out, 256, m.stem) for m in maps if m.is_file()),
+        ]
     if relight_dir is not None and Path(relight_dir).is_dir():
+        relight_dir = Path(relight_dir)
         parts.append("<h2>Relit under a second envmap</h2>")
-        imgs = sorted(Path(relight_dir).rglob("*.png"))
-        parts.append("".join(_img(p, out, 240, p.stem) for p in imgs if "contact" not in p.name))
+        # each envmap's views in the standard order, then any others (relight --views N)
+        order = {v: i for i, v in enumerate(VIEWS)}
+        imgs = sorted(
+            (p for p in relight_dir.rglob("*.png") if "contact" not in p.name),
+            key=lambda p: (p.parent.as_posix(), order.get(p.stem, len(order)), p.stem),
+        )
+        for folder in dict.fromkeys(p.parent for p in imgs):
+            parts.append(f"<h3>{html.escape(folder.name)}</h3>")
+            parts.append("".join(_img(p, out, 240, p.stem) for p in imgs if p.parent == folder))
+        gif = relight_dir / "turntable.gif"
+        if gif.is_file():
+            parts += ["<h3>Turntable</h3>", _img(gif, out, 320)]
     curve = metrics.get("curve", [])
     parts += [
         "<h2>Distillation</h2>",
@@ -97,23 +160,10 @@ def write_report(
         ),
     ]
     if scores:
-        parts += [
-            "<h2>Appearance metric</h2><p>Sliced Wasserstein distances to the photos as "
-            "ratios to a texture of the photos' mean colour (&lt; 1 is better).</p><table>",
-            "<tr><th></th><th>colour ratio</th><th>patch ratio</th></tr>",
-            f"<tr><td>result</td><td>{scores['colour_ratio']:.3f}</td>"
-            f"<td>{scores['patch_ratio']:.3f}</td></tr>",
-        ]
-        bc = scores.get("baseline_block_copy")
-        if bc:
-            parts.append(
-                f"<tr><td>block copy of a photo</td><td>{bc['colour_ratio']:.3f}</td>"
-                f"<td>{bc['patch_ratio']:.3f}</td></tr>"
-            )
-        parts.append("</table>")
-    t = metrics.get("timings", {})
+        parts += _scores_table(scores)
+    t = {**metrics.get("timings", {}), **(extra_timings or {})}
     rows = "".join(
-        f"<tr><td>{html.escape(k)}</td><td>{v:.1f}</td></tr>"
+        f"<tr><td style='text-align:left'>{html.escape(k)}</td><td>{v:.1f}</td></tr>"
         for k, v in t.items()
         if isinstance(v, (int, float)) and k.endswith("_s")
     )
