@@ -174,7 +174,11 @@ class Renderer:
             si = self.scene.ray_intersect(ray)
             hit = si.is_valid()
             uv = np.stack([np.array(si.uv.x), np.array(si.uv.y)], -1).reshape(h, w, 2)
-            return uv.astype(np.float32), np.array(hit).reshape(h, w)
+        # the next render sets its camera afresh: measured, a render right after this call
+        # with the same camera (set_camera skipped) did not match one with the camera set
+        # anew, which broke the bit-for-bit resume of fit (1e-3 of the motion after 20 steps)
+        self._camera = None
+        return uv.astype(np.float32), np.array(hit).reshape(h, w)
 
     def render_aov(self, camera: Camera, *, spp: int = 4, seed: int = 0) -> dict[str, np.ndarray]:
         """Geometry buffers: ``mask`` (H, W) coverage, ``depth`` (H, W, 0 outside),
