@@ -15,21 +15,24 @@ from mitexture.errors import MitextureError
 from mitexture.render.bridge import Renderer
 from mitexture.render.camera import Camera, look_at
 from mitexture.texture.bitmap import BitmapTexture
-from mitexture.texture.footprint import detail_skip_for, pixel_texel_areas, texel_lod
+from mitexture.texture.footprint import detail_skip_for, texel_lod, triangle_ratios
 
 
-def test_pixel_texel_areas_is_the_jacobian_determinant():
-    """An affine uv field u = a x + b y, v = c x + d y covers |ad - bc| res^2 texels per
-    pixel; pixels next to a miss are left out."""
-    h, w, res = 20, 30, 64
-    y, x = np.mgrid[0:h, 0:w].astype(np.float64)
-    a, b, c, d = 0.01, 0.003, -0.002, 0.02
-    uv = np.stack([a * x + b * y + 0.1, c * x + d * y + 0.3], -1)
-    mask = np.ones((h, w))
-    mask[5, 7] = 0
-    areas = pixel_texel_areas(uv, mask, res)
-    assert areas.size == (h - 1) * (w - 1) - 3  # (5,7) itself and its left and upper pixel
-    np.testing.assert_allclose(areas, abs(a * d - b * c) * res**2, rtol=1e-9)
+def test_triangle_ratio_is_texel_area_over_pixel_area():
+    """A triangle facing the camera at distance d: its pixel area is its world area times
+    (focal / d)^2, its texel area its uv area times res^2 (an independent computation)."""
+    d, fov, w, res = 4.0, 40.0, 100, 256
+    v = np.array([[0.0, 0.0, 0.0], [0.5, 0.0, 0.0], [0.0, 0.4, 0.0]])
+    uv = np.array([[0.1, 0.1], [0.3, 0.1], [0.1, 0.2]], np.float32)
+    tri = MeshData(v, np.array([[0, 1, 2]], np.int32), uv, np.tile(np.float32([0, 0, 1]), (3, 1)))
+    cam = Camera(look_at((0, 0, d), (0, 0, 0)), fov, w, w)
+    ratio, px = triangle_ratios(tri, cam, res)
+    focal = w / (2 * math.tan(math.radians(fov / 2)))
+    expect_px = 0.5 * 0.5 * 0.4 * (focal / d) ** 2
+    np.testing.assert_allclose(px, [expect_px], rtol=1e-9)
+    np.testing.assert_allclose(ratio, [0.5 * 0.2 * 0.1 * res**2 / expect_px], rtol=1e-6)  # f32 uv
+    behind = Camera(look_at((0, 0, d), (0, 0, 2 * d)), fov, w, w)
+    assert triangle_ratios(tri, behind, res)[0].size == 0
 
 
 def quad(half: float = 1.0) -> MeshData:
@@ -45,16 +48,14 @@ def test_texel_lod_of_a_facing_quad_matches_the_pinhole_geometry(dist, width):
     2 dist tan(fov / 2) / width units wide, one texel 2 / res, so the mip level is
     log2(dist tan(fov / 2) res / width)."""
     res, fov = 1024, 30.0
-    r = Renderer(quad(), np.ones((8, 16, 3), np.float32), texture_res=8)
     cam = Camera(look_at((0, 0, dist), (0, 0, 0)), fov, width, width)
     expected = math.log2(dist * math.tan(math.radians(fov / 2)) * res / width)
-    assert texel_lod(r, [cam], res) == pytest.approx(expected, abs=0.02)
+    assert texel_lod(quad(), [cam], res) == pytest.approx(expected, abs=1e-6)
 
 
 def test_texel_lod_without_hits_is_nan_and_skips_nothing():
-    r = Renderer(quad(), np.ones((8, 16, 3), np.float32), texture_res=8)
     away = Camera(look_at((0, 0, 3), (0, 0, 6)), 30.0, 16, 16)
-    lod = texel_lod(r, [away], 1024)
+    lod = texel_lod(quad(), [away], 1024)
     assert math.isnan(lod) and detail_skip_for(lod) == 0
 
 
@@ -139,7 +140,7 @@ def test_leaving_out_unresolved_levels_removes_texel_noise(sphere, grad_env):
     for skip in ("auto", 0):
         cfg = load_fit_cfg(t, skip)
         if skip == "auto":
-            measured, lod = measured_detail_skip(cfg, r, cams)
+            measured, lod = measured_detail_skip(cfg, sphere, cams)
             assert lod > 1.0 and measured >= 1, lod
         maps = fit_textures(r, cams, targets, cfg, progress=False).final_texture().bake()
         errs[skip] = float(np.abs(maps["albedo"] - gt["albedo"])[cov].mean())

@@ -144,14 +144,14 @@ def fit_textures(renderer, cameras, targets, cfg: FitConfig, *, mesh=None, progr
     ``fit`` command adds the result folder, checkpoints and resume around the same loop."""
     from ..texture import make_texture
 
-    skip, _ = measured_detail_skip(cfg, renderer, cameras)
+    skip, _ = measured_detail_skip(cfg, mesh if mesh is not None else renderer.mesh, cameras)
     texture = make_texture(cfg, renderer.device, mesh=mesh, detail_skip=skip)
     trainer = make_trainer(cfg, texture)
     trainer.run(FitObjective(cfg, renderer, texture, cameras, targets), progress=progress)
     return trainer
 
 
-def measured_detail_skip(cfg: FitConfig, renderer, cameras) -> tuple[int | None, float]:
+def measured_detail_skip(cfg: FitConfig, mesh, cameras) -> tuple[int | None, float]:
     """``texture.detail_skip`` ``auto`` resolved from the training views' texel footprint
     (:mod:`~mitexture.texture.footprint`): (levels to leave out, measured mip level). None
     and NaN when the configuration names the count itself or uses another texture kind."""
@@ -159,9 +159,7 @@ def measured_detail_skip(cfg: FitConfig, renderer, cameras) -> tuple[int | None,
         return None, float("nan")
     from ..texture.footprint import detail_skip_for, texel_lod
 
-    # eight views spread over the set measure the median footprint as well as all of them
-    picks = np.unique(np.linspace(0, len(cameras) - 1, min(8, len(cameras))).astype(int))
-    lod = texel_lod(renderer, [cameras[i] for i in picks], cfg.texture.res)
+    lod = texel_lod(mesh, cameras, cfg.texture.res)
     return detail_skip_for(lod), lod
 
 
@@ -234,7 +232,7 @@ def run_fit(
         targets = resample_targets(premultiplied_targets(views.images), cfg.render.res)
         h, w = targets.shape[1:3]
         cameras = [Camera(m, views.fov_x_deg, w, h) for m in views.to_world]
-        skip, lod = measured_detail_skip(cfg, renderer, cameras)
+        skip, lod = measured_detail_skip(cfg, mesh, cameras)
         texture = make_texture(cfg, renderer.device, mesh=mesh, detail_skip=skip)
         trainer = make_trainer(cfg, texture)
         if state is not None:

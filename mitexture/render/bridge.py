@@ -161,25 +161,6 @@ class Renderer:
         # float32 and contiguous: dr.wrap then shares the memory instead of copying
         return t.to(device=self.device, dtype=torch.float32).contiguous()
 
-    def uv_at_pixels(self, camera: Camera) -> tuple[np.ndarray, np.ndarray]:
-        """Texture coordinates at the pixel centres of ``camera``, one ray per pixel (exact,
-        no jitter): ``uv`` (H, W, 2) in Mitsuba's rule and ``hit`` (H, W) bool."""
-        mi, dr = self.mi, self.dr
-        self.set_camera(camera)
-        w, h = int(camera.width), int(camera.height)
-        with dr.suspend_grad():
-            idx = dr.arange(mi.UInt32, w * h)
-            pos = mi.Point2f((mi.Float(idx % w) + 0.5) / w, (mi.Float(idx // w) + 0.5) / h)
-            ray, _ = self.scene.sensors()[0].sample_ray(0.0, 0.5, pos, mi.Point2f(0.5))
-            si = self.scene.ray_intersect(ray)
-            hit = si.is_valid()
-            uv = np.stack([np.array(si.uv.x), np.array(si.uv.y)], -1).reshape(h, w, 2)
-        # the next render sets its camera afresh: measured, a render right after this call
-        # with the same camera (set_camera skipped) did not match one with the camera set
-        # anew, which broke the bit-for-bit resume of fit (1e-3 of the motion after 20 steps)
-        self._camera = None
-        return uv.astype(np.float32), np.array(hit).reshape(h, w)
-
     def render_aov(self, camera: Camera, *, spp: int = 4, seed: int = 0) -> dict[str, np.ndarray]:
         """Geometry buffers: ``mask`` (H, W) coverage, ``depth`` (H, W, 0 outside),
         ``normal_world`` (H, W, 3) unit, and ``normal`` — the ControlNet-normal map (H, W, 3)
