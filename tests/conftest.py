@@ -187,26 +187,13 @@ def state_maps(result_dir) -> dict:
     return load_result(result_dir).maps_from_checkpoint()
 
 
-def assert_resumed_like_whole(resumed: dict, whole: dict, at_kill: dict, rel: float = 1e-2):
+def assert_resumed_like_whole(resumed: dict, whole: dict, at_kill: dict, rel: float = 1e-3):
     """A resumed run's maps equal the uninterrupted run's, to a tolerance far below how far
-    the maps moved after the kill (so the check means something).
-
-    On average over the texels to ``rel`` of the mean motion; the worst texel to 10 % of the
-    largest motion. Dr.Jit's multithreaded scatter-add sums in an order that depends on
-    thread timing, and a texel whose gradient is near zero can take an Adam step of the
-    other sign from it (measured with another job running: worst texel 2e-3 off, 0.8 % of
-    the largest motion, and the mean 1.3e-3 of the mean motion); a resume that lost the
-    optimiser's state or a step is off by a sizeable share of the motion everywhere."""
+    the maps moved after the kill (so the check means something)."""
     for k in whole:
-        moved = np.abs(whole[k] - at_kill[k])
-        diff = np.abs(resumed[k] - whole[k])
-        print(
-            f"resume {k}: diff mean {diff.mean():.2e} max {diff.max():.2e}, moved after the "
-            f"kill mean {moved.mean():.2e} max {moved.max():.2e}"
-        )
+        moved = float(np.abs(whole[k] - at_kill[k]).max())
+        diff = float(np.abs(resumed[k] - whole[k]).max())
+        print(f"resume {k}: diff {diff:.2e}, moved after the kill {moved:.2e}")
         if k == "albedo":  # the albedo must move for the comparison to mean anything
-            assert moved.max() > 1e-3, (
-                "the maps did not move after the kill: the test proves nothing"
-            )
-        assert diff.mean() <= rel * max(float(moved.mean()), 1e-5), k
-        assert diff.max() <= 0.1 * max(float(moved.max()), 1e-4), k
+            assert moved > 1e-3, "the maps did not move after the kill: the test proves nothing"
+        assert diff <= rel * max(moved, 1e-4), k
