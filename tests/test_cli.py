@@ -274,8 +274,15 @@ def test_resume_continues_a_killed_run(sample, tmp_path, capsys, kind, kill_at):
     m = json.loads((out / "metrics.json").read_text())
     assert m["timings"]["steps"] == 45  # 25 before the kill + 20 after, none repeated
     assert [c["step"] for c in m["curve"]] == list(range(45))
+    # the hash field: 6e-8 of the motion when this test runs alone, 3.7e-3 (roughness) after
+    # the whole suite with ../shared beside it: its torch backward depends on the process's
+    # thread settings, which earlier tests change; a resume that lost a step or the
+    # optimiser's state is off by a sizeable share of the motion
     assert_resumed_like_whole(
-        read_textures(out / "textures"), read_textures(whole / "textures"), at_kill
+        read_textures(out / "textures"),
+        read_textures(whole / "textures"),
+        at_kill,
+        rel=1e-3 if kind == "bitmap" else 1e-2,
     )
     assert yaml.safe_load((out / "config.yaml").read_text())["texture"]["kind"] == kind
 
