@@ -275,8 +275,8 @@ def test_resume_continues_a_killed_run(sample, tmp_path, capsys, kind, kill_at):
     assert m["timings"]["steps"] == 45  # 25 before the kill + 20 after, none repeated
     assert [c["step"] for c in m["curve"]] == list(range(45))
     # the hash field: 6e-8 of the motion when this test runs alone, 3.7e-3 (roughness) after
-    # the whole suite with ../shared beside it: its torch backward depends on the process's
-    # thread settings, which earlier tests change; a resume that lost a step or the
+    # the whole suite with ../shared beside it (the same every time: something earlier tests
+    # leave in the process, likely torch's thread settings); a resume that lost a step or the
     # optimiser's state is off by a sizeable share of the motion
     assert_resumed_like_whole(
         read_textures(out / "textures"),
