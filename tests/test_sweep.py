@@ -178,7 +178,8 @@ def test_dry_run_shows_what_each_run_computes(data, tmp_path, capsys):
 
 
 @pytest.mark.skipif(
-    not (ROOT.parent / "shared" / "data" / "photos").is_dir(), reason="no shared data"
+    not (ROOT.parent / "shared" / "data" / "photos").is_dir(),
+    reason="real-data benchmark grids: paper.yaml and ablations.yaml name ../shared/data/photos",
 )
 @pytest.mark.parametrize("name, runs", [("paper", 100), ("ablations", 90)])
 def test_the_committed_grids_dry_run(name, runs, tmp_path, capsys):
