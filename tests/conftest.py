@@ -197,3 +197,18 @@ def assert_resumed_like_whole(resumed: dict, whole: dict, at_kill: dict, rel: fl
         if k == "albedo":  # the albedo must move for the comparison to mean anything
             assert moved > 1e-3, "the maps did not move after the kill: the test proves nothing"
         assert diff <= rel * max(moved, 1e-4), k
+
+
+def perturbed(unet, scale=0.05, seed=1):
+    """A stand-in for a personalised (DreamBooth) UNet: the base one with every weight
+    nudged by ``scale`` of its layer's mean magnitude."""
+    import copy
+
+    import torch
+
+    u = copy.deepcopy(unet)
+    g = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for p in u.parameters():
+            p.add_(scale * p.abs().mean() * torch.randn(p.shape, generator=g))
+    return u

@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from conftest import write_photos
+from conftest import perturbed, write_photos
 
 from mitexture.cli import main
 from mitexture.config import load_transfer_config, to_dict
@@ -204,14 +204,6 @@ def differ(a, b, rel=1e-2) -> bool:
 
 
 # --------------------------------------------------------------------------- running the presets
-def perturbed(unet, scale=0.05, seed=1):
-    """A stand-in for the DreamBooth UNet: the base one with every weight nudged."""
-    u = copy.deepcopy(unet)
-    g = torch.Generator().manual_seed(seed)
-    with torch.no_grad():
-        for p in u.parameters():
-            p.add_(scale * p.abs().mean() * torch.randn(p.shape, generator=g))
-    return u
 
 
 @pytest.fixture(scope="module")

@@ -199,21 +199,7 @@ def test_transfer_demo_sample_and_report(tmp_path, monkeypatch):
         tmp_path / "inputs", n_photos=3, res=64, texture_res=64, spp=8, sky_width=32
     )
     assert len(list(sample["photos"].glob("*.png"))) == 3
-    cfg = load_transfer_config(
-        None,
-        [
-            "optim.steps=3",
-            "render.res=48",
-            "texture.res=32",
-            "texture.levels=2",
-            "tiny.size=16",
-            "tiny.channels=[8, 16]",
-            "tiny.steps=4",
-            "tiny.photo_res=40",
-            "render.views_res=48",
-            "render.views_spp=4",
-        ],
-    )
+    cfg = load_transfer_config(None, list(SMALL))
     res = tmp_path / "result"
     metrics = run_transfer(
         sample["photos"], sample["mesh"], sample["envmap"], res, cfg, progress=False

@@ -3,11 +3,10 @@ what stays frozen, the camera encoder and the ablation switches."""
 
 from __future__ import annotations
 
-import copy
-
 import numpy as np
 import pytest
 import torch
+from conftest import perturbed
 
 from mitexture.config import GuidanceConfig, TransferConfig, load_config
 from mitexture.guidance.camera_encoder import CameraEncoder, camera_features
@@ -39,16 +38,6 @@ def leaf_maps(seed=0):
         "roughness": (0.3 + 0.4 * torch.rand(16, 16, 1, generator=g)).requires_grad_(True),
         "metallic": (0.1 + 0.5 * torch.rand(16, 16, 1, generator=g)).requires_grad_(True),
     }
-
-
-def perturbed(unet, scale=0.05, seed=1):
-    """A stand-in for a personalised UNet: the base one with every weight nudged."""
-    u = copy.deepcopy(unet)
-    g = torch.Generator().manual_seed(seed)
-    with torch.no_grad():
-        for p in u.parameters():
-            p.add_(scale * p.abs().mean() * torch.randn(p.shape, generator=g))
-    return u
 
 
 def frame(renderer, maps, guidance, *, az=30.0, el=15.0):
