@@ -170,15 +170,7 @@ def load_result(path: str | Path) -> Result:
     if not path.is_dir():
         raise MitextureError(f"result folder not found: {path}")
     ckpt = path / F.CKPT
-    inputs: dict = {}
-    run_json = ckpt / F.RUN
-    if run_json.is_file():
-        try:
-            inputs = json.loads(run_json.read_text())
-        except (OSError, ValueError) as exc:
-            raise MitextureError(f"{run_json} is unreadable ({one_line(exc)})") from None
-        if not isinstance(inputs, dict):
-            raise MitextureError(f"{run_json} does not describe a run")
+    inputs = F.read_run_record(ckpt)
     command = inputs.pop("command", None)
     cfg_path = path / F.CONFIG
     if not cfg_path.is_file():

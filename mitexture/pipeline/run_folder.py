@@ -256,18 +256,7 @@ class RunFolder:
 
     def saved_inputs(self) -> dict:
         """checkpoints/run.json (empty when there is none)."""
-        import json
-
-        p = self.ckpt / RUN
-        if not p.is_file():
-            return {}
-        try:
-            data = json.loads(p.read_text())
-        except (OSError, ValueError) as exc:
-            raise MitextureError(f"{p} is unreadable ({one_line(exc)})") from None
-        if not isinstance(data, dict):
-            raise MitextureError(f"{p} does not describe a run")
-        return data
+        return read_run_record(self.ckpt)
 
     def load_state(self) -> dict | None:
         """The checkpoint's state (see :func:`load_state`); None for a run killed before its
@@ -414,3 +403,20 @@ class RunFolder:
         metrics.setdefault("timings", {})["export_s"] = time.perf_counter() - t0
         metrics["timings"]["total_s"] = time.perf_counter() - t_start
         files.write_json(out / METRICS, metrics)
+
+
+def read_run_record(ckpt: Path) -> dict:
+    """``ckpt/run.json``, the run's inputs and changes (empty when there is none); a damaged
+    one is a one-line error."""
+    import json
+
+    p = Path(ckpt) / RUN
+    if not p.is_file():
+        return {}
+    try:
+        data = json.loads(p.read_text())
+    except (OSError, ValueError) as exc:
+        raise MitextureError(f"{p} is unreadable ({one_line(exc)})") from None
+    if not isinstance(data, dict):
+        raise MitextureError(f"{p} does not describe a run")
+    return data
