@@ -62,45 +62,38 @@ def peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # KB on Linux
 
 
-class Ours:
-    """Our fit step on a shared Renderer."""
+class Fit:
+    """fit's own step (``Trainer.run_step`` on its objective) for a texture backend: the
+    photometric loss, the roughness/metallic priors, Adam and the moving average, with
+    every setting at fit's defaults except the sizes of the table."""
 
-    def __init__(self, renderer, camera, ref, tex_res, levels, spp, fused_adam=False):
-        import torch
+    def __init__(self, renderer, camera, ref, tex_res, levels, spp, backend="drjit"):
+        from mitexture.config import FitConfig, load_config
+        from mitexture.pipeline.fit import make_objective, make_trainer
+        from mitexture.texture import make_texture
 
-        from mitexture.texture.bitmap import BitmapTexture
-
-        self.torch, self.r, self.cam, self.ref, self.spp = torch, renderer, camera, ref, spp
-        self.tex = BitmapTexture(res=tex_res, levels=levels)
-        # as pipeline/fit.py builds it (torch's default, unfused, unless --fused-adam)
-        self.opt = torch.optim.Adam(
-            self.tex.parameters(), lr=LR, betas=(0.9, 0.99), fused=fused_adam or None
+        cfg = load_config(
+            FitConfig,
+            overrides=[
+                f"texture.res={tex_res}",
+                f"texture.levels={levels}",
+                "texture.detail_skip=0",  # the table's texture size is the pyramid's
+                f"render.spp={spp}",
+                "optim.steps=100000",
+            ],
         )
-        self.phases = {k: 0.0 for k in ("maps", "render", "loss", "backward", "adam")}
+        self.dr = renderer.dr
+        tex = make_texture(cfg, renderer.device, backend=backend)
+        self.trainer = make_trainer(cfg, tex)
+        self.objective = make_objective(cfg, renderer, tex, [camera], ref[None])
 
     def step(self, i: int, profile: bool = False) -> None:
-        dr = self.r.dr
-        t = [time.perf_counter()]
+        self.trainer.run_step(self.objective)
 
-        def mark():
-            if profile:
-                dr.sync_thread()
-                t.append(time.perf_counter())
-
-        maps = self.tex.maps()
-        mark()
-        img = self.r.render(maps, self.cam, spp=self.spp, seed=i)
-        mark()
-        loss = (img - self.ref).abs().mean()
-        mark()
-        self.opt.zero_grad(set_to_none=True)
-        loss.backward()
-        mark()
-        self.opt.step()
-        mark()
-        if profile:
-            for k, a, b in zip(self.phases, t[:-1], t[1:], strict=True):
-                self.phases[k] += b - a
+    def phases(self) -> dict[str, float]:
+        """ms per step of each phase so far (Dr.Jit work lands where it is evaluated)."""
+        t = self.trainer.timings
+        return {k: 1000 * v / max(t.steps, 1) for k, v in t.seconds.items()}
 
 
 class Bare:
@@ -194,7 +187,6 @@ def main(argv=None) -> int:
     ap.add_argument("--steps", type=int, default=None, help="timed steps per configuration")
     ap.add_argument("--warmup", type=int, default=2, help="untimed steps per configuration")
     ap.add_argument("--profile", action="store_true", help="phase breakdown of our step")
-    ap.add_argument("--fused-adam", action="store_true", help="torch.optim.Adam(fused=True)")
     ap.add_argument("--threads", type=int, default=0, help="cap Dr.Jit and torch threads")
     args = ap.parse_args(argv)
 
@@ -225,11 +217,10 @@ def main(argv=None) -> int:
     print(
         f"spot ({len(mesh.faces)} faces), {HDRI.name}, prb max_depth 2; "
         f"{args.warmup} warm-up + {steps} timed steps; torch threads {torch.get_num_threads()}"
-        f"{'; fused torch Adam' if args.fused_adam else ''}"
     )
     header = (
-        f"{'px':>4} {'spp':>4} {'tex':>5} | {'ours L1':>9} {'ours L5':>9} {'bare':>9} | "
-        f"{'L1/bare':>7} {'L5/bare':>7} | {'peak RSS':>8}"
+        f"{'px':>4} {'spp':>4} {'tex':>5} | {'fit L1':>8} {'fit L5':>8} {'torch L5':>8} "
+        f"{'bare':>8} | {'L1/bare':>7} {'L5/bare':>7} {'torch/bare':>10} | {'peak RSS':>8}"
     )
     print(header)
     print("-" * len(header))
@@ -241,30 +232,29 @@ def main(argv=None) -> int:
             "metallic": np.full((tex, tex, 1), 0.1, np.float32),
         }
         ref = renderer.render(ref_maps, cam, spp=16, seed=12345).detach()
-        runners = {
-            f"L{lv}": Ours(renderer, cam, ref, tex, lv, spp, args.fused_adam) for lv in (1, 5)
-        }
+        runners = {f"L{lv}": Fit(renderer, cam, ref, tex, lv, spp) for lv in (1, 5)}
+        runners["torch"] = Fit(renderer, cam, ref, tex, 5, spp, backend="torch")
         runners["bare"] = Bare(mi, dr, mesh, HDRI, cam, ref, tex, spp)
         ms = time_interleaved(runners, args.warmup, steps, dr)
         if args.profile:
-            for lv in (1, 5):
-                ours = runners[f"L{lv}"]
-                for i in range(steps):
-                    ours.step(1000 + i, profile=True)
+            for name in ("L1", "L5", "torch"):
+                ph = runners[name].phases()
                 print(
-                    f"   ours L{lv} phases (ms/step): "
-                    + ", ".join(f"{k} {1000 * v / steps:.1f}" for k, v in ours.phases.items())
+                    f"   {name} phases (ms/step): "
+                    + ", ".join(f"{k} {v:.1f}" for k, v in ph.items())
                 )
         del runners
-        row = (res, spp, tex, ms["L1"], ms["L5"], ms["bare"])
+        row = (res, spp, tex, ms["L1"], ms["L5"], ms["torch"], ms["bare"])
         rows.append(row)
+        b = ms["bare"]
         print(
-            f"{res:>4} {spp:>4} {tex:>5} | {ms['L1']:>9.1f} {ms['L5']:>9.1f} {ms['bare']:>9.1f} | "
-            f"{ms['L1'] / ms['bare']:>7.2f} {ms['L5'] / ms['bare']:>7.2f} | {peak_rss_mb():>6.0f}MB",
+            f"{res:>4} {spp:>4} {tex:>5} | {ms['L1']:>8.1f} {ms['L5']:>8.1f} {ms['torch']:>8.1f} "
+            f"{b:>8.1f} | {ms['L1'] / b:>7.2f} {ms['L5'] / b:>7.2f} {ms['torch'] / b:>10.2f} | "
+            f"{peak_rss_mb():>6.0f}MB",
             flush=True,
         )
-    worst = max(max(r[3], r[4]) / r[5] for r in rows)
-    print(f"worst ratio ours/bare: {worst:.2f} (goal <= 1.3); peak RSS {peak_rss_mb():.0f} MB")
+    worst = max(max(r[3], r[4]) / r[6] for r in rows)
+    print(f"worst ratio fit/bare: {worst:.2f} (bar <= 1.10); peak RSS {peak_rss_mb():.0f} MB")
     return 0
 
 

@@ -66,8 +66,8 @@ def test_detail_skip_is_the_nearest_mip_level(lod, skip):
 
 def test_skipped_pyramid_is_the_upsampled_coarser_pyramid():
     """BitmapTexture(res, L, detail_skip=s) optimises the pyramid of a res / 2**s texture and
-    shows it upsampled: the same parameters in a res / 2**s texture, bilinearly upsampled
-    (an independent computation), give the same maps; gradients reach every level."""
+    shows it upsampled: the same parameters in a res / 2**s texture, bilinearly doubled s
+    times (an independent computation), give the same maps; gradients reach every level."""
     torch.manual_seed(0)
     a = BitmapTexture(64, 3, detail_skip=2, material_skip=1)
     b = BitmapTexture(16, 3, material_skip=1)
@@ -76,7 +76,10 @@ def test_skipped_pyramid_is_the_upsampled_coarser_pyramid():
         for pa, pb in zip(a.pyramid, b.pyramid, strict=True):
             pa.uniform_(-0.2, 0.2).add_(0.5 if pa.shape[-1] == 4 else 0.0)
             pb.copy_(pa)
-    up = F.interpolate(b.packed()[None], size=(64, 64), mode="bilinear", align_corners=False)[0]
+    up = b.packed()[None]
+    for size in (32, 64):
+        up = F.interpolate(up, size=(size, size), mode="bilinear", align_corners=False)
+    up = up[0]
     np.testing.assert_allclose(a.packed().detach(), torch.clamp(up, 0, 1).detach(), atol=1e-6)
     a.maps()["albedo"].sum().backward()
     assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in a.pyramid)

@@ -52,7 +52,9 @@ def test_a_nan_texel_stops_fit_and_keeps_the_last_good_checkpoint(
     def poisoned(self, objective):
         if self.step == 27:
             with torch.no_grad():
-                self.texture.pyramid[-1][0, 5, 5] = float("nan")
+                state = self.texture.state_dict()
+                state[f"pyramid.{self.texture.n_levels - 1}"][0, 5, 5] = float("nan")
+                self.texture.load_state_dict(state)
         return real(self, objective)
 
     monkeypatch.setattr(Trainer, "run_step", poisoned)

@@ -145,10 +145,25 @@ def fit_textures(renderer, cameras, targets, cfg: FitConfig, *, mesh=None, progr
     from ..texture import make_texture
 
     skip, _ = measured_detail_skip(cfg, mesh if mesh is not None else renderer.mesh, cameras)
-    texture = make_texture(cfg, renderer.device, mesh=mesh, detail_skip=skip)
+    texture = make_texture(cfg, renderer.device, mesh=mesh, detail_skip=skip, backend=BACKEND)
     trainer = make_trainer(cfg, texture)
-    trainer.run(FitObjective(cfg, renderer, texture, cameras, targets), progress=progress)
+    trainer.run(make_objective(cfg, renderer, texture, cameras, targets), progress=progress)
     return trainer
+
+
+BACKEND = "drjit"
+"""The texture backend of fit's bitmaps: the pyramid, loss and Adam stay in Dr.Jit (no torch
+model is in the loop); the hash-grid field is a torch module whatever this says."""
+
+
+def make_objective(cfg: FitConfig, renderer, texture, cameras, targets):
+    """The fit step for ``texture``: :class:`FitObjective` through the torch bridge, or its
+    Dr.Jit twin for the Dr.Jit texture."""
+    if getattr(texture, "backend", "torch") == "drjit":
+        from .fit_drjit import DrJitFitObjective
+
+        return DrJitFitObjective(cfg, renderer, texture, cameras, targets)
+    return FitObjective(cfg, renderer, texture, cameras, targets)
 
 
 def measured_detail_skip(cfg: FitConfig, mesh, cameras) -> tuple[int | None, float]:
@@ -233,11 +248,11 @@ def run_fit(
         h, w = targets.shape[1:3]
         cameras = [Camera(m, views.fov_x_deg, w, h) for m in views.to_world]
         skip, lod = measured_detail_skip(cfg, mesh, cameras)
-        texture = make_texture(cfg, renderer.device, mesh=mesh, detail_skip=skip)
+        texture = make_texture(cfg, renderer.device, mesh=mesh, detail_skip=skip, backend=BACKEND)
         trainer = make_trainer(cfg, texture)
         if state is not None:
             trainer.load_state_dict(state)
-        objective = FitObjective(cfg, renderer, texture, cameras, targets)
+        objective = make_objective(cfg, renderer, texture, cameras, targets)
 
         def checkpoint():
             run.save_state({**trainer.state_dict(), "command": "fit", "config": to_dict(cfg)})

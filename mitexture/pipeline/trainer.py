@@ -44,6 +44,18 @@ def make_optimizer(texture, optim, hashgrid=None):
     level by ``optim.level_lr``; the encoding's and the MLP's own rates for the hash-grid
     field) that the schedule scales.
     """
+    if getattr(texture, "backend", "torch") == "drjit":
+        from .drjit_optim import DrJitAdam
+
+        n = texture.n_levels
+        if optim.level_lr != 1.0:
+            groups = [
+                {"levels": [lvl], "lr": r, "base_lr": r}
+                for lvl, r in enumerate(optim.lr * optim.level_lr ** (n - 1 - i) for i in range(n))
+            ]
+        else:
+            groups = [{"levels": list(range(n)), "lr": optim.lr, "base_lr": optim.lr}]
+        return DrJitAdam(texture, groups)
     import torch
 
     if hasattr(texture, "param_groups"):
@@ -62,6 +74,16 @@ def make_optimizer(texture, optim, hashgrid=None):
         return torch.optim.Adam(groups, betas=(0.9, 0.99), fused=True)
     except (RuntimeError, TypeError):  # devices/builds without a fused Adam
         return torch.optim.Adam(groups, betas=(0.9, 0.99))
+
+
+def make_ema(texture, decay: float):
+    """The moving average of ``texture``'s parameters (:class:`ParamEMA`, or its Dr.Jit
+    twin for the Dr.Jit texture)."""
+    if getattr(texture, "backend", "torch") == "drjit":
+        from .drjit_optim import DrJitEMA
+
+        return DrJitEMA(texture, decay)
+    return ParamEMA(texture, decay)
 
 
 class ParamEMA:
@@ -204,7 +226,7 @@ class Trainer:
         self.cfg = optim
         self.name = name
         self.optimizer = make_optimizer(texture, optim, hashgrid)
-        self.ema = ParamEMA(texture, optim.ema) if optim.ema > 0 else None
+        self.ema = make_ema(texture, optim.ema) if optim.ema > 0 else None
         self.timings = PhaseTimings(tuple(phases) + ("optimizer",))
         self.step = 0
         self.curve: list[dict] = []
@@ -232,10 +254,7 @@ class Trainer:
 
     def parameters_finite(self) -> bool:
         """Whether every texture parameter is finite (checked before a checkpoint is kept)."""
-        import torch
-
-        with torch.no_grad():
-            return all(bool(torch.isfinite(p).all()) for p in self.texture.parameters())
+        return self.texture.parameters_finite()
 
     # -- the loop ---------------------------------------------------------------------------
     def checkpoint_due(self) -> bool:

@@ -115,18 +115,32 @@ class Renderer:
         self._camera = camera
 
     # -- rendering ------------------------------------------------------------------------------
+    def _render_dr(self, albedo, roughness, metallic, spp, seed):
+        """mi.render with the three maps (Dr.Jit tensors) put in the scene."""
+        params, keys = self.params, self._keys
+        params[keys["albedo"]] = albedo
+        params[keys["roughness"]] = roughness
+        params[keys["metallic"]] = metallic
+        params.update()
+        # primal and adjoint passes draw different samples (an unbiased gradient of a loss
+        # that is not linear in the image)
+        return self.mi.render(
+            self.scene, params, spp=spp, seed=seed, seed_grad=seed + 0x9E3779B9 % 2**31
+        )
+
     def _make_render_fn(self):
-        dr, mi, params, keys, scene = self.dr, self.mi, self.params, self._keys, self.scene
+        return self.dr.wrap(source="torch", target="drjit")(self._render_dr)
 
-        @dr.wrap(source="torch", target="drjit")
-        def render_fn(albedo, roughness, metallic, spp, seed):
-            params[keys["albedo"]] = albedo
-            params[keys["roughness"]] = roughness
-            params[keys["metallic"]] = metallic
-            params.update()
-            return mi.render(scene, params, spp=spp, seed=seed, seed_grad=seed + 0x9E3779B9 % 2**31)
-
-        return render_fn
+    def render_drjit(self, maps: dict, camera: Camera, *, spp: int = 4, seed: int = 0):
+        """:meth:`render` for maps that are Dr.Jit tensors (``mi.TensorXf`` (H, W, C)):
+        a linear RGBA ``mi.TensorXf``, differentiable w.r.t. them by Dr.Jit's AD, with no
+        torch on the way (the loop of ``fit``)."""
+        for k in MAPS:
+            shape = tuple(maps[k].shape)
+            if len(shape) != 3 or shape[2] != CHANNELS[k]:
+                raise MitextureError(f"{k} map must be (H, W, {CHANNELS[k]}), got {shape}")
+        self.set_camera(camera)
+        return self._render_dr(*(maps[k] for k in MAPS), int(spp), int(seed) % 2**31)
 
     def render(self, maps: dict, camera: Camera, *, spp: int = 4, seed: int = 0):
         """Linear RGBA (H, W, 4) torch tensor, differentiable w.r.t. the maps' torch tensors.

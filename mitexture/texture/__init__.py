@@ -4,13 +4,24 @@ dilation; :func:`make_texture` builds the one a run's configuration names."""
 from __future__ import annotations
 
 
-def make_texture(cfg, device: str = "cpu", mesh=None, *, detail_skip: int | None = None):
+def make_texture(
+    cfg,
+    device: str = "cpu",
+    mesh=None,
+    *,
+    detail_skip: int | None = None,
+    backend: str = "torch",
+):
     """The texture parameterisation named by ``cfg.texture.kind`` (``cfg``: a FitConfig or
     TransferConfig; the hash-grid field needs ``mesh``, whose surface it is queried on).
 
     ``detail_skip``: the bitmap pyramid's resolved ``texture.detail_skip`` (``fit`` measures
     it from its views, see :func:`~mitexture.texture.footprint.detail_skip_for`); None uses
-    the configured value, with ``auto`` meaning 0."""
+    the configured value, with ``auto`` meaning 0.
+
+    ``backend``: ``torch`` (a torch module, for loops with a torch model in them), or
+    ``drjit`` for a bitmap pyramid held in Dr.Jit (``fit``'s loop; call after
+    ``mitexture.render.init()``). The hash-grid field is always a torch module."""
     from ..errors import MitextureError
 
     tc = cfg.texture
@@ -37,6 +48,10 @@ def make_texture(cfg, device: str = "cpu", mesh=None, *, detail_skip: int | None
             seed=cfg.seed,
             device=device,
         )
+    if backend == "drjit":
+        from .drjit_bitmap import make_drjit_bitmap
+
+        return make_drjit_bitmap(tc, resolve_detail_skip(tc, detail_skip))
     from .bitmap import BitmapTexture
 
     return BitmapTexture(

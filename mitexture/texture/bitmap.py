@@ -5,10 +5,11 @@ upsampled bilinearly into the next (a Laplacian-pyramid parameterisation). With 
 this is a plain bitmap; with more, coarse levels are shared by many texels, so texels that
 few pixels observe still converge and Monte Carlo gradient noise is averaged over
 neighbourhoods. ``detail_skip`` leaves the finest levels out: the pyramid then starts at
-res / 2**detail_skip and the maps are its bilinear upsampling to res. Texels finer than
-what any pixel resolves are otherwise a null space of the photometric loss (only their
-average over a pixel's footprint is observed), in which Adam's per-texel normalisation
-turns Monte Carlo noise into a random walk: texel speckle. Values are kept in range by
+res / 2**detail_skip and the maps are its upsampling to res, one bilinear doubling per
+left-out level (as if those levels were there, at zero). Texels finer than what any pixel
+resolves are otherwise a null space of the photometric loss (only their average over a
+pixel's footprint is observed), in which Adam's per-texel normalisation turns Monte Carlo
+noise into a random walk: texel speckle. Values are kept in range by
 a straight-through clamp: the forward pass clamps, the backward pass lets gradients through,
 so a texel pushed past a bound can still come back.
 """
@@ -52,6 +53,11 @@ class PackedTexture(torch.nn.Module):
         """The current maps as float32 numpy arrays (HWC)."""
         with torch.no_grad():
             return {k: to_numpy(v) for k, v in self.maps().items()}
+
+    def parameters_finite(self) -> bool:
+        """Whether every parameter is finite (checked before a checkpoint is kept)."""
+        with torch.no_grad():
+            return all(bool(torch.isfinite(p).all()) for p in self.parameters())
 
 
 class BitmapTexture(PackedTexture):
@@ -107,25 +113,16 @@ class BitmapTexture(PackedTexture):
                 )[0]
                 + level
             )
-        if self.detail_skip:
-            total = F.interpolate(
-                total[None], size=(self.res, self.res), mode="bilinear", align_corners=False
-            )[0]
+        # the left-out detail levels: one doubling each (as if they were there, at zero)
+        for i in range(self.detail_skip, 0, -1):
+            r = self.res >> (i - 1)
+            total = F.interpolate(total[None], size=(r, r), mode="bilinear", align_corners=False)[0]
         return _ClampST.apply(total, self.lo, self.hi)
 
     @torch.no_grad()
     def bake(self, res: int | None = None) -> dict[str, np.ndarray]:
         """The maps as float32 numpy arrays, resampled to ``res`` (area down, bilinear up)."""
-        packed = self.packed()
-        if res and int(res) != self.res:
-            if res < self.res:
-                packed = F.interpolate(packed[None], size=(res, res), mode="area")[0]
-            else:
-                packed = F.interpolate(
-                    packed[None], size=(res, res), mode="bilinear", align_corners=False
-                )[0]
-        p = to_numpy(packed.permute(1, 2, 0))
-        return {k: np.ascontiguousarray(p[..., SLICES[k]]) for k in MAPS}
+        return resample_packed(self.packed(), res)
 
     @torch.no_grad()
     def set_maps(self, maps: dict[str, np.ndarray]) -> None:
@@ -149,6 +146,18 @@ class BitmapTexture(PackedTexture):
         if tuple(target.shape[-2:]) != tuple(mat.shape[-2:]):
             mat = F.interpolate(mat[None], size=tuple(target.shape[-2:]), mode="area")[0]
         target[3:].copy_(mat.to(target.device))
+
+
+def resample_packed(packed: torch.Tensor, res: int | None = None) -> dict[str, np.ndarray]:
+    """(5, H, W) maps -> {name: (res, res, C) float32 numpy}, area-averaged when shrinking,
+    bilinear when enlarging, as they are (``res`` None or H)."""
+    with torch.no_grad():
+        if res and int(res) != packed.shape[-1]:
+            mode = "area" if res < packed.shape[-1] else "bilinear"
+            kw = {} if mode == "area" else {"align_corners": False}
+            packed = F.interpolate(packed[None], size=(res, res), mode=mode, **kw)[0]
+        p = to_numpy(packed.permute(1, 2, 0))
+    return {k: np.ascontiguousarray(p[..., SLICES[k]]) for k in MAPS}
 
 
 def total_variation(x: torch.Tensor) -> torch.Tensor:

@@ -1,0 +1,204 @@
+"""The bitmap pyramid of :class:`~mitexture.texture.bitmap.BitmapTexture`, held in Dr.Jit.
+
+``fit`` has no torch model in its loop, so its texture, loss and optimiser stay on Dr.Jit's
+side of the bridge: the pyramid's upsampling, the clamp and Adam become Dr.Jit kernels next
+to Mitsuba's own, with no torch pass and no copy between the two (the torch texture's extra
+passes cost 1.3x to 4x a bare Mitsuba step; benchmarks/render.py).
+
+The parameterisation is the same as ``BitmapTexture``'s, texel for texel: the same levels,
+``material_skip`` and ``detail_skip``, the same bilinear upsampling and straight-through
+clamp, and the same ``state_dict`` layout (``pyramid.<level>`` as (C, h, w) torch tensors),
+so a checkpoint of either loads into the other. Call after ``mitexture.render.init()``.
+"""
+
+from __future__ import annotations
+
+import drjit as dr
+import mitsuba as mi
+import numpy as np
+
+from ..errors import MitextureError
+from ..render.scene import CHANNELS, MAPS
+from .bitmap import SLICES, resample_packed
+from .drjit_ops import clamp_straight_through, resize_bilinear
+
+
+class DrJitBitmapTexture:
+    """Albedo/roughness/metallic maps as a multi-resolution sum of Dr.Jit bitmaps.
+
+    ``levels[l][name]`` is level ``l``'s flat (h, w, C) ``mi.Float`` of map ``name``
+    (level 0 the finest; levels below ``material_skip`` hold albedo only), each a leaf of
+    Dr.Jit's AD graph that :class:`~mitexture.pipeline.drjit_optim.DrJitAdam` steps."""
+
+    backend = "drjit"
+
+    def __init__(
+        self,
+        res: int = 1024,
+        levels: int = 1,
+        *,
+        init_albedo: float = 0.5,
+        init_roughness: float = 0.5,
+        init_metallic: float = 0.0,
+        roughness_range: tuple[float, float] = (0.05, 1.0),
+        material_skip: int = 0,
+        detail_skip: int = 0,
+    ):
+        self.res = int(res)
+        self.n_levels = max(1, int(levels))
+        self.detail_skip = max(0, int(detail_skip))
+        self.material_skip = min(max(0, int(material_skip)), self.n_levels - 1)
+        self.sizes = [max(1, self.res >> (lvl + self.detail_skip)) for lvl in range(self.n_levels)]
+        self.bounds = {
+            "albedo": (0.0, 1.0),
+            "roughness": (float(roughness_range[0]), float(roughness_range[1])),
+            "metallic": (0.0, 1.0),
+        }
+        init = {"albedo": init_albedo, "roughness": init_roughness, "metallic": init_metallic}
+        self.levels: list[dict] = []
+        for lvl, r in enumerate(self.sizes):
+            coarsest = lvl == self.n_levels - 1
+            self.levels.append(
+                {
+                    k: dr.full(mi.Float, float(init[k]) if coarsest else 0.0, r * r * CHANNELS[k])
+                    for k in self.level_maps(lvl)
+                }
+            )
+        for level in self.levels:
+            for v in level.values():
+                dr.enable_grad(v)
+
+    def level_maps(self, lvl: int) -> tuple[str, ...]:
+        """The maps level ``lvl`` holds."""
+        return ("albedo",) if lvl < self.material_skip else MAPS
+
+    # -- the maps ---------------------------------------------------------------------------
+    def maps(self) -> dict:
+        """{'albedo': (res, res, 3), 'roughness': (.., 1), 'metallic': (.., 1)} as
+        ``mi.TensorXf``, differentiable w.r.t. the levels; levels are summed coarse to
+        fine, upsampling by 2 at each level, then by 2 per left-out detail level."""
+        out = {}
+        for k in MAPS:
+            c = CHANNELS[k]
+            size = self.sizes[-1]
+            total = self.levels[-1][k]
+            for lvl in range(self.n_levels - 2, -1, -1):
+                total = resize_bilinear(total, (size, size), (self.sizes[lvl],) * 2, c)
+                size = self.sizes[lvl]
+                if k in self.levels[lvl]:
+                    total = total + self.levels[lvl][k]
+            for i in range(self.detail_skip, 0, -1):
+                nxt = self.res >> (i - 1)
+                total = resize_bilinear(total, (size, size), (nxt, nxt), c)
+                size = nxt
+            lo, hi = self.bounds[k]
+            out[k] = mi.TensorXf(clamp_straight_through(total, lo, hi), (self.res, self.res, c))
+        return out
+
+    def packed_numpy(self) -> np.ndarray:
+        """The current (5, res, res) maps as float32 numpy (channels as in ``SLICES``)."""
+        with dr.suspend_grad():
+            maps = self.maps()
+        return np.concatenate(
+            [np.array(maps[k], np.float32).transpose(2, 0, 1) for k in MAPS], axis=0
+        ).astype(np.float32)
+
+    def maps_numpy(self) -> dict[str, np.ndarray]:
+        """The current maps as float32 numpy arrays (HWC)."""
+        p = self.packed_numpy().transpose(1, 2, 0)
+        return {k: np.ascontiguousarray(p[..., SLICES[k]]) for k in MAPS}
+
+    def bake(self, res: int | None = None) -> dict[str, np.ndarray]:
+        """The maps as float32 numpy arrays, resampled to ``res`` (area down, bilinear up)."""
+        import torch
+
+        return resample_packed(torch.from_numpy(self.packed_numpy()), res)
+
+    # -- parameters -------------------------------------------------------------------------
+    def parameters(self) -> list:
+        """Every level's arrays, finest level first, maps in ``MAPS`` order."""
+        return [v for level in self.levels for v in level.values()]
+
+    def parameters_finite(self) -> bool:
+        """Whether every texel of every level is finite."""
+        return all(bool(dr.all(dr.isfinite(v))) for v in self.parameters())
+
+    def level_tensor(self, lvl: int, arrays: dict | None = None):
+        """Level ``lvl`` (or ``arrays``, per-map arrays of its shape) as one (C, h, w) torch
+        tensor, the layout of ``BitmapTexture.pyramid[lvl]``."""
+        import torch
+
+        r = self.sizes[lvl]
+        arrays = self.levels[lvl] if arrays is None else arrays
+        parts = [
+            np.array(arrays[k], np.float32).reshape(r, r, CHANNELS[k]).transpose(2, 0, 1)
+            for k in self.level_maps(lvl)
+        ]
+        return torch.from_numpy(np.ascontiguousarray(np.concatenate(parts, 0)))
+
+    def level_arrays(self, lvl: int, tensor) -> dict:
+        """The inverse of :meth:`level_tensor`: per-map flat arrays (detached) of level
+        ``lvl`` from a (C, h, w) tensor, checked against the level's shape."""
+        from ..tensors import to_numpy
+
+        r, names = self.sizes[lvl], self.level_maps(lvl)
+        want = (sum(CHANNELS[k] for k in names), r, r)
+        if tuple(tensor.shape) != want:
+            raise RuntimeError(
+                f"size mismatch for pyramid.{lvl}: the checkpoint has {tuple(tensor.shape)}, "
+                f"this texture {want}"
+            )
+        a = to_numpy(tensor).astype(np.float32).transpose(1, 2, 0)
+        out, c0 = {}, 0
+        for k in names:
+            c = CHANNELS[k]
+            out[k] = mi.Float(np.ascontiguousarray(a[..., c0 : c0 + c]).ravel())
+            c0 += c
+        return out
+
+    def set_level(self, lvl: int, arrays: dict) -> None:
+        """Make level ``lvl`` hold ``arrays`` (fresh AD leaves)."""
+        for k, v in arrays.items():
+            v = mi.Float(dr.detach(v))
+            dr.enable_grad(v)
+            self.levels[lvl][k] = v
+
+    def state_dict(self) -> dict:
+        """``BitmapTexture``'s layout: ``pyramid.<l>`` (C, h, w) and the ``lo``/``hi`` bounds."""
+        import torch
+
+        lo = torch.tensor([0.0, 0.0, 0.0, self.bounds["roughness"][0], 0.0])[:, None, None]
+        hi = torch.tensor([1.0, 1.0, 1.0, self.bounds["roughness"][1], 1.0])[:, None, None]
+        state = {"lo": lo, "hi": hi}
+        for lvl in range(self.n_levels):
+            state[f"pyramid.{lvl}"] = self.level_tensor(lvl)
+        return state
+
+    def load_state_dict(self, state: dict) -> None:
+        """Load a ``state_dict`` of this class or of ``BitmapTexture`` (RuntimeError on a
+        layout that does not match, like torch's)."""
+        want = {f"pyramid.{lvl}" for lvl in range(self.n_levels)}
+        have = {k for k in state if k.startswith("pyramid.")}
+        if have != want:
+            raise RuntimeError(
+                f"checkpoint levels {sorted(have)} do not match this texture's {sorted(want)}"
+            )
+        arrays = [self.level_arrays(lvl, state[f"pyramid.{lvl}"]) for lvl in range(self.n_levels)]
+        for lvl, a in enumerate(arrays):
+            self.set_level(lvl, a)
+
+
+def make_drjit_bitmap(tc, detail_skip: int) -> DrJitBitmapTexture:
+    """The Dr.Jit bitmap pyramid of a run's ``texture`` section (``detail_skip`` resolved)."""
+    if tc.kind != "bitmap":
+        raise MitextureError(f"the Dr.Jit texture is a bitmap pyramid, not {tc.kind!r}")
+    return DrJitBitmapTexture(
+        tc.res,
+        tc.levels,
+        init_albedo=tc.init_albedo,
+        init_roughness=tc.init_roughness,
+        init_metallic=tc.init_metallic,
+        roughness_range=(tc.roughness_min, tc.roughness_max),
+        material_skip=tc.material_skip,
+        detail_skip=detail_skip,
+    )

@@ -1,0 +1,183 @@
+"""Dr.Jit operations on flat (H, W, C) texel arrays with hand-written adjoints.
+
+The bitmap pyramid of ``fit`` lives in Dr.Jit (:mod:`~mitexture.texture.drjit_bitmap`), so
+its passes fuse with Mitsuba's own kernels. Dr.Jit differentiates a ``gather`` by an atomic
+``scatter_add`` into the source, which for a 2x bilinear upsampling means four contended
+atomics per fine texel: 112 ms per backward pass of a 5-level 1024^2 pyramid on 2 cores,
+against 5 ms for the adjoints below, which are themselves gathers (each coarse texel reads
+the fine texels it fed). Call these after ``mitexture.render.init()``.
+
+Every function takes and returns a flat ``mi.Float`` holding an (H, W, C) array in row-major
+order, the layout of Mitsuba's bitmap ``data`` tensors.
+"""
+
+from __future__ import annotations
+
+import drjit as dr
+import mitsuba as mi
+
+
+def _taps(p, n: int):
+    """The two source rows (or columns) and the weight of the second for output row ``p``
+    of a 2x bilinear upsampling of ``n`` rows (align_corners=False, edges clamped)."""
+    j = p >> 1
+    odd = (p & 1) == 1
+    p0 = dr.select(odd, j, dr.maximum(j, 1) - 1)
+    p1 = dr.minimum(dr.select(odd, j + 1, j), n - 1)
+    return p0, p1, dr.select(odd, 0.25, 0.75)
+
+
+def _upsample2_primal(x, h: int, w: int, c: int):
+    idx = dr.arange(mi.UInt32, 4 * h * w * c)
+    ch = idx % c
+    t = idx // c
+    y0, y1, fy = _taps(t // (2 * w), h)
+    x0, x1, fx = _taps(t % (2 * w), w)
+    r0, r1 = y0 * (w * c) + ch, y1 * (w * c) + ch
+    a = dr.gather(mi.Float, x, r0 + x0 * c)
+    b = dr.gather(mi.Float, x, r0 + x1 * c)
+    top = dr.fma(fx, b - a, a)
+    a = dr.gather(mi.Float, x, r1 + x0 * c)
+    b = dr.gather(mi.Float, x, r1 + x1 * c)
+    return dr.fma(fy, dr.fma(fx, b - a, a) - top, top)
+
+
+# the transpose of one axis of the 2x upsampling: coarse k receives 1/4, 3/4, 3/4, 1/4 of fine
+# rows 2k-1 .. 2k+2; clamping those indices adds the edge rows' full weight to the edge texel
+_ADJOINT_TAPS = ((-1, 0.25), (0, 0.75), (1, 0.75), (2, 0.25))
+
+
+def _upsample2_adjoint(g, h: int, w: int, c: int):
+    # columns: (2h, 2w, c) -> (2h, w, c)
+    idx = dr.arange(mi.UInt32, 2 * h * w * c)
+    ch = idx % c
+    t = idx // c
+    k = mi.Int32(t % w)
+    base = (t // w) * (2 * w * c) + ch
+    s = dr.zeros(mi.Float, 2 * h * w * c)
+    for off, wt in _ADJOINT_TAPS:
+        col = mi.UInt32(dr.clip(2 * k + off, 0, 2 * w - 1))
+        s = dr.fma(wt, dr.gather(mi.Float, g, base + col * c), s)
+    dr.eval(s)  # the rows pass gathers from it: one kernel per pass, not 4x recomputation
+    # rows: (2h, w, c) -> (h, w, c)
+    rest = w * c
+    idx = dr.arange(mi.UInt32, h * rest)
+    k = idx // rest
+    r = idx - k * rest
+    out = dr.zeros(mi.Float, h * rest)
+    for off, wt in _ADJOINT_TAPS:
+        row = mi.UInt32(dr.clip(2 * mi.Int32(k) + off, 0, 2 * h - 1))
+        out = dr.fma(wt, dr.gather(mi.Float, s, row * rest + r), out)
+    return out
+
+
+class _Upsample2(dr.CustomOp):
+    def eval(self, x, h, w, c):
+        self.shape = (h, w, c)
+        return _upsample2_primal(dr.detach(x), h, w, c)
+
+    def forward(self):
+        self.set_grad_out(_upsample2_primal(self.grad_in("x"), *self.shape))
+
+    def backward(self):
+        self.set_grad_in("x", _upsample2_adjoint(self.grad_out(), *self.shape))
+
+    def name(self):
+        return "upsample2"
+
+
+def upsample2(x, h: int, w: int, c: int):
+    """(h, w, c) -> (2h, 2w, c) bilinear (torch's ``interpolate(scale 2, align_corners=False)``)."""
+    return dr.custom(_Upsample2, x, h, w, c)
+
+
+def resize_bilinear(x, src: tuple[int, int], dst: tuple[int, int], c: int):
+    """(h, w, c) -> (H, W, c) bilinear like torch's ``interpolate(size=(H, W),
+    align_corners=False)``, for any sizes. Exact doublings use :func:`upsample2`; other
+    ratios (textures whose size is not a power of two) differentiate through plain gathers
+    (correct, but with the atomic adjoint)."""
+    (h, w), (hh, ww) = src, dst
+    if (hh, ww) == (h, w):
+        return x
+    if (hh, ww) == (2 * h, 2 * w):
+        return upsample2(x, h, w, c)
+    idx = dr.arange(mi.UInt32, hh * ww * c)
+    ch = idx % c
+    t = idx // c
+
+    def taps(p, n_in, n_out):
+        s = dr.maximum((mi.Float(p) + 0.5) * (n_in / n_out) - 0.5, 0.0)
+        p0 = mi.UInt32(s)
+        return p0, dr.minimum(p0 + 1, n_in - 1), s - mi.Float(p0)
+
+    y0, y1, fy = taps(t // ww, h, hh)
+    x0, x1, fx = taps(t % ww, w, ww)
+    r0, r1 = y0 * (w * c) + ch, y1 * (w * c) + ch
+    a = dr.gather(mi.Float, x, r0 + x0 * c)
+    b = dr.gather(mi.Float, x, r0 + x1 * c)
+    top = dr.fma(fx, b - a, a)
+    a = dr.gather(mi.Float, x, r1 + x0 * c)
+    b = dr.gather(mi.Float, x, r1 + x1 * c)
+    return dr.fma(fy, dr.fma(fx, b - a, a) - top, top)
+
+
+class _ClampStraightThrough(dr.CustomOp):
+    def eval(self, x, lo, hi):
+        return dr.clip(dr.detach(x), lo, hi)
+
+    def forward(self):
+        self.set_grad_out(self.grad_in("x"))
+
+    def backward(self):
+        self.set_grad_in("x", self.grad_out())
+
+    def name(self):
+        return "clamp_st"
+
+
+def clamp_straight_through(x, lo: float, hi: float):
+    """Clamp to [lo, hi] in the forward pass, identity in the backward pass (a texel pushed
+    past a bound can still come back)."""
+    return dr.custom(_ClampStraightThrough, x, lo, hi)
+
+
+class _TotalVariation(dr.CustomOp):
+    """Value and gradient in one pass: the gradient field (a function of the map alone)
+    is computed with the value and scaled in the backward pass."""
+
+    def eval(self, x, h, w):
+        x = dr.detach(x)
+        idx = dr.arange(mi.UInt32, h * w)
+        i, j = idx // w, idx % w
+        ny, nx = max((h - 1) * w, 1), max(h * (w - 1), 1)
+
+        def diff(valid, n_idx):
+            # x[neighbour] - x where the neighbour exists, else 0
+            return dr.select(valid, dr.gather(mi.Float, x, n_idx, valid) - x, 0.0)
+
+        down, right = diff(i + 1 < h, idx + w), diff(j + 1 < w, idx + 1)
+        up, left = diff(i > 0, idx - w), diff(j > 0, idx - 1)
+        # d|x_n - x| / dx = -sign(x_n - x) (0 at 0, as torch's abs), summed over the pairs
+        # the texel is in
+        sy = dr.select(down != 0, dr.sign(down), 0.0) + dr.select(up != 0, dr.sign(up), 0.0)
+        sx = dr.select(right != 0, dr.sign(right), 0.0) + dr.select(left != 0, dr.sign(left), 0.0)
+        self.g = -(sy / ny + sx / nx)
+        value = dr.sum(dr.abs(down)) / ny + dr.sum(dr.abs(right)) / nx
+        dr.eval(self.g, value)
+        return value
+
+    def backward(self):
+        self.set_grad_in("x", self.grad_out() * self.g)
+
+    def forward(self):
+        self.set_grad_out(dr.sum(self.g * self.grad_in("x")))
+
+    def name(self):
+        return "total_variation"
+
+
+def total_variation(x, h: int, w: int):
+    """Mean absolute difference between vertical plus between horizontal neighbours of an
+    (h, w) single-channel map (:func:`mitexture.texture.bitmap.total_variation`), as a
+    1-element ``mi.Float``; its adjoint is computed with gathers."""
+    return dr.custom(_TotalVariation, x, h, w)

@@ -1,0 +1,255 @@
+"""fit's Dr.Jit loop against independent computations: the pyramid, clamp, TV, Adam, moving
+average and photometric loss against their torch versions (torch's interpolate, autograd
+and optimiser are the reference), the upsampling's adjoint against its transpose, and the
+whole step's gradient against central finite differences through Mitsuba."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from conftest import gradient_envmap
+
+from mitexture.render import init
+
+mi = init("llvm_ad_rgb")
+import drjit as dr  # noqa: E402
+
+from mitexture.pipeline import fit as torch_fit  # noqa: E402
+from mitexture.pipeline.drjit_optim import DrJitAdam, DrJitEMA  # noqa: E402
+from mitexture.pipeline.fit_drjit import PhotometricTarget, photometric_loss  # noqa: E402
+from mitexture.pipeline.trainer import ParamEMA  # noqa: E402
+from mitexture.render.scene import MAPS  # noqa: E402
+from mitexture.texture import drjit_ops  # noqa: E402
+from mitexture.texture.bitmap import BitmapTexture, total_variation  # noqa: E402
+from mitexture.texture.drjit_bitmap import DrJitBitmapTexture  # noqa: E402
+
+
+def twin_textures(res, levels, material_skip, detail_skip, seed=0):
+    """A torch and a Dr.Jit texture holding the same random (partly out-of-range) levels."""
+    torch.manual_seed(seed)
+    kw = dict(material_skip=material_skip, detail_skip=detail_skip, roughness_range=(0.1, 0.9))
+    t = BitmapTexture(res, levels, **kw)
+    with torch.no_grad():
+        for p in t.pyramid:
+            p.add_(torch.randn_like(p) * 0.3)
+    d = DrJitBitmapTexture(res, levels, **kw)
+    d.load_state_dict(t.state_dict())
+    return t, d
+
+
+def level_grads(d: DrJitBitmapTexture) -> list[np.ndarray]:
+    return [
+        d.level_tensor(lvl, {k: dr.grad(v) for k, v in d.levels[lvl].items()}).numpy()
+        for lvl in range(d.n_levels)
+    ]
+
+
+# (res, levels, material_skip, detail_skip): powers of two take the gather adjoint; 20 and 24
+# reach 5 -> 10 and 3 -> 6 (doublings) but also 2 -> 5 and 1 -> 3 (the general resize)
+CASES = [(32, 5, 2, 1), (16, 1, 0, 0), (64, 3, 1, 2), (20, 3, 1, 1), (24, 4, 0, 0)]
+
+
+@pytest.mark.parametrize("res, levels, material_skip, detail_skip", CASES)
+def test_maps_and_gradients_equal_the_torch_pyramid(res, levels, material_skip, detail_skip):
+    t, d = twin_textures(res, levels, material_skip, detail_skip)
+    mt, md = t.maps(), d.maps()
+    rng = np.random.default_rng(1)
+    w = {k: rng.normal(size=tuple(v.shape)).astype(np.float32) for k, v in mt.items()}
+    sum((mt[k] * torch.from_numpy(w[k])).sum() for k in MAPS).backward()
+    loss = dr.sum(md["albedo"].array * mi.Float(w["albedo"].ravel()))
+    for k in ("roughness", "metallic"):
+        loss += dr.sum(md[k].array * mi.Float(w[k].ravel()))
+    dr.backward(loss)
+    for k in MAPS:
+        assert tuple(md[k].shape) == tuple(mt[k].shape)
+        np.testing.assert_allclose(np.array(md[k]), mt[k].detach().numpy(), atol=1e-6)
+    for g, p in zip(level_grads(d), t.pyramid, strict=True):
+        ref = p.grad.numpy()
+        assert np.abs(ref).max() > 0
+        np.testing.assert_allclose(g, ref, atol=1e-5 * np.abs(ref).max())
+    # the bake goes through the same resampling
+    for k, v in d.bake(res // 2).items():
+        np.testing.assert_allclose(v, t.bake(res // 2)[k], atol=1e-6)
+
+
+@pytest.mark.parametrize("h, w, c", [(4, 4, 3), (1, 1, 1), (3, 5, 2), (8, 2, 1)])
+def test_upsample_adjoint_is_the_transpose(h, w, c):
+    """<up(x), g> == <x, up^T(g)> for random x, g: the hand-written backward pass is the
+    exact adjoint of the forward (edges included); forward mode agrees too."""
+    rng = np.random.default_rng(h * 100 + w * 10 + c)
+    x = mi.Float(rng.normal(size=h * w * c).astype(np.float32))
+    g = mi.Float(rng.normal(size=4 * h * w * c).astype(np.float32))
+    dr.enable_grad(x)
+    y = drjit_ops.upsample2(x, h, w, c)
+    lhs = float(dr.sum(dr.detach(y) * g)[0])
+    dr.backward(dr.sum(y * g))
+    rhs = float(dr.sum(dr.detach(x) * dr.grad(x))[0])
+    assert abs(lhs - rhs) < 1e-4 * max(1.0, abs(lhs))
+    # forward mode: the derivative along x itself is the upsampling of x (it is linear)
+    x2 = mi.Float(dr.detach(x))
+    dr.enable_grad(x2)
+    dr.set_grad(x2, dr.detach(x))
+    y2 = drjit_ops.upsample2(x2, h, w, c)
+    dr.forward_to(y2)
+    np.testing.assert_allclose(np.array(dr.grad(y2)), np.array(dr.detach(y)), atol=1e-5)
+
+
+def test_clamp_keeps_the_bounds_exactly_and_passes_gradients():
+    x = mi.Float(np.linspace(-3, 3, 101).astype(np.float32))
+    dr.enable_grad(x)
+    y = drjit_ops.clamp_straight_through(x, 0.1, 0.9)
+    a = np.array(y)
+    assert a.min() == np.float32(0.1) and a.max() == np.float32(0.9)
+    dr.backward(dr.sum(y * 2.0))
+    np.testing.assert_array_equal(np.array(dr.grad(x)), 2.0)
+
+
+@pytest.mark.parametrize("h, w", [(16, 16), (5, 3), (2, 4)])
+def test_total_variation_equals_torch(h, w):
+    """Value and gradient, including ties (a constant block, where |.| has slope 0)."""
+    rng = np.random.default_rng(h + w)
+    a = rng.normal(size=(h, w, 1)).astype(np.float32)
+    a[: h // 2, : w // 2] = 0.25
+    t = torch.from_numpy(a).requires_grad_(True)
+    ref = total_variation(t)
+    ref.backward()
+    x = mi.Float(a.ravel())
+    dr.enable_grad(x)
+    v = drjit_ops.total_variation(x, h, w)
+    dr.backward(v)
+    assert abs(float(v[0]) - float(ref.detach())) < 1e-5
+    np.testing.assert_allclose(np.array(dr.grad(x)), t.grad.numpy().ravel(), atol=1e-6)
+
+
+def test_adam_and_the_moving_average_equal_torch():
+    """Three steps with a changing rate and per-level groups: the levels, Adam's moments and
+    the average match torch.optim.Adam and ParamEMA; the state dicts load into each other."""
+    t, d = twin_textures(16, 3, 1, 0)
+    rates = [0.03, 0.01, 0.02]
+    opt_t = torch.optim.Adam(
+        [{"params": [p], "lr": r} for p, r in zip(t.pyramid, rates, strict=True)],
+        betas=(0.9, 0.99),
+    )
+    opt_d = DrJitAdam(d, [{"levels": [i], "lr": r, "base_lr": r} for i, r in enumerate(rates)])
+    ema_t, ema_d = ParamEMA(t, 0.9), DrJitEMA(d, 0.9)
+    rng = np.random.default_rng(3)
+    for step in range(3):
+        scale = [1.0, 0.5, 0.25][step]
+        for g_t, g_d, r in zip(opt_t.param_groups, opt_d.param_groups, rates, strict=True):
+            g_t["lr"] = g_d["lr"] = r * scale
+        w = {
+            k: rng.normal(size=(16, 16, c)).astype(np.float32)
+            for k, c in zip(MAPS, (3, 1, 1), strict=True)
+        }
+        opt_t.zero_grad()
+        mt = t.maps()
+        sum(((mt[k] - 0.5) ** 2 * torch.from_numpy(w[k])).sum() for k in MAPS).backward()
+        opt_t.step()
+        ema_t.update(t)
+        opt_d.zero_grad()
+        md = d.maps()
+        loss = dr.sum(dr.square(md["albedo"].array - 0.5) * mi.Float(w["albedo"].ravel()))
+        for k in ("roughness", "metallic"):
+            loss += dr.sum(dr.square(md[k].array - 0.5) * mi.Float(w[k].ravel()))
+        dr.backward(loss)
+        opt_d.step()
+        ema_d.update(d)
+    for lvl, p in enumerate(t.pyramid):
+        np.testing.assert_allclose(d.level_tensor(lvl).numpy(), p.detach().numpy(), atol=2e-6)
+    sd_t, sd_d = opt_t.state_dict(), opt_d.state_dict()
+    for i in range(3):
+        for k in ("exp_avg", "exp_avg_sq"):
+            ref = sd_t["state"][i][k].numpy()
+            np.testing.assert_allclose(sd_d["state"][i][k].numpy(), ref, atol=1e-6, rtol=1e-4)
+        assert float(sd_d["state"][i]["step"]) == 3
+    for a, b in zip(ema_d.state_dict()["shadow"], ema_t.state_dict()["shadow"], strict=True):
+        np.testing.assert_allclose(a.numpy(), b.numpy(), atol=2e-6)
+    # torch's optimiser state resumes the Dr.Jit optimiser
+    other = DrJitAdam(d, [{"levels": [i], "lr": r, "base_lr": r} for i, r in enumerate(rates)])
+    other.load_state_dict(sd_t)
+    assert other.t == [3, 3, 3]
+    np.testing.assert_allclose(
+        d.level_tensor(0, other.exp_avg[0]).numpy(), sd_t["state"][0]["exp_avg"].numpy(), atol=1e-7
+    )
+
+
+def test_a_checkpoint_of_another_layout_is_refused():
+    d = DrJitBitmapTexture(16, 3, material_skip=1)
+    other = BitmapTexture(16, 3, material_skip=0).state_dict()
+    with pytest.raises(RuntimeError, match="pyramid.0"):
+        d.load_state_dict(other)
+    with pytest.raises(RuntimeError, match="levels"):
+        d.load_state_dict(BitmapTexture(16, 2).state_dict())
+
+
+@pytest.mark.parametrize("kind", ["srgb_mse", "l1", "l2"])
+def test_photometric_loss_equals_torch(kind):
+    """Value and gradient w.r.t. the render, over the union of both coverages (the render
+    covers pixels the target does not, and the other way round)."""
+    rng = np.random.default_rng(7)
+    h, w = 12, 10
+    render = rng.uniform(0, 0.8, (h, w, 4)).astype(np.float32)
+    target = rng.uniform(0, 0.8, (h, w, 4)).astype(np.float32)
+    render[:4, :, 3] = 0.0
+    target[:, :3, 3] = 0.0
+    target[..., :3] *= target[..., 3:]
+    r_t = torch.from_numpy(render).requires_grad_(True)
+    ref = torch_fit.photometric_loss(r_t, torch.from_numpy(target), kind)
+    ref.backward()
+    r_d = mi.TensorXf(render)
+    dr.enable_grad(r_d)
+    value = photometric_loss(r_d, PhotometricTarget(target), kind)
+    dr.backward(value)
+    ref = float(ref.detach())
+    assert abs(float(value[0]) - ref) < 1e-6 * max(1.0, ref)
+    np.testing.assert_allclose(np.array(dr.grad(r_d)), r_t.grad.numpy(), atol=1e-6, rtol=1e-4)
+
+
+def test_fit_step_gradient_matches_finite_difference(sphere):
+    """d loss / d (a coarse level) of the Dr.Jit fit step — render, photometric loss and TV
+    prior, back through Mitsuba's adjoint, the clamp and the upsampling — against central
+    finite differences with the primal seed held fixed (the autodiff pass draws its own
+    samples, so the two are independent estimates: the tolerance covers that noise)."""
+    from mitexture.config import FitConfig
+    from mitexture.pipeline.fit_drjit import DrJitFitObjective
+    from mitexture.render.bridge import Renderer
+    from mitexture.render.camera import orbit_camera
+
+    # measured rel. errors at 1024 spp: 0.024 / 0.006 / 0.014 (seeds 11 / 12 / 13; at 256
+    # spp up to 0.13, the gradient's own Monte Carlo noise)
+    T, res, spp = 16, 32, 1024
+    r = Renderer(sphere, gradient_envmap(16, 32) * 2.0, texture_res=T)
+    cam = orbit_camera(20.0, 20.0, 3.0, width=res)
+    cfg = FitConfig()
+    cfg.render.spp, cfg.texture.res, cfg.texture.levels = spp, T, 3
+    cfg.optim.tv_roughness = 0.03
+    rng = np.random.default_rng(0)
+    truth = {
+        "albedo": (0.2 + 0.6 * rng.random((T, T, 3))).astype(np.float32),
+        "roughness": np.full((T, T, 1), 0.3, np.float32),
+        "metallic": np.full((T, T, 1), 0.0, np.float32),
+    }
+    target = torch.from_numpy(r.render_image(truth, cam, spp=512, seed=5))[None]
+    tex = DrJitBitmapTexture(T, 3, material_skip=1, init_metallic=0.2)
+    objective = DrJitFitObjective(cfg, r, tex, [cam], target)
+    lvl = 1
+    direction = {
+        k: mi.Float(rng.random(dr.width(v)).astype(np.float32)) for k, v in tex.levels[lvl].items()
+    }
+    base = {k: mi.Float(dr.detach(v)) for k, v in tex.levels[lvl].items()}
+
+    def loss_at(step: float) -> float:
+        tex.set_level(lvl, {k: base[k] + step * direction[k] for k in base})
+        with dr.suspend_grad():
+            return float(objective.view_loss(tex.maps(), 0, seed=11)[0])
+
+    tex.set_level(lvl, base)
+    dr.backward(objective.view_loss(tex.maps(), 0, seed=11))
+    ad = sum(float(dr.sum(dr.grad(v) * direction[k])[0]) for k, v in tex.levels[lvl].items())
+    h = 0.02
+    fd = (loss_at(h) - loss_at(-h)) / (2 * h)
+    rel = abs(ad - fd) / abs(fd)
+    print(f"level {lvl}: autodiff {ad:.5f} finite difference {fd:.5f} rel. error {rel:.4f}")
+    assert abs(fd) > 1e-3
+    assert rel < 0.06
