@@ -1,20 +1,24 @@
-"""Cost of one texture-optimisation step: our torch fit step vs a bare Mitsuba loop.
+"""Cost of one texture-optimisation step: fit's step vs a bare Mitsuba loop.
 
-(a) ours: BitmapTexture.maps() -> Renderer.render (dr.wrap) -> L1 loss in torch -> backward
-    -> torch Adam step, for BitmapTexture levels=1 and levels=5;
+(a) fit's own step (``Trainer.run_step`` on its objective, as ``mitexture fit`` builds it):
+    the Dr.Jit texture (``DrJitBitmapTexture``) -> ``Renderer.render_drjit`` -> the
+    photometric loss -> ``dr.backward`` -> ``DrJitAdam``; as ``core`` (no priors, no moving
+    average: the work the bare loop does) for levels 1 and 5, and with fit's defaults (TV
+    priors, metallic prior, EMA) for levels 5; and the same defaults on the torch texture
+    through the ``dr.wrap`` bridge (``torch L5``, what fit ran before);
 (b) bare: the Mitsuba tutorial loop on the same mesh, principled bitmap textures, envmap,
     prb integrator, max_depth 2: mi.ad.Adam over the three texture tensors,
     mi.render(scene, params, spp, seed) -> dr.mean(dr.abs(img - ref)) -> dr.backward ->
     opt.step() -> params.update(opt).
 
-All three run in the same process, stepped round-robin (the machine may be shared), warm-up
-steps excluded, dr.sync_thread() before each timer read (Dr.Jit launches kernels
-asynchronously); the median step time is reported. Prints ms/step per configuration, the
-ratio ours/bare, and the peak RSS.
+All run in the same process, stepped round-robin (the machine may be shared), warm-up steps
+excluded, dr.sync_thread() before each timer read (Dr.Jit launches kernels asynchronously);
+the median step time is reported. Prints ms/step per configuration, the ratios to bare, and
+the peak RSS.
 
     .venv/bin/python benchmarks/render.py            # 256/512 px x 4/16 spp x 1024/2048 tex
     .venv/bin/python benchmarks/render.py --quick    # 256 px, 4 spp, 1024 tex, fewer steps
-    .venv/bin/python benchmarks/render.py --profile  # + where our step's time goes
+    .venv/bin/python benchmarks/render.py --profile  # + where fit's step time goes
 """
 
 from __future__ import annotations
@@ -67,7 +71,7 @@ class Fit:
     photometric loss, the roughness/metallic priors, Adam and the moving average, with
     every setting at fit's defaults except the sizes of the table."""
 
-    def __init__(self, renderer, camera, ref, tex_res, levels, spp, backend="drjit"):
+    def __init__(self, renderer, camera, ref, tex_res, levels, spp, backend="drjit", core=False):
         from mitexture.config import FitConfig, load_config
         from mitexture.pipeline.fit import make_objective, make_trainer
         from mitexture.texture import make_texture
@@ -80,7 +84,18 @@ class Fit:
                 "texture.detail_skip=0",  # the table's texture size is the pyramid's
                 f"render.spp={spp}",
                 "optim.steps=100000",
-            ],
+            ]
+            # core: the work the bare loop does too (no priors, no moving average)
+            + (
+                [
+                    "optim.tv_roughness=0",
+                    "optim.tv_metallic=0",
+                    "optim.metallic_prior=0",
+                    "optim.ema=0",
+                ]
+                if core
+                else []
+            ),
         )
         self.dr = renderer.dr
         tex = make_texture(cfg, renderer.device, backend=backend)
@@ -186,6 +201,7 @@ def main(argv=None) -> int:
     ap.add_argument("--quick", action="store_true", help="one small configuration, fewer steps")
     ap.add_argument("--steps", type=int, default=None, help="timed steps per configuration")
     ap.add_argument("--warmup", type=int, default=2, help="untimed steps per configuration")
+    ap.add_argument("--only", default="", help="one configuration, PX,SPP,TEX (e.g. 256,4,2048)")
     ap.add_argument("--profile", action="store_true", help="phase breakdown of our step")
     ap.add_argument("--threads", type=int, default=0, help="cap Dr.Jit and torch threads")
     args = ap.parse_args(argv)
@@ -201,7 +217,9 @@ def main(argv=None) -> int:
     from mitexture.render.camera import framing_distance, orbit_camera
 
     steps = args.steps or (3 if args.quick else 5)
-    if args.quick:
+    if args.only:
+        grid = [tuple(int(v) for v in args.only.split(","))]
+    elif args.quick:
         grid = [(256, 4, 1024)]
     else:
         grid = list(itertools.product((256, 512), (4, 16), (1024, 2048)))
@@ -219,11 +237,13 @@ def main(argv=None) -> int:
         f"{args.warmup} warm-up + {steps} timed steps; torch threads {torch.get_num_threads()}"
     )
     header = (
-        f"{'px':>4} {'spp':>4} {'tex':>5} | {'fit L1':>8} {'fit L5':>8} {'torch L5':>8} "
-        f"{'bare':>8} | {'L1/bare':>7} {'L5/bare':>7} {'torch/bare':>10} | {'peak RSS':>8}"
+        f"{'px':>4} {'spp':>4} {'tex':>5} | {'core L1':>8} {'core L5':>8} {'fit L5':>8} "
+        f"{'torch L5':>8} {'bare':>8} | {'L1/bare':>7} {'L5/bare':>7} {'fit/bare':>8} "
+        f"{'torch/bare':>10} | {'peak RSS':>8}"
     )
     print(header)
     print("-" * len(header))
+    names = ("core L1", "core L5", "fit L5", "torch L5")
     for res, spp, tex in grid:
         cam = orbit_camera(30.0, 15.0, framing_distance(1.0, 40.0), width=res)
         ref_maps = {
@@ -232,29 +252,34 @@ def main(argv=None) -> int:
             "metallic": np.full((tex, tex, 1), 0.1, np.float32),
         }
         ref = renderer.render(ref_maps, cam, spp=16, seed=12345).detach()
-        runners = {f"L{lv}": Fit(renderer, cam, ref, tex, lv, spp) for lv in (1, 5)}
-        runners["torch"] = Fit(renderer, cam, ref, tex, 5, spp, backend="torch")
-        runners["bare"] = Bare(mi, dr, mesh, HDRI, cam, ref, tex, spp)
+        runners = {
+            "core L1": Fit(renderer, cam, ref, tex, 1, spp, core=True),
+            "core L5": Fit(renderer, cam, ref, tex, 5, spp, core=True),
+            "fit L5": Fit(renderer, cam, ref, tex, 5, spp),
+            "torch L5": Fit(renderer, cam, ref, tex, 5, spp, backend="torch"),
+            "bare": Bare(mi, dr, mesh, HDRI, cam, ref, tex, spp),
+        }
         ms = time_interleaved(runners, args.warmup, steps, dr)
         if args.profile:
-            for name in ("L1", "L5", "torch"):
+            for name in names:
                 ph = runners[name].phases()
-                print(
-                    f"   {name} phases (ms/step): "
-                    + ", ".join(f"{k} {v:.1f}" for k, v in ph.items())
-                )
+                print(f"   {name} (ms/step): " + ", ".join(f"{k} {v:.1f}" for k, v in ph.items()))
         del runners
-        row = (res, spp, tex, ms["L1"], ms["L5"], ms["torch"], ms["bare"])
-        rows.append(row)
         b = ms["bare"]
+        rows.append((res, spp, tex, *(ms[n] / b for n in names)))
         print(
-            f"{res:>4} {spp:>4} {tex:>5} | {ms['L1']:>8.1f} {ms['L5']:>8.1f} {ms['torch']:>8.1f} "
-            f"{b:>8.1f} | {ms['L1'] / b:>7.2f} {ms['L5'] / b:>7.2f} {ms['torch'] / b:>10.2f} | "
-            f"{peak_rss_mb():>6.0f}MB",
+            f"{res:>4} {spp:>4} {tex:>5} | "
+            + " ".join(f"{ms[n]:>8.1f}" for n in names)
+            + f" {b:>8.1f} | {ms['core L1'] / b:>7.2f} {ms['core L5'] / b:>7.2f} "
+            f"{ms['fit L5'] / b:>8.2f} {ms['torch L5'] / b:>10.2f} | {peak_rss_mb():>6.0f}MB",
             flush=True,
         )
-    worst = max(max(r[3], r[4]) / r[6] for r in rows)
-    print(f"worst ratio fit/bare: {worst:.2f} (bar <= 1.10); peak RSS {peak_rss_mb():.0f} MB")
+    worst_core = max(max(r[3], r[4]) for r in rows)
+    worst_fit = max(r[5] for r in rows)
+    print(
+        f"worst ratio to bare: core {worst_core:.2f} (bar <= 1.10), fit defaults {worst_fit:.2f}; "
+        f"peak RSS {peak_rss_mb():.0f} MB"
+    )
     return 0
 
 

@@ -39,10 +39,7 @@ def twin_textures(res, levels, material_skip, detail_skip, seed=0):
 
 
 def level_grads(d: DrJitBitmapTexture) -> list[np.ndarray]:
-    return [
-        d.level_tensor(lvl, {k: dr.grad(v) for k, v in d.levels[lvl].items()}).numpy()
-        for lvl in range(d.n_levels)
-    ]
+    return [d.level_tensor(lvl, d.grads[lvl]).numpy() for lvl in range(d.n_levels)]
 
 
 # (res, levels, material_skip, detail_skip): powers of two take the gather adjoint; 20 and 24
@@ -61,6 +58,7 @@ def test_maps_and_gradients_equal_the_torch_pyramid(res, levels, material_skip, 
     for k in ("roughness", "metallic"):
         loss += dr.sum(md[k].array * mi.Float(w[k].ravel()))
     dr.backward(loss)
+    d.backward()
     for k in MAPS:
         assert tuple(md[k].shape) == tuple(mt[k].shape)
         np.testing.assert_allclose(np.array(md[k]), mt[k].detach().numpy(), atol=1e-6)
@@ -73,36 +71,44 @@ def test_maps_and_gradients_equal_the_torch_pyramid(res, levels, material_skip, 
         np.testing.assert_allclose(v, t.bake(res // 2)[k], atol=1e-6)
 
 
-@pytest.mark.parametrize("h, w, c", [(4, 4, 3), (1, 1, 1), (3, 5, 2), (8, 2, 1)])
-def test_upsample_adjoint_is_the_transpose(h, w, c):
-    """<up(x), g> == <x, up^T(g)> for random x, g: the hand-written backward pass is the
-    exact adjoint of the forward (edges included); forward mode agrees too."""
-    rng = np.random.default_rng(h * 100 + w * 10 + c)
-    x = mi.Float(rng.normal(size=h * w * c).astype(np.float32))
-    g = mi.Float(rng.normal(size=4 * h * w * c).astype(np.float32))
-    dr.enable_grad(x)
-    y = drjit_ops.upsample2(x, h, w, c)
-    lhs = float(dr.sum(dr.detach(y) * g)[0])
-    dr.backward(dr.sum(y * g))
-    rhs = float(dr.sum(dr.detach(x) * dr.grad(x))[0])
+@pytest.mark.parametrize(
+    "src, dst, c",
+    [((4, 4), (8, 8), 3), ((1, 1), (2, 2), 1), ((3, 5), (6, 10), 2), ((2, 3), (5, 7), 1)],
+)
+def test_resize_adjoint_is_the_transpose(src, dst, c):
+    """<resize(x), g> == <x, resize_adjoint(g)> for random x, g: the hand-written backward
+    pass of the doubling (edges included) and the general resize's are exact adjoints."""
+    rng = np.random.default_rng(src[0] * 100 + dst[1] * 10 + c)
+    x = mi.Float(rng.normal(size=src[0] * src[1] * c).astype(np.float32))
+    g = mi.Float(rng.normal(size=dst[0] * dst[1] * c).astype(np.float32))
+    lhs = float(dr.sum(drjit_ops.resize_bilinear(x, src, dst, c) * g)[0])
+    rhs = float(dr.sum(x * drjit_ops.resize_adjoint(g, src, dst, c))[0])
     assert abs(lhs - rhs) < 1e-4 * max(1.0, abs(lhs))
-    # forward mode: the derivative along x itself is the upsampling of x (it is linear)
-    x2 = mi.Float(dr.detach(x))
-    dr.enable_grad(x2)
-    dr.set_grad(x2, dr.detach(x))
-    y2 = drjit_ops.upsample2(x2, h, w, c)
-    dr.forward_to(y2)
-    np.testing.assert_allclose(np.array(dr.grad(y2)), np.array(dr.detach(y)), atol=1e-5)
 
 
-def test_clamp_keeps_the_bounds_exactly_and_passes_gradients():
-    x = mi.Float(np.linspace(-3, 3, 101).astype(np.float32))
-    dr.enable_grad(x)
-    y = drjit_ops.clamp_straight_through(x, 0.1, 0.9)
-    a = np.array(y)
-    assert a.min() == np.float32(0.1) and a.max() == np.float32(0.9)
-    dr.backward(dr.sum(y * 2.0))
-    np.testing.assert_array_equal(np.array(dr.grad(x)), 2.0)
+def test_maps_keep_their_bounds_exactly_and_gradients_pass_the_clamp():
+    """Straight-through clamp: values pushed far outside every bound are clamped exactly,
+    and every texel of the finest level still gets the maps' gradient."""
+    d = DrJitBitmapTexture(16, 2, roughness_range=(0.1, 0.9))
+    rng = np.random.default_rng(0)
+    for lvl, level in enumerate(d.levels):
+        d.set_level(
+            lvl,
+            {
+                k: mi.Float(rng.normal(size=dr.width(v)).astype(np.float32) * 3)
+                for k, v in level.items()
+            },
+        )
+    maps = d.maps()
+    r = np.array(maps["roughness"])
+    assert r.min() == np.float32(0.1) and r.max() == np.float32(0.9)
+    a = np.array(maps["albedo"])
+    assert a.min() == 0.0 and a.max() == 1.0
+    dr.backward(dr.sum(maps["albedo"].array) + dr.sum(maps["roughness"].array))
+    d.backward()
+    assert np.all(np.array(d.grads[0]["albedo"]) == 1.0)
+    assert np.all(np.array(d.grads[0]["roughness"]) == 1.0)
+    assert np.all(np.array(d.grads[0]["metallic"]) == 0.0)
 
 
 @pytest.mark.parametrize("h, w", [(16, 16), (5, 3), (2, 4)])
@@ -153,6 +159,7 @@ def test_adam_and_the_moving_average_equal_torch():
         for k in ("roughness", "metallic"):
             loss += dr.sum(dr.square(md[k].array - 0.5) * mi.Float(w[k].ravel()))
         dr.backward(loss)
+        d.backward()
         opt_d.step()
         ema_d.update(d)
     for lvl, p in enumerate(t.pyramid):
@@ -208,7 +215,7 @@ def test_photometric_loss_equals_torch(kind):
 
 def test_fit_step_gradient_matches_finite_difference(sphere):
     """d loss / d (a coarse level) of the Dr.Jit fit step — render, photometric loss and TV
-    prior, back through Mitsuba's adjoint, the clamp and the upsampling — against central
+    prior, back through Mitsuba's adjoint, the clamp and the upsampling adjoint — against central
     finite differences with the primal seed held fixed (the autodiff pass draws its own
     samples, so the two are independent estimates: the tolerance covers that noise)."""
     from mitexture.config import FitConfig
@@ -246,7 +253,8 @@ def test_fit_step_gradient_matches_finite_difference(sphere):
 
     tex.set_level(lvl, base)
     dr.backward(objective.view_loss(tex.maps(), 0, seed=11))
-    ad = sum(float(dr.sum(dr.grad(v) * direction[k])[0]) for k, v in tex.levels[lvl].items())
+    tex.backward()
+    ad = sum(float(dr.sum(g * direction[k])[0]) for k, g in tex.grads[lvl].items())
     h = 0.02
     fd = (loss_at(h) - loss_at(-h)) / (2 * h)
     rel = abs(ad - fd) / abs(fd)

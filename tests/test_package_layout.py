@@ -135,3 +135,30 @@ def test_no_two_modules_import_each_other():
     files = {_module_name(p): p for p in ROOT.rglob("*.py")}
     edges = {m: _imported_modules(p, set(files)) for m, p in files.items()}
     assert import_cycles(edges) == []
+
+
+# the modules that may import mitsuba / drjit: the render package, and fit's Dr.Jit side
+# (each is imported only after mitexture.render.init() has picked the variant)
+DRJIT_MODULES = {
+    "mitexture.texture.drjit_bitmap",
+    "mitexture.texture.drjit_ops",
+    "mitexture.pipeline.fit_drjit",
+    "mitexture.pipeline.drjit_optim",
+}
+
+
+def test_only_the_render_package_and_fits_drjit_side_import_mitsuba():
+    offenders = []
+    for path in sorted(ROOT.rglob("*.py")):
+        module = _module_name(path)
+        if module.startswith("mitexture.render") or module in DRJIT_MODULES:
+            continue
+        for node in ast.walk(ast.parse(path.read_text())):
+            names = []
+            if isinstance(node, ast.Import):
+                names = [a.name for a in node.names]
+            elif isinstance(node, ast.ImportFrom) and not node.level:
+                names = [node.module or ""]
+            if any(n.split(".")[0] in ("mitsuba", "drjit") for n in names):
+                offenders.append(f"{module}:{node.lineno}")
+    assert not offenders, offenders

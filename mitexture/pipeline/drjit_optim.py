@@ -34,11 +34,10 @@ class DrJitAdam:
         self.exp_avg_sq = [None] * texture.n_levels
 
     def zero_grad(self, set_to_none: bool = True) -> None:
-        for v in self.texture.parameters():
-            dr.clear_grad(v)
+        self.texture.zero_grad()
 
     def step(self) -> None:
-        """One Adam step from the gradients accumulated on the levels."""
+        """One Adam step from the gradients accumulated in the texture's ``grads``."""
         b1, b2 = self.betas
         tex = self.texture
         fresh = []
@@ -56,11 +55,11 @@ class DrJitAdam:
                 bc2_sqrt = dr.opaque(mi.Float, math.sqrt(1 - b2**t))
                 new = {}
                 for k, p in level.items():
-                    g = dr.grad(p)
+                    g = tex.grads[lvl][k]
                     m = dr.fma(self.exp_avg[lvl][k], b1, (1 - b1) * g)
                     v = dr.fma(self.exp_avg_sq[lvl][k], b2, (1 - b2) * g * g)
                     self.exp_avg[lvl][k], self.exp_avg_sq[lvl][k] = m, v
-                    new[k] = dr.detach(p) - step_size * m / (dr.sqrt(v) / bc2_sqrt + self.eps)
+                    new[k] = p - step_size * m / (dr.sqrt(v) / bc2_sqrt + self.eps)
                     fresh += [m, v, new[k]]
                 tex.set_level(lvl, new)
         dr.schedule(fresh)  # evaluated with the moving average's update, in one pass

@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from ..config import FitConfig, to_dict
+from .fit_views import FitViews
 
 
 def srgb_slope(x, floor: float = 0.02):
@@ -82,27 +83,16 @@ def resample_targets(targets, width: int):
     return x.permute(0, 2, 3, 1).contiguous()
 
 
-class FitObjective:
-    """One fit step for the :class:`~mitexture.pipeline.trainer.Trainer`: render
-    ``optim.batch`` training views with the current maps, the photometric loss plus the
-    material priors, backward per view (one view's graph at a time)."""
-
-    phases = ("texture", "render", "backward")
-    watch = ("loss",)
+class FitObjective(FitViews):
+    """One fit step for the :class:`~mitexture.pipeline.trainer.Trainer` with a torch
+    texture (the hash-grid field): render ``optim.batch`` training views with the current
+    maps through the bridge, the photometric loss plus the material priors, backward per
+    view (one view's graph at a time)."""
 
     def __init__(self, cfg: FitConfig, renderer, texture, cameras, targets):
-        self.cfg, self.renderer, self.texture = cfg, renderer, texture
-        self.cameras = cameras
+        super().__init__(cfg, renderer, texture, cameras)
         # the loss runs where the renders are (CUDA with cuda_ad_rgb)
         self.targets = targets.to(renderer.device)
-        oc = cfg.optim
-        # the view order is a function of (seed, step) so a resumed run continues identically
-        n = len(cameras)
-        rng = np.random.default_rng(cfg.seed)
-        self.order = np.concatenate(
-            [rng.permutation(n) for _ in range(math.ceil(oc.steps * oc.batch / n) + 1)]
-        )
-        self._loss_ema = None
 
     def compute(self, step: int, timings) -> dict:
         from ..texture.bitmap import total_variation
@@ -110,15 +100,12 @@ class FitObjective:
         oc = self.cfg.optim
         total = 0.0
         for b in range(oc.batch):
-            i = int(self.order[step * oc.batch + b])
+            i, seed = self.view_at(step, b)
             with timings.phase("texture"):
                 maps = self.texture.maps()
             with timings.phase("render"):
                 img = self.renderer.render(
-                    maps,
-                    self.cameras[i],
-                    spp=self.cfg.render.spp,
-                    seed=(self.cfg.seed * 1_000_003 + step * oc.batch + b),
+                    maps, self.cameras[i], spp=self.cfg.render.spp, seed=seed
                 )
                 loss = photometric_loss(img, self.targets[i], oc.loss)
                 if oc.tv_roughness > 0:
@@ -131,11 +118,6 @@ class FitObjective:
                 (loss / oc.batch).backward()
             total += float(loss.detach()) / oc.batch
         return {"step": step, "loss": total}
-
-    def postfix(self, record: dict) -> dict:
-        loss = record["loss"]
-        self._loss_ema = loss if self._loss_ema is None else 0.95 * self._loss_ema + 0.05 * loss
-        return {"loss": f"{self._loss_ema:.4f}"}
 
 
 def fit_textures(renderer, cameras, targets, cfg: FitConfig, *, mesh=None, progress=True):
@@ -182,9 +164,7 @@ def make_trainer(cfg: FitConfig, texture):
     """The Trainer of a fit (its phases, the optim and hashgrid sections)."""
     from .trainer import Trainer
 
-    return Trainer(
-        texture, cfg.optim, hashgrid=cfg.hashgrid, phases=FitObjective.phases, name="fit"
-    )
+    return Trainer(texture, cfg.optim, hashgrid=cfg.hashgrid, phases=FitViews.phases, name="fit")
 
 
 def psnr(a: np.ndarray, b: np.ndarray, mask: np.ndarray | None = None) -> float:

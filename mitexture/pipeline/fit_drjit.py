@@ -12,7 +12,7 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from .fit import FitObjective
+from .fit_views import FitViews
 
 _SRGB_T = 0.0031308
 
@@ -64,17 +64,16 @@ def photometric_loss(render, target: PhotometricTarget, kind: str = "srgb_mse"):
     return dr.sum(dr.select(mask, err, 0.0)) / count
 
 
-class DrJitFitObjective(FitObjective):
+class DrJitFitObjective(FitViews):
     """:class:`~mitexture.pipeline.fit.FitObjective` with the Dr.Jit texture: the same
-    views in the same order, the same loss and priors, Dr.Jit's AD for the backward."""
+    views in the same order, the same loss and priors, Dr.Jit's AD for the backward.
+    ``targets``: premultiplied (N, H, W, 4) views (torch or numpy)."""
 
     def __init__(self, cfg, renderer, texture, cameras, targets):
         from ..tensors import to_numpy
 
-        super().__init__(cfg, renderer, texture, cameras, targets)
-        images = to_numpy(targets)
-        self.targets = None  # the torch copy is not needed
-        self.views = [PhotometricTarget(im) for im in images]
+        super().__init__(cfg, renderer, texture, cameras)
+        self.views = [PhotometricTarget(im) for im in np.asarray(to_numpy(targets))]
 
     def view_loss(self, maps: dict, i: int, seed: int):
         """The loss of training view ``i`` under ``maps`` (``DrJitBitmapTexture.maps()``),
@@ -96,14 +95,15 @@ class DrJitFitObjective(FitObjective):
         oc = self.cfg.optim
         total = 0.0
         for b in range(oc.batch):
-            i = int(self.order[step * oc.batch + b])
+            i, seed = self.view_at(step, b)
             with timings.phase("texture"):
                 maps = self.texture.maps()
                 dr.eval(maps)
             with timings.phase("render"):
-                loss = self.view_loss(maps, i, self.cfg.seed * 1_000_003 + step * oc.batch + b)
+                loss = self.view_loss(maps, i, seed)
                 value = float(loss[0])
             with timings.phase("backward"):
                 dr.backward(loss / oc.batch)
+                self.texture.backward()
             total += value / oc.batch
         return {"step": step, "loss": total}

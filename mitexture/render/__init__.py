@@ -1,4 +1,7 @@
-"""Rendering: the only package that imports mitsuba and drjit.
+"""Rendering: Mitsuba's set-up, the scene, cameras and the Renderer.
+
+Mitsuba and Dr.Jit are imported here and, after :func:`init`, by the Dr.Jit side of ``fit``
+(``texture.drjit_*``, ``pipeline.fit_drjit``, ``pipeline.drjit_optim``); nothing else does.
 
 ``init()`` picks the Mitsuba variant (``llvm_ad_rgb`` by default, ``cuda_ad_rgb`` when asked
 for and available) after making sure Dr.Jit will find a usable libLLVM.

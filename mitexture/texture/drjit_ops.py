@@ -1,11 +1,11 @@
-"""Dr.Jit operations on flat (H, W, C) texel arrays with hand-written adjoints.
+"""Dr.Jit operations on flat (H, W, C) texel arrays, with hand-written adjoints.
 
 The bitmap pyramid of ``fit`` lives in Dr.Jit (:mod:`~mitexture.texture.drjit_bitmap`), so
-its passes fuse with Mitsuba's own kernels. Dr.Jit differentiates a ``gather`` by an atomic
-``scatter_add`` into the source, which for a 2x bilinear upsampling means four contended
-atomics per fine texel: 112 ms per backward pass of a 5-level 1024^2 pyramid on 2 cores,
-against 5 ms for the adjoints below, which are themselves gathers (each coarse texel reads
-the fine texels it fed). Call these after ``mitexture.render.init()``.
+its passes are Dr.Jit kernels like Mitsuba's own. Dr.Jit differentiates a ``gather`` by an
+atomic ``scatter_add`` into the source, which for a 2x bilinear upsampling means four
+contended atomics per fine texel: 112 ms per backward pass of a 5-level 1024^2 pyramid on 2
+cores, against 5 ms for :func:`resize_adjoint`, itself gathers (each coarse texel reads the
+fine texels it fed). Call these after ``mitexture.render.init()``.
 
 Every function takes and returns a flat ``mi.Float`` holding an (H, W, C) array in row-major
 order, the layout of Mitsuba's bitmap ``data`` tensors.
@@ -71,36 +71,15 @@ def _upsample2_adjoint(g, h: int, w: int, c: int):
     return out
 
 
-class _Upsample2(dr.CustomOp):
-    def eval(self, x, h, w, c):
-        self.shape = (h, w, c)
-        return _upsample2_primal(dr.detach(x), h, w, c)
-
-    def forward(self):
-        self.set_grad_out(_upsample2_primal(self.grad_in("x"), *self.shape))
-
-    def backward(self):
-        self.set_grad_in("x", _upsample2_adjoint(self.grad_out(), *self.shape))
-
-    def name(self):
-        return "upsample2"
-
-
-def upsample2(x, h: int, w: int, c: int):
-    """(h, w, c) -> (2h, 2w, c) bilinear (torch's ``interpolate(scale 2, align_corners=False)``)."""
-    return dr.custom(_Upsample2, x, h, w, c)
-
-
 def resize_bilinear(x, src: tuple[int, int], dst: tuple[int, int], c: int):
     """(h, w, c) -> (H, W, c) bilinear like torch's ``interpolate(size=(H, W),
-    align_corners=False)``, for any sizes. Exact doublings use :func:`upsample2`; other
-    ratios (textures whose size is not a power of two) differentiate through plain gathers
-    (correct, but with the atomic adjoint)."""
+    align_corners=False)``, for any sizes (exact doublings take a cheaper path). Not
+    differentiated by Dr.Jit: :func:`resize_adjoint` is its backward pass."""
     (h, w), (hh, ww) = src, dst
     if (hh, ww) == (h, w):
         return x
     if (hh, ww) == (2 * h, 2 * w):
-        return upsample2(x, h, w, c)
+        return _upsample2_primal(x, h, w, c)
     idx = dr.arange(mi.UInt32, hh * ww * c)
     ch = idx % c
     t = idx // c
@@ -121,24 +100,20 @@ def resize_bilinear(x, src: tuple[int, int], dst: tuple[int, int], c: int):
     return dr.fma(fy, dr.fma(fx, b - a, a) - top, top)
 
 
-class _ClampStraightThrough(dr.CustomOp):
-    def eval(self, x, lo, hi):
-        return dr.clip(dr.detach(x), lo, hi)
-
-    def forward(self):
-        self.set_grad_out(self.grad_in("x"))
-
-    def backward(self):
-        self.set_grad_in("x", self.grad_out())
-
-    def name(self):
-        return "clamp_st"
-
-
-def clamp_straight_through(x, lo: float, hi: float):
-    """Clamp to [lo, hi] in the forward pass, identity in the backward pass (a texel pushed
-    past a bound can still come back)."""
-    return dr.custom(_ClampStraightThrough, x, lo, hi)
+def resize_adjoint(g, src: tuple[int, int], dst: tuple[int, int], c: int):
+    """The transpose of :func:`resize_bilinear` (``src`` -> ``dst``): (H, W, c) gradients of
+    its output -> (h, w, c) gradients of its input. Doublings are gathers; other ratios
+    (textures whose size is not a power of two) go through Dr.Jit's AD of the gathers
+    (correct, with the atomic adjoint)."""
+    (h, w), (hh, ww) = src, dst
+    if (hh, ww) == (h, w):
+        return g
+    if (hh, ww) == (2 * h, 2 * w):
+        return _upsample2_adjoint(g, h, w, c)
+    x = dr.zeros(mi.Float, h * w * c)
+    dr.enable_grad(x)
+    dr.backward(dr.sum(resize_bilinear(x, src, dst, c) * dr.detach(g)))
+    return dr.grad(x)
 
 
 class _TotalVariation(dr.CustomOp):
