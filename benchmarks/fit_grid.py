@@ -2,7 +2,7 @@
 
 For each mesh (spot with its own albedo; animal and evo_bowl with spot's albedo image laid on
 their own uv atlas: a known texture with sharp detail) and each training envmap (the soft
-sky and two with strong sources), renders 24 views (256 px, 128 spp) of the ground-truth
+sky, two with strong sources, and an outdoor sky with a real sun's proportions), renders 24 views (256 px, 128 spp) of the ground-truth
 maps (that albedo, a striped roughness 0.25 / 0.8, metallic 0) under the normalised envmap,
 runs ``fit`` with the given settings (the defaults unless --set), then measures foreground
 sRGB PSNR at 512 spp against the ground truth:
@@ -14,7 +14,7 @@ sRGB PSNR at 512 spp against the ground truth:
   perfect fit at that resolution would score; the measurement's own noise included).
 
     .venv/bin/python benchmarks/fit_grid.py [--meshes spot,animal,evo_bowl]
-        [--envs mud_road,st_fagans,warehouse] [--set key=value ...] [--work DIR] [--tag T]
+        [--envs mud_road,st_fagans,warehouse,sun] [--set key=value ...] [--work DIR] [--tag T]
 
 Skips with a message when ../shared/data is absent. Writes WORK/grid_<tag>.json.
 """
@@ -41,7 +41,21 @@ ENVS = {  # training envmap -> the one it is relit under
     "mud_road": ("mud_road_puresky_1k.hdr", "studio_small_03_1k.hdr"),
     "st_fagans": ("st_fagans_interior_1k.hdr", "mud_road_puresky_1k.hdr"),
     "warehouse": ("empty_warehouse_01_1k.hdr", "studio_small_03_1k.hdr"),
+    "sun": ("sun", "mud_road_puresky_1k.hdr"),
 }
+SUN = "sun"
+"""The outdoor case with a sun: the procedural sky with a real sun's proportions (a disc of
+0.5 degrees radius holding about 8x the sky's irradiance), made here, not read."""
+
+
+def load_env(name: str) -> np.ndarray:
+    """A training or relighting envmap by file name (``SUN``: the procedural sun sky)."""
+    from mitexture.assets.envmap import load_envmap
+    from mitexture.assets.sky import procedural_sky
+
+    if name == SUN:
+        return procedural_sky(1024, sun_radiance=4.0e4, sun_radius_deg=0.5)
+    return load_envmap(DATA / "hdri" / name)
 
 
 def ground_truth(t: int = 1024) -> dict:
@@ -88,7 +102,7 @@ def run_cell(work: Path, mesh_name: str, env_name: str, overrides: list[str]) ->
     for tag, name in (("train", train_name), ("test", test_name)):
         envs[tag] = cell / f"{tag}.exr"
         if not envs[tag].is_file():
-            save_envmap_exr(envs[tag], normalize_envmap(load_envmap(DATA / "hdri" / name)))
+            save_envmap_exr(envs[tag], normalize_envmap(load_env(name)))
     views = cell / "views"
     if not (views / "transforms.json").is_file():
         write_fit_case(views, mesh, gt, load_envmap(envs["train"]), n_views=24, res=256, spp=128)
@@ -121,7 +135,7 @@ def run_cell(work: Path, mesh_name: str, env_name: str, overrides: list[str]) ->
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--meshes", default="spot,animal,evo_bowl")
-    ap.add_argument("--envs", default="mud_road,st_fagans,warehouse")
+    ap.add_argument("--envs", default="mud_road,st_fagans,warehouse,sun")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     ap.add_argument("--work", type=Path)
     ap.add_argument("--tag", default="run")

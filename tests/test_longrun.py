@@ -112,3 +112,53 @@ def test_two_thousand_fit_steps_do_not_crash_or_leak():
     assert np.mean(losses[WARMUP - 50 : WARMUP + 50]) < 0.8 * first
     assert np.mean(losses[-100:]) < first
     assert growth < max(0.15 * rss[WARMUP], 150.0), rss
+
+
+@pytest.mark.slow
+def test_two_thousand_drjit_fit_steps_do_not_crash_or_leak():
+    """fit's own loop as ``mitexture fit`` runs it (the Dr.Jit texture, loss, Adam and
+    average, through the Trainer): 2000 steps, the loss falls, RSS stays flat."""
+    from mitexture.config import FitConfig, load_config
+    from mitexture.pipeline.fit import make_objective, make_trainer
+    from mitexture.texture import make_texture
+
+    mesh = load_mesh()
+    r = Renderer(mesh, gradient_envmap(32, 64), texture_res=TEX)
+    rng = np.random.default_rng(0)
+    cams = [
+        orbit_camera(az, el, 3.0, width=RES)
+        for az, el in zip(rng.uniform(-180, 180, 16), rng.uniform(-20, 50, 16), strict=True)
+    ]
+    yy, xx = np.mgrid[0:TEX, 0:TEX]
+    checker = ((yy // 32 + xx // 32) % 2).astype(np.float32)[..., None]
+    ref_maps = {
+        "albedo": (0.2 + 0.6 * checker * np.array([1.0, 0.6, 0.3], np.float32)).astype(np.float32),
+        "roughness": np.full((TEX, TEX, 1), 0.3, np.float32) + 0.5 * checker,
+        "metallic": np.zeros((TEX, TEX, 1), np.float32),
+    }
+    # renders are premultiplied by coverage already, as fit's targets are
+    targets = torch.from_numpy(
+        np.stack([r.render_image(ref_maps, c, spp=64, seed=1000 + i) for i, c in enumerate(cams)])
+    )
+    cfg = load_config(
+        FitConfig,
+        overrides=[f"texture.res={TEX}", f"render.spp={SPP}", f"optim.steps={STEPS}"],
+    )
+    tex = make_texture(cfg, r.device, mesh=mesh, backend="drjit")
+    trainer = make_trainer(cfg, tex)
+    objective = make_objective(cfg, r, tex, cams, targets)
+    rss, losses, t0 = {}, [], time.perf_counter()
+    while trainer.step < STEPS:
+        losses.append(trainer.run_step(objective)["loss"])
+        step = trainer.step
+        if step in (1, WARMUP, 500, 1000, 1500, STEPS):
+            rss[step] = rss_mb()
+            print(
+                f"step {step:5d}  loss {np.mean(losses[-50:]):.5f}  RSS {rss[step]:.0f} MB  "
+                f"{time.perf_counter() - t0:.1f} s"
+            )
+    growth = rss[STEPS] - rss[WARMUP]
+    print(f"{STEPS} drjit fit steps, RSS +{growth:.0f} MB after step {WARMUP}")
+    assert np.all(np.isfinite(losses))
+    assert np.mean(losses[-100:]) < 0.5 * np.mean(losses[:20])
+    assert growth < max(0.15 * rss[WARMUP], 150.0), rss

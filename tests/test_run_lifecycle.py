@@ -204,3 +204,28 @@ def test_to_numpy_detaches_and_keeps_values():
     assert y.dtype == np.float32 and y.shape == (2, 3)
     np.testing.assert_allclose(y, np.linspace(0, 2, 6).reshape(2, 3), rtol=1e-6)
     assert to_numpy(torch.ones(2, dtype=torch.bfloat16)).dtype == np.float32
+
+
+def test_a_checkpoint_with_a_measured_detail_skip_reads_back(sample, tmp_path):
+    """texture.detail_skip auto: the pyramid the views' footprint chose (levels left out)
+    is the checkpoint's, so an unfinished run's maps read back from it (preview, relight,
+    export of a run in flight) equal what the finished run writes."""
+    import json
+
+    from mitexture.pipeline.result import load_result
+
+    out = tmp_path / "skip"
+    # 512 texels seen by 32 px views: many texels per pixel, so auto leaves levels out
+    argv = fit_argv(sample, out, "--steps", "6")
+    argv[argv.index("--texture-res") + 1] = "512"
+    assert main(argv) == 0
+    skip = json.loads((out / "metrics.json").read_text())["detail_skip"]
+    assert skip >= 1
+    from mitexture.texture.dilate import chart_mask
+
+    res = load_result(out)
+    written, from_state = res.maps(), res.maps_from_checkpoint()
+    inside = chart_mask(res.mesh, 512)  # the written maps are dilated into the uv gutter
+    assert inside.mean() > 0.2
+    for k, v in written.items():
+        np.testing.assert_allclose(from_state[k][inside], v[inside], atol=2e-3)

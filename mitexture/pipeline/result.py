@@ -9,6 +9,7 @@ its own. :class:`~mitexture.pipeline.run_folder.RunFolder` is the writer of the 
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -107,7 +108,10 @@ class Result:
         from .trainer import ParamEMA
 
         state = F.load_state(self.path / F.CKPT / F.STATE)
-        tex = make_texture(self.config, mesh=self.mesh)
+        # the pyramid's measured detail_skip (texture.detail_skip: auto) is the checkpoint's
+        tex = make_texture(
+            self.config, mesh=self.mesh, detail_skip=_detail_skip(state, self.config)
+        )
         try:
             tex.load_state_dict(state["texture"])
         except (KeyError, RuntimeError) as exc:
@@ -183,3 +187,14 @@ def load_result(path: str | Path) -> Result:
     command = command or ("transfer" if isinstance(cfg, TransferConfig) else "fit")
     mesh = F.load_mesh(ckpt / F.MESH)
     return Result(path=path, command=command, config=cfg, mesh=mesh, inputs=inputs)
+
+
+def _detail_skip(state: dict, cfg) -> int | None:
+    """The levels a checkpoint's bitmap pyramid leaves out: recorded by fit, or read off the
+    finest level's size (checkpoints written before it was recorded); None for a field."""
+    if state.get("detail_skip") is not None:
+        return int(state["detail_skip"])
+    finest = (state.get("texture") or {}).get("pyramid.0")
+    if finest is None or cfg.texture.kind != "bitmap":
+        return None
+    return max(0, round(math.log2(cfg.texture.res / max(1, finest.shape[-1]))))
