@@ -51,6 +51,23 @@ class RenderConfig:
 
 
 @dataclass
+class FitRenderConfig(RenderConfig):
+    """How fit renders its training views at each step."""
+
+    spp_grad: int = 0
+    """Samples per pixel of the gradient (adjoint) pass; 0 = spp. Below spp, each step's
+    image (whose error against the photo weights the gradient) has spp samples and the
+    adjoint pass fewer: near convergence the gradient's variance is mostly the image's
+    Monte Carlo noise times the adjoint, so the image's samples buy most of what more
+    samples buy, for less (benchmarks/README.md, fit_grid.py)."""
+
+    def validate(self) -> None:
+        super().validate()
+        if self.spp_grad < 0:
+            raise MitextureError("render.spp_grad must be >= 0 (0 = render.spp)")
+
+
+@dataclass
 class TransferRenderConfig(RenderConfig):
     """How transfer renders: the differentiable render the gradient flows through, and the
     image the denoisers see."""
@@ -230,7 +247,7 @@ class FitConfig:
 
     seed: int = 0
     """Random seed (view order, Monte Carlo samples)."""
-    render: RenderConfig = field(default_factory=RenderConfig)
+    render: FitRenderConfig = field(default_factory=FitRenderConfig)
     texture: TextureConfig = field(default_factory=TextureConfig)
     hashgrid: HashGridConfig = field(default_factory=HashGridConfig)
     envmap: EnvmapConfig = field(default_factory=EnvmapConfig)
@@ -614,6 +631,7 @@ def _positive(obj, *names: str) -> None:
 
 _SECTION = {
     RenderConfig: "render",
+    FitRenderConfig: "render",
     TransferRenderConfig: "render",
     TextureConfig: "texture",
     HashGridConfig: "hashgrid",

@@ -30,6 +30,7 @@ def test_yaml_then_overrides(tmp_path):
         ("optim.steps=abc", "must be an integer"),
         ("optim.steps=0", "optim.steps must be > 0"),
         ("render.res=-4", "render.res must be > 0"),
+        ("render.spp_grad=-1", "render.spp_grad must be >= 0"),
         ("optim.loss=huber", "optim.loss"),
         ("noequals", "key=value"),
     ],

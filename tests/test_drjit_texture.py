@@ -213,7 +213,10 @@ def test_photometric_loss_equals_torch(kind):
     np.testing.assert_allclose(np.array(dr.grad(r_d)), r_t.grad.numpy(), atol=1e-6, rtol=1e-4)
 
 
-def test_fit_step_gradient_matches_finite_difference(sphere):
+# (adjoint samples, tolerance): measured rel. errors at 1024 primal spp, seeds 11-13: 0.024 /
+# 0.006 / 0.014 with the adjoint at 1024 too; with 256, seeds 11-15: up to 0.059
+@pytest.mark.parametrize("spp_grad, tol", [(0, 0.06), (256, 0.12)])
+def test_fit_step_gradient_matches_finite_difference(sphere, spp_grad, tol):
     """d loss / d (a coarse level) of the Dr.Jit fit step — render, photometric loss and TV
     prior, back through Mitsuba's adjoint, the clamp and the upsampling adjoint — against central
     finite differences with the primal seed held fixed (the autodiff pass draws its own
@@ -223,13 +226,13 @@ def test_fit_step_gradient_matches_finite_difference(sphere):
     from mitexture.render.bridge import Renderer
     from mitexture.render.camera import orbit_camera
 
-    # measured rel. errors at 1024 spp: 0.024 / 0.006 / 0.014 (seeds 11 / 12 / 13; at 256
-    # spp up to 0.13, the gradient's own Monte Carlo noise)
+    # at 256 spp (primal and adjoint) the errors reach 0.13: the gradient's own noise
     T, res, spp = 16, 32, 1024
     r = Renderer(sphere, gradient_envmap(16, 32) * 2.0, texture_res=T)
     cam = orbit_camera(20.0, 20.0, 3.0, width=res)
     cfg = FitConfig()
     cfg.render.spp, cfg.texture.res, cfg.texture.levels = spp, T, 3
+    cfg.render.spp_grad = spp_grad  # fewer adjoint samples: noisier, still unbiased
     cfg.optim.tv_roughness = 0.03
     rng = np.random.default_rng(0)
     truth = {
@@ -260,4 +263,4 @@ def test_fit_step_gradient_matches_finite_difference(sphere):
     rel = abs(ad - fd) / abs(fd)
     print(f"level {lvl}: autodiff {ad:.5f} finite difference {fd:.5f} rel. error {rel:.4f}")
     assert abs(fd) > 1e-3
-    assert rel < 0.06
+    assert rel < tol

@@ -104,8 +104,9 @@ class FitObjective(FitViews):
             with timings.phase("texture"):
                 maps = self.texture.maps()
             with timings.phase("render"):
+                rc = self.cfg.render
                 img = self.renderer.render(
-                    maps, self.cameras[i], spp=self.cfg.render.spp, seed=seed
+                    maps, self.cameras[i], spp=rc.spp, seed=seed, spp_grad=rc.spp_grad
                 )
                 loss = photometric_loss(img, self.targets[i], oc.loss)
                 if oc.tv_roughness > 0:

@@ -81,7 +81,10 @@ class DrJitFitObjective(FitViews):
         from ..texture.drjit_ops import total_variation
 
         oc, res = self.cfg.optim, self.texture.res
-        img = self.renderer.render_drjit(maps, self.cameras[i], spp=self.cfg.render.spp, seed=seed)
+        rc = self.cfg.render
+        img = self.renderer.render_drjit(
+            maps, self.cameras[i], spp=rc.spp, seed=seed, spp_grad=rc.spp_grad
+        )
         loss = photometric_loss(img, self.views[i], oc.loss)
         if oc.tv_roughness > 0:
             loss += oc.tv_roughness * total_variation(maps["roughness"].array, res, res)

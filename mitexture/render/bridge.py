@@ -115,8 +115,9 @@ class Renderer:
         self._camera = camera
 
     # -- rendering ------------------------------------------------------------------------------
-    def _render_dr(self, albedo, roughness, metallic, spp, seed):
-        """mi.render with the three maps (Dr.Jit tensors) put in the scene."""
+    def _render_dr(self, albedo, roughness, metallic, spp, seed, spp_grad=0):
+        """mi.render with the three maps (Dr.Jit tensors) put in the scene (``spp_grad``:
+        samples of the adjoint pass, 0 = spp)."""
         params, keys = self.params, self._keys
         params[keys["albedo"]] = albedo
         params[keys["roughness"]] = roughness
@@ -125,32 +126,41 @@ class Renderer:
         # primal and adjoint passes draw different samples (an unbiased gradient of a loss
         # that is not linear in the image)
         return self.mi.render(
-            self.scene, params, spp=spp, seed=seed, seed_grad=seed + 0x9E3779B9 % 2**31
+            self.scene,
+            params,
+            spp=spp,
+            seed=seed,
+            seed_grad=seed + 0x9E3779B9 % 2**31,
+            spp_grad=spp_grad,
         )
 
     def _make_render_fn(self):
         return self.dr.wrap(source="torch", target="drjit")(self._render_dr)
 
-    def render_drjit(self, maps: dict, camera: Camera, *, spp: int = 4, seed: int = 0):
+    def render_drjit(
+        self, maps: dict, camera: Camera, *, spp: int = 4, seed: int = 0, spp_grad: int = 0
+    ):
         """:meth:`render` for maps that are Dr.Jit tensors (``mi.TensorXf`` (H, W, C)):
         a linear RGBA ``mi.TensorXf``, differentiable w.r.t. them by Dr.Jit's AD, with no
-        torch on the way (the loop of ``fit``)."""
+        torch on the way (the loop of ``fit``). ``spp_grad``: samples per pixel of the
+        adjoint pass (0 = spp)."""
         for k in MAPS:
             shape = tuple(maps[k].shape)
             if len(shape) != 3 or shape[2] != CHANNELS[k]:
                 raise MitextureError(f"{k} map must be (H, W, {CHANNELS[k]}), got {shape}")
         self.set_camera(camera)
-        return self._render_dr(*(maps[k] for k in MAPS), int(spp), int(seed) % 2**31)
+        return self._render_dr(*(maps[k] for k in MAPS), int(spp), int(seed) % 2**31, int(spp_grad))
 
-    def render(self, maps: dict, camera: Camera, *, spp: int = 4, seed: int = 0):
-        """Linear RGBA (H, W, 4) torch tensor, differentiable w.r.t. the maps' torch tensors.
+    def render(self, maps: dict, camera: Camera, *, spp: int = 4, seed: int = 0, spp_grad: int = 0):
+        """Linear RGBA (H, W, 4) torch tensor, differentiable w.r.t. the maps' torch tensors
+        (``spp_grad``: samples per pixel of the adjoint pass, 0 = spp).
 
         RGB is premultiplied by coverage (the envmap is hidden from the camera), A is the
         pixel coverage of the mesh.
         """
         self.set_camera(camera)
         tensors = [self._as_map(maps[k], k) for k in MAPS]
-        return self._render_fn(*tensors, int(spp), int(seed) % 2**31)
+        return self._render_fn(*tensors, int(spp), int(seed) % 2**31, int(spp_grad))
 
     def render_image(self, maps: dict, camera: Camera, *, spp: int = 64, seed: int = 0):
         """:meth:`render` without gradients, as a host numpy (H, W, 4) float32 array (the
