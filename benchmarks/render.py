@@ -83,6 +83,7 @@ class Fit:
                 f"texture.levels={levels}",
                 "texture.detail_skip=0",  # the table's texture size is the pyramid's
                 f"render.spp={spp}",
+                "render.spp_grad=0",  # the bare loop's adjoint has the image's samples
                 "optim.steps=100000",
             ]
             # core: the work the bare loop does too (no priors, no moving average)

@@ -2,7 +2,8 @@
 seed: 0
 render:
   res: 256          # views are resampled to this size
-  spp: 4
+  spp: 8            # the image compared with each photo
+  spp_grad: 4       # the gradient (adjoint) pass
   max_depth: 2      # direct lighting
   variant: llvm_ad_rgb
 texture:

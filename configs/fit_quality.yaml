@@ -1,6 +1,7 @@
 # Slower and better: two views per step, more samples, a 2048 texture.
 render:
-  spp: 8
+  spp: 16
+  spp_grad: 8
 texture:
   res: 2048
   levels: 6

@@ -66,7 +66,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", help="result folder (required)")
     p.add_argument("--steps", type=int, help="optimisation steps")
     p.add_argument("--res", type=int, help="render resolution (views are resampled to it)")
-    p.add_argument("--spp", type=int, help="samples per pixel per optimisation render")
+    p.add_argument(
+        "--spp",
+        type=int,
+        help="samples per pixel of each step's image (its gradient pass: render.spp_grad)",
+    )
     p.add_argument("--texture-res", type=int, help="texture resolution")
     p.add_argument(
         "--texture",

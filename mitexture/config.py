@@ -54,17 +54,24 @@ class RenderConfig:
 class FitRenderConfig(RenderConfig):
     """How fit renders its training views at each step."""
 
-    spp_grad: int = 0
-    """Samples per pixel of the gradient (adjoint) pass; 0 = spp. Below spp, each step's
-    image (whose error against the photo weights the gradient) has spp samples and the
-    adjoint pass fewer: near convergence the gradient's variance is mostly the image's
-    Monte Carlo noise times the adjoint, so the image's samples buy most of what more
-    samples buy, for less (benchmarks/README.md, fit_grid.py)."""
+    spp: int = 8
+    """Samples per pixel of each step's image (the one compared with the photo)."""
+    spp_grad: int = 4
+    """Samples per pixel of the gradient (adjoint) pass, at most spp (0 = spp). Near
+    convergence most of the gradient's variance is the image's Monte Carlo noise times the
+    adjoint, so samples in the image buy most of what samples in both buy, for less: under
+    the warehouse's lamps 8 / 4 relights 0.5-1.5 dB better than 4 / 4 for 6-18 % more time
+    per step (benchmarks/README.md, fit_grid.py)."""
 
     def validate(self) -> None:
         super().validate()
         if self.spp_grad < 0:
             raise MitextureError("render.spp_grad must be >= 0 (0 = render.spp)")
+
+    @property
+    def adjoint_spp(self) -> int:
+        """The adjoint pass's samples per pixel: spp_grad, capped at spp (0 = spp)."""
+        return min(self.spp_grad, self.spp) if self.spp_grad else self.spp
 
 
 @dataclass

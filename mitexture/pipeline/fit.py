@@ -106,7 +106,7 @@ class FitObjective(FitViews):
             with timings.phase("render"):
                 rc = self.cfg.render
                 img = self.renderer.render(
-                    maps, self.cameras[i], spp=rc.spp, seed=seed, spp_grad=rc.spp_grad
+                    maps, self.cameras[i], spp=rc.spp, seed=seed, spp_grad=rc.adjoint_spp
                 )
                 loss = photometric_loss(img, self.targets[i], oc.loss)
                 if oc.tv_roughness > 0:

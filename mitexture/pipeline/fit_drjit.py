@@ -83,7 +83,7 @@ class DrJitFitObjective(FitViews):
         oc, res = self.cfg.optim, self.texture.res
         rc = self.cfg.render
         img = self.renderer.render_drjit(
-            maps, self.cameras[i], spp=rc.spp, seed=seed, spp_grad=rc.spp_grad
+            maps, self.cameras[i], spp=rc.spp, seed=seed, spp_grad=rc.adjoint_spp
         )
         loss = photometric_loss(img, self.views[i], oc.loss)
         if oc.tv_roughness > 0:
