@@ -54,10 +54,9 @@ def load_mesh() -> MeshData:
     )
 
 
-@pytest.mark.slow
-def test_two_thousand_fit_steps_do_not_crash_or_leak():
-    if not Path("/proc/self/status").exists():
-        pytest.skip("needs /proc/self/status for RSS")
+def soak_scene(metallic: bool = True):
+    """Spot under a smooth envmap, 16 random cameras, and reference maps: a checker albedo,
+    roughness varying with it, metallic too unless ``metallic`` is False."""
     mesh = load_mesh()
     r = Renderer(mesh, gradient_envmap(32, 64), texture_res=TEX)
     rng = np.random.default_rng(0)
@@ -65,15 +64,21 @@ def test_two_thousand_fit_steps_do_not_crash_or_leak():
         orbit_camera(az, el, 3.0, width=RES)
         for az, el in zip(rng.uniform(-180, 180, 16), rng.uniform(-20, 50, 16), strict=True)
     ]
-
-    # reference: a checker albedo, varying roughness/metallic
     yy, xx = np.mgrid[0:TEX, 0:TEX]
     checker = ((yy // 32 + xx // 32) % 2).astype(np.float32)[..., None]
     ref_maps = {
         "albedo": (0.2 + 0.6 * checker * np.array([1.0, 0.6, 0.3], np.float32)).astype(np.float32),
         "roughness": np.full((TEX, TEX, 1), 0.3, np.float32) + 0.5 * checker,
-        "metallic": 0.6 * (1 - checker),
+        "metallic": 0.6 * (1 - checker) if metallic else np.zeros((TEX, TEX, 1), np.float32),
     }
+    return mesh, r, cams, ref_maps
+
+
+@pytest.mark.slow
+def test_two_thousand_fit_steps_do_not_crash_or_leak():
+    if not Path("/proc/self/status").exists():
+        pytest.skip("needs /proc/self/status for RSS")
+    _, r, cams, ref_maps = soak_scene()
     refs = [r.render(ref_maps, c, spp=64, seed=1000 + i) for i, c in enumerate(cams)]
 
     tex = BitmapTexture(res=TEX, levels=3)
@@ -122,20 +127,9 @@ def test_two_thousand_drjit_fit_steps_do_not_crash_or_leak():
     from mitexture.pipeline.fit import make_objective, make_trainer
     from mitexture.texture import make_texture
 
-    mesh = load_mesh()
-    r = Renderer(mesh, gradient_envmap(32, 64), texture_res=TEX)
-    rng = np.random.default_rng(0)
-    cams = [
-        orbit_camera(az, el, 3.0, width=RES)
-        for az, el in zip(rng.uniform(-180, 180, 16), rng.uniform(-20, 50, 16), strict=True)
-    ]
-    yy, xx = np.mgrid[0:TEX, 0:TEX]
-    checker = ((yy // 32 + xx // 32) % 2).astype(np.float32)[..., None]
-    ref_maps = {
-        "albedo": (0.2 + 0.6 * checker * np.array([1.0, 0.6, 0.3], np.float32)).astype(np.float32),
-        "roughness": np.full((TEX, TEX, 1), 0.3, np.float32) + 0.5 * checker,
-        "metallic": np.zeros((TEX, TEX, 1), np.float32),
-    }
+    if not Path("/proc/self/status").exists():
+        pytest.skip("needs /proc/self/status for RSS")
+    mesh, r, cams, ref_maps = soak_scene(metallic=False)
     # renders are premultiplied by coverage already, as fit's targets are
     targets = torch.from_numpy(
         np.stack([r.render_image(ref_maps, c, spp=64, seed=1000 + i) for i, c in enumerate(cams)])

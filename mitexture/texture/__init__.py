@@ -48,23 +48,22 @@ def make_texture(
             seed=cfg.seed,
             device=device,
         )
-    if backend == "drjit":
-        from .drjit_bitmap import make_drjit_bitmap
-
-        return make_drjit_bitmap(tc, resolve_detail_skip(tc, detail_skip))
-    from .bitmap import BitmapTexture
-
-    return BitmapTexture(
-        tc.res,
-        tc.levels,
+    # the same pyramid on either side of the bridge
+    kw = dict(
         init_albedo=tc.init_albedo,
         init_roughness=tc.init_roughness,
         init_metallic=tc.init_metallic,
         roughness_range=(tc.roughness_min, tc.roughness_max),
         material_skip=tc.material_skip,
         detail_skip=resolve_detail_skip(tc, detail_skip),
-        device=device,
     )
+    if backend == "drjit":
+        from .drjit_bitmap import DrJitBitmapTexture
+
+        return DrJitBitmapTexture(tc.res, tc.levels, **kw)
+    from .bitmap import BitmapTexture
+
+    return BitmapTexture(tc.res, tc.levels, device=device, **kw)
 
 
 def resolve_detail_skip(tc, measured: int | None = None) -> int:

@@ -17,7 +17,6 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from ..errors import MitextureError
 from ..render.scene import CHANNELS, MAPS
 from .bitmap import SLICES, resample_packed
 from .drjit_ops import resize_adjoint, resize_bilinear
@@ -221,19 +220,3 @@ class DrJitBitmapTexture:
         arrays = [self.level_arrays(lvl, state[f"pyramid.{lvl}"]) for lvl in range(self.n_levels)]
         for lvl, a in enumerate(arrays):
             self.set_level(lvl, a)
-
-
-def make_drjit_bitmap(tc, detail_skip: int) -> DrJitBitmapTexture:
-    """The Dr.Jit bitmap pyramid of a run's ``texture`` section (``detail_skip`` resolved)."""
-    if tc.kind != "bitmap":
-        raise MitextureError(f"the Dr.Jit texture is a bitmap pyramid, not {tc.kind!r}")
-    return DrJitBitmapTexture(
-        tc.res,
-        tc.levels,
-        init_albedo=tc.init_albedo,
-        init_roughness=tc.init_roughness,
-        init_metallic=tc.init_metallic,
-        roughness_range=(tc.roughness_min, tc.roughness_max),
-        material_skip=tc.material_skip,
-        detail_skip=detail_skip,
-    )

@@ -27,12 +27,10 @@ def _taps(p, n: int):
     return p0, p1, dr.select(odd, 0.25, 0.75)
 
 
-def _upsample2_primal(x, h: int, w: int, c: int):
-    idx = dr.arange(mi.UInt32, 4 * h * w * c)
-    ch = idx % c
-    t = idx // c
-    y0, y1, fy = _taps(t // (2 * w), h)
-    x0, x1, fx = _taps(t % (2 * w), w)
+def _bilinear(x, w: int, c: int, ch, rows, cols):
+    """Bilinear reads of an (h, w, c) array: ``rows`` = (y0, y1, weight of y1), ``cols``
+    likewise, ``ch`` the channel of each output element."""
+    (y0, y1, fy), (x0, x1, fx) = rows, cols
     r0, r1 = y0 * (w * c) + ch, y1 * (w * c) + ch
     a = dr.gather(mi.Float, x, r0 + x0 * c)
     b = dr.gather(mi.Float, x, r0 + x1 * c)
@@ -40,6 +38,12 @@ def _upsample2_primal(x, h: int, w: int, c: int):
     a = dr.gather(mi.Float, x, r1 + x0 * c)
     b = dr.gather(mi.Float, x, r1 + x1 * c)
     return dr.fma(fy, dr.fma(fx, b - a, a) - top, top)
+
+
+def _upsample2_primal(x, h: int, w: int, c: int):
+    idx = dr.arange(mi.UInt32, 4 * h * w * c)
+    t = idx // c
+    return _bilinear(x, w, c, idx % c, _taps(t // (2 * w), h), _taps(t % (2 * w), w))
 
 
 # the transpose of one axis of the 2x upsampling: coarse k receives 1/4, 3/4, 3/4, 1/4 of fine
@@ -89,15 +93,7 @@ def resize_bilinear(x, src: tuple[int, int], dst: tuple[int, int], c: int):
         p0 = mi.UInt32(s)
         return p0, dr.minimum(p0 + 1, n_in - 1), s - mi.Float(p0)
 
-    y0, y1, fy = taps(t // ww, h, hh)
-    x0, x1, fx = taps(t % ww, w, ww)
-    r0, r1 = y0 * (w * c) + ch, y1 * (w * c) + ch
-    a = dr.gather(mi.Float, x, r0 + x0 * c)
-    b = dr.gather(mi.Float, x, r0 + x1 * c)
-    top = dr.fma(fx, b - a, a)
-    a = dr.gather(mi.Float, x, r1 + x0 * c)
-    b = dr.gather(mi.Float, x, r1 + x1 * c)
-    return dr.fma(fy, dr.fma(fx, b - a, a) - top, top)
+    return _bilinear(x, w, c, ch, taps(t // ww, h, hh), taps(t % ww, w, ww))
 
 
 def resize_adjoint(g, src: tuple[int, int], dst: tuple[int, int], c: int):
