@@ -236,14 +236,7 @@ def run_fit(
         objective = make_objective(cfg, renderer, texture, cameras, targets)
 
         def checkpoint():
-            run.save_state(
-                {
-                    **trainer.state_dict(),
-                    "command": "fit",
-                    "config": to_dict(cfg),
-                    "detail_skip": int(getattr(texture, "detail_skip", 0)),
-                }
-            )
+            run.save_state({**trainer.state_dict(), "command": "fit", "config": to_dict(cfg)})
 
         t_opt = time.perf_counter()
         trainer.run(objective, on_checkpoint=checkpoint, progress=progress, desc="fit")

@@ -190,10 +190,8 @@ def load_result(path: str | Path) -> Result:
 
 
 def _detail_skip(state: dict, cfg) -> int | None:
-    """The levels a checkpoint's bitmap pyramid leaves out: recorded by fit, or read off the
-    finest level's size (checkpoints written before it was recorded); None for a field."""
-    if state.get("detail_skip") is not None:
-        return int(state["detail_skip"])
+    """The levels a checkpoint's bitmap pyramid leaves out, read off its finest level's
+    size (texture.res / 2**skip); None for a hash-grid field."""
     finest = (state.get("texture") or {}).get("pyramid.0")
     if finest is None or cfg.texture.kind != "bitmap":
         return None

@@ -51,7 +51,7 @@ def make_optimizer(texture, optim, hashgrid=None):
         if optim.level_lr != 1.0:
             groups = [
                 {"levels": [lvl], "lr": r, "base_lr": r}
-                for lvl, r in enumerate(optim.lr * optim.level_lr ** (n - 1 - i) for i in range(n))
+                for lvl, r in enumerate(level_rates(n, optim))
             ]
         else:
             groups = [{"levels": list(range(n)), "lr": optim.lr, "base_lr": optim.lr}]
@@ -63,17 +63,23 @@ def make_optimizer(texture, optim, hashgrid=None):
             raise MitextureError("a hash-grid texture needs the hashgrid configuration")
         groups = texture.param_groups(hashgrid.lr_encoding, hashgrid.lr_mlp)
     elif hasattr(texture, "pyramid") and optim.level_lr != 1.0:
-        n = len(texture.pyramid)  # level 0 is the finest; the coarsest gets optim.lr
-        groups = []
-        for lvl, p in enumerate(texture.pyramid):
-            lr = optim.lr * optim.level_lr ** (n - 1 - lvl)
-            groups.append({"params": [p], "lr": lr, "base_lr": lr})
+        rates = level_rates(len(texture.pyramid), optim)
+        groups = [
+            {"params": [p], "lr": r, "base_lr": r}
+            for p, r in zip(texture.pyramid, rates, strict=True)
+        ]
     else:
         groups = [{"params": list(texture.parameters()), "lr": optim.lr, "base_lr": optim.lr}]
     try:
         return torch.optim.Adam(groups, betas=(0.9, 0.99), fused=True)
     except (RuntimeError, TypeError):  # devices/builds without a fused Adam
         return torch.optim.Adam(groups, betas=(0.9, 0.99))
+
+
+def level_rates(n: int, optim) -> list[float]:
+    """Adam's base rate of each of a bitmap pyramid's ``n`` levels, finest first: the
+    coarsest gets ``optim.lr``, each finer one ``optim.level_lr`` times the next coarser's."""
+    return [optim.lr * optim.level_lr ** (n - 1 - lvl) for lvl in range(n)]
 
 
 def make_ema(texture, decay: float):

@@ -80,8 +80,16 @@ class DrJitBitmapTexture:
     def maps(self) -> dict:
         """{'albedo': (res, res, 3), 'roughness': (.., 1), 'metallic': (.., 1)} as fresh
         ``mi.TensorXf`` AD leaves (a loss's ``dr.backward`` leaves their gradients for
-        :meth:`backward`); levels are summed coarse to fine, upsampling by 2 at each level,
-        then by 2 per left-out detail level, and clamped to the maps' ranges."""
+        :meth:`backward`)."""
+        out = self._sum_levels()
+        for t in out.values():
+            dr.enable_grad(t)
+        self._maps = out
+        return out
+
+    def _sum_levels(self) -> dict:
+        """The maps' values: levels summed coarse to fine, upsampling by 2 at each level,
+        then by 2 per left-out detail level, clamped to the maps' ranges."""
         out = {}
         with dr.suspend_grad():
             for k in MAPS:
@@ -99,9 +107,6 @@ class DrJitBitmapTexture:
                     size = nxt
                 lo, hi = self.bounds[k]
                 out[k] = mi.TensorXf(dr.clip(total, lo, hi), (self.res, self.res, c))
-        for t in out.values():
-            dr.enable_grad(t)
-        self._maps = out
         return out
 
     def backward(self) -> None:
@@ -133,8 +138,7 @@ class DrJitBitmapTexture:
 
     def packed_numpy(self) -> np.ndarray:
         """The current (5, res, res) maps as float32 numpy (channels as in ``SLICES``)."""
-        maps = self.maps()
-        self._maps = None
+        maps = self._sum_levels()
         return np.concatenate(
             [np.array(maps[k], np.float32).transpose(2, 0, 1) for k in MAPS], axis=0
         ).astype(np.float32)

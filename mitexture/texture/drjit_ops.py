@@ -140,9 +140,6 @@ class _TotalVariation(dr.CustomOp):
     def backward(self):
         self.set_grad_in("x", self.grad_out() * self.g)
 
-    def forward(self):
-        self.set_grad_out(dr.sum(self.g * self.grad_in("x")))
-
     def name(self):
         return "total_variation"
 
