@@ -19,7 +19,7 @@ from mitexture.pipeline import fit as torch_fit  # noqa: E402
 from mitexture.pipeline.drjit_optim import DrJitAdam, DrJitEMA  # noqa: E402
 from mitexture.pipeline.fit_drjit import PhotometricTarget, photometric_loss  # noqa: E402
 from mitexture.pipeline.trainer import ParamEMA  # noqa: E402
-from mitexture.render.scene import MAPS  # noqa: E402
+from mitexture.render.scene import CHANNELS, MAPS  # noqa: E402
 from mitexture.texture import drjit_ops  # noqa: E402
 from mitexture.texture.bitmap import BitmapTexture, total_variation  # noqa: E402
 from mitexture.texture.drjit_bitmap import DrJitBitmapTexture  # noqa: E402
@@ -42,6 +42,19 @@ def level_grads(d: DrJitBitmapTexture) -> list[np.ndarray]:
     return [d.level_tensor(lvl, d.grads[lvl]).numpy() for lvl in range(d.n_levels)]
 
 
+def upsampled(d: DrJitBitmapTexture, maps: dict) -> dict:
+    """``d.maps()`` (each at its native size) bilinearly doubled up to ``d.res``, on Dr.Jit's
+    own AD graph (its gather adjoint, independent of the texture's hand-written one)."""
+    out = {}
+    for k, t in maps.items():
+        c, size, x = CHANNELS[k], t.shape[0], t.array
+        for nxt in d._upsampling_sizes(k):  # the chain's sizes; its values are checked
+            x = drjit_ops.resize_bilinear(x, (size, size), (nxt, nxt), c)
+            size = nxt
+        out[k] = mi.TensorXf(x, (size, size, c))
+    return out
+
+
 # (res, levels, material_skip, detail_skip): powers of two take the gather adjoint; 20 and 24
 # reach 5 -> 10 and 3 -> 6 (doublings) but also 2 -> 5 and 1 -> 3 (the general resize)
 CASES = [(32, 5, 2, 1), (16, 1, 0, 0), (64, 3, 1, 2), (20, 3, 1, 1), (24, 4, 0, 0)]
@@ -50,7 +63,13 @@ CASES = [(32, 5, 2, 1), (16, 1, 0, 0), (64, 3, 1, 2), (20, 3, 1, 1), (24, 4, 0, 
 @pytest.mark.parametrize("res, levels, material_skip, detail_skip", CASES)
 def test_maps_and_gradients_equal_the_torch_pyramid(res, levels, material_skip, detail_skip):
     t, d = twin_textures(res, levels, material_skip, detail_skip)
-    mt, md = t.maps(), d.maps()
+    mt, native = t.maps(), d.maps()
+    # the renderer gets each map where it varies: albedo at the finest level, roughness and
+    # metallic at level material_skip
+    for k in MAPS:
+        n = res >> (detail_skip + (0 if k == "albedo" else material_skip))
+        assert tuple(native[k].shape) == (n, n, CHANNELS[k])
+    md = upsampled(d, native)
     rng = np.random.default_rng(1)
     w = {k: rng.normal(size=tuple(v.shape)).astype(np.float32) for k, v in mt.items()}
     sum((mt[k] * torch.from_numpy(w[k])).sum() for k in MAPS).backward()
@@ -62,6 +81,7 @@ def test_maps_and_gradients_equal_the_torch_pyramid(res, levels, material_skip, 
     for k in MAPS:
         assert tuple(md[k].shape) == tuple(mt[k].shape)
         np.testing.assert_allclose(np.array(md[k]), mt[k].detach().numpy(), atol=1e-6)
+    np.testing.assert_allclose(d.packed_numpy(), t.packed().detach().numpy(), atol=1e-6)
     for g, p in zip(level_grads(d), t.pyramid, strict=True):
         ref = p.grad.numpy()
         assert np.abs(ref).max() > 0
@@ -111,6 +131,69 @@ def test_maps_keep_their_bounds_exactly_and_gradients_pass_the_clamp():
     assert np.all(np.array(d.grads[0]["metallic"]) == 0.0)
 
 
+def texture_with(levels_content: str, seed: int = 0) -> DrJitBitmapTexture:
+    """A 64^2, 4-level texture at material_skip 2 whose roughness/metallic (16^2) are smooth
+    (only the coarsest level, 8^2, set) or texel noise (level 2 set), pushed partly out of
+    their ranges."""
+    d = DrJitBitmapTexture(64, 4, material_skip=2, roughness_range=(0.1, 0.9))
+    rng = np.random.default_rng(seed)
+    lvl = 3 if levels_content == "smooth" else 2
+    d.set_level(
+        lvl,
+        {
+            k: mi.Float((0.5 + 0.45 * rng.normal(size=dr.width(v))).astype(np.float32))
+            for k, v in d.levels[lvl].items()
+        },
+    )
+    return d
+
+
+@pytest.mark.parametrize("content, lo, hi", [("smooth", 1.0, 1.25), ("noise", 1.25, 2.0)])
+def test_material_priors_on_native_maps_value_the_written_maps(content, lo, hi):
+    """The TV and metallic priors on the native 16^2 maps against the same priors on the
+    written 64^2 maps (torch, as the torch objective computes them): the TV nearly equal on
+    content coarser than the native texels, at most twice as strong on texel noise (the
+    upsampling cancels some of its differences); the mean exact."""
+    from mitexture.config import OptimConfig
+    from mitexture.pipeline.fit_drjit import material_priors
+
+    d = texture_with(content)
+    oc = OptimConfig()
+    oc.tv_roughness, oc.tv_metallic, oc.metallic_prior = 0.03, 0.05, 0.0
+    native = d.maps()
+    assert native["roughness"].shape[0] == 16
+    full = {k: torch.from_numpy(v) for k, v in d.bake().items()}
+    tv = float(material_priors(native, d.res, oc)[0])
+    ref = 0.03 * float(total_variation(full["roughness"])) + 0.05 * float(
+        total_variation(full["metallic"])
+    )
+    assert lo <= tv / ref <= hi, tv / ref
+    oc.tv_roughness = oc.tv_metallic = 0.0
+    oc.metallic_prior = 0.1
+    mean = float(material_priors(native, d.res, oc)[0])
+    assert mean == pytest.approx(0.1 * float(full["metallic"].mean()), rel=1e-5)
+
+
+@pytest.mark.parametrize("content", ["smooth", "noise"])
+def test_renders_of_native_maps_match_renders_of_the_written_maps(sphere, content):
+    """fit renders roughness and metallic at their native 16^2; the result's renders use the
+    written 64^2 upsampling: the two images (same samples) differ by less than one 256-spp
+    draw from another (measured 0.18x smooth, 0.63x texel noise, mean abs)."""
+    from mitexture.render.bridge import Renderer
+    from mitexture.render.camera import orbit_camera
+
+    d = texture_with(content, seed=3)
+    r = Renderer(sphere, gradient_envmap(16, 32) * 2.0, texture_res=64)
+    cam = orbit_camera(20.0, 20.0, 3.0, width=48)
+    with dr.suspend_grad():
+        a = np.array(r.render_drjit(d.maps(), cam, spp=256, seed=1))
+    b = r.render_image(d.bake(), cam, spp=256, seed=1)
+    c = r.render_image(d.bake(), cam, spp=256, seed=2)  # another draw: the noise floor
+    err, floor = np.abs(a - b).mean(), np.abs(c - b).mean()
+    print(f"{content}: native vs written {err:.5f}, noise floor {floor:.5f}")
+    assert err < (0.3 if content == "smooth" else 0.8) * floor
+
+
 @pytest.mark.parametrize("h, w", [(16, 16), (5, 3), (2, 4)])
 def test_total_variation_equals_torch(h, w):
     """Value and gradient, including ties (a constant block, where |.| has slope 0)."""
@@ -154,7 +237,7 @@ def test_adam_and_the_moving_average_equal_torch():
         opt_t.step()
         ema_t.update(t)
         opt_d.zero_grad()
-        md = d.maps()
+        md = upsampled(d, d.maps())
         loss = dr.sum(dr.square(md["albedo"].array - 0.5) * mi.Float(w["albedo"].ravel()))
         for k in ("roughness", "metallic"):
             loss += dr.sum(dr.square(md[k].array - 0.5) * mi.Float(w[k].ravel()))

@@ -64,6 +64,29 @@ def photometric_loss(render, target: PhotometricTarget, kind: str = "srgb_mse"):
     return dr.sum(dr.select(mask, err, 0.0)) / count
 
 
+def material_priors(maps: dict, res: int, oc):
+    """``optim``'s TV priors on roughness and metallic and its metallic prior, for maps at
+    their native size (``DrJitBitmapTexture.maps``), valued as on the written ``res``^2 maps
+    (:class:`mitexture.pipeline.fit.FitObjective`'s priors): a 1-element ``mi.Float``.
+
+    TV of the bilinear upsampling of an n^2 map is TV(n^2) * n / res where the map is smooth
+    (exact along a row, where the upsampling is piecewise linear); the finer the content, the
+    more the upsampling's blend of rows cancels, so the native prior is 1.0x (smooth) to 1.9x
+    (texel noise) the written map's, a prior against exactly the noise TV is there for
+    (measured: tests/test_drjit_texture.py). A doubling with clamped edges keeps a map's
+    mean, so the metallic prior is exact."""
+    from ..texture.drjit_ops import total_variation
+
+    loss = mi.Float(0.0)
+    for name, weight in (("roughness", oc.tv_roughness), ("metallic", oc.tv_metallic)):
+        if weight > 0:
+            n = maps[name].shape[0]
+            loss += (weight * n / res) * total_variation(maps[name].array, n, n)
+    if oc.metallic_prior > 0:
+        loss += oc.metallic_prior * dr.mean(maps["metallic"].array)
+    return loss
+
+
 class DrJitFitObjective(FitViews):
     """:class:`~mitexture.pipeline.fit.FitObjective` with the Dr.Jit texture: the same
     views in the same order, the same loss and priors, Dr.Jit's AD for the backward.
@@ -78,21 +101,13 @@ class DrJitFitObjective(FitViews):
     def view_loss(self, maps: dict, i: int, seed: int):
         """The loss of training view ``i`` under ``maps`` (``DrJitBitmapTexture.maps()``),
         its render drawn with ``seed``: the photometric loss plus the material priors."""
-        from ..texture.drjit_ops import total_variation
-
         oc, res = self.cfg.optim, self.texture.res
         rc = self.cfg.render
         img = self.renderer.render_drjit(
             maps, self.cameras[i], spp=rc.spp, seed=seed, spp_grad=rc.adjoint_spp
         )
         loss = photometric_loss(img, self.views[i], oc.loss)
-        if oc.tv_roughness > 0:
-            loss += oc.tv_roughness * total_variation(maps["roughness"].array, res, res)
-        if oc.tv_metallic > 0:
-            loss += oc.tv_metallic * total_variation(maps["metallic"].array, res, res)
-        if oc.metallic_prior > 0:
-            loss += oc.metallic_prior * dr.mean(maps["metallic"].array)
-        return loss
+        return loss + material_priors(maps, res, oc)
 
     def compute(self, step: int, timings) -> dict:
         oc = self.cfg.optim

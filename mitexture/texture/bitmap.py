@@ -102,10 +102,19 @@ class BitmapTexture(PackedTexture):
 
         Levels are summed coarse to fine, upsampling by 2 at each level (a cascade costs
         about 4/3 of one full-resolution upsample, against one per level done directly).
+        Each map is clamped at the finest level that holds it (roughness and metallic at
+        level ``material_skip``, albedo at level 0) and only upsampled from there, so the
+        maps are the bilinear upsampling of maps at the resolution they vary at: what
+        ``fit``'s renderer is given (``DrJitBitmapTexture.maps``).
         """
         total = self.pyramid[-1]
-        for level in reversed(self.pyramid[:-1]):
+        for lvl in range(self.levels - 2, -1, -1):
+            level = self.pyramid[lvl]
             if level.shape[0] == 3:  # albedo-only level
+                if total.shape[0] == 5 and lvl == self.material_skip - 1:
+                    # roughness and metallic are complete: clamp them where they vary
+                    mats = _ClampST.apply(total[3:], self.lo[3:], self.hi[3:])
+                    total = torch.cat([total[:3], mats])
                 level = F.pad(level, (0, 0, 0, 0, 0, 2))
             total = (
                 F.interpolate(
@@ -113,11 +122,13 @@ class BitmapTexture(PackedTexture):
                 )[0]
                 + level
             )
-        # the left-out detail levels: one doubling each (as if they were there, at zero)
+        total = _ClampST.apply(total, self.lo, self.hi)
+        # the left-out detail levels: one doubling each (as if they were there, at zero);
+        # bilinear weights are convex, so the maps stay in range
         for i in range(self.detail_skip, 0, -1):
             r = self.res >> (i - 1)
             total = F.interpolate(total[None], size=(r, r), mode="bilinear", align_corners=False)[0]
-        return _ClampST.apply(total, self.lo, self.hi)
+        return total
 
     @torch.no_grad()
     def bake(self, res: int | None = None) -> dict[str, np.ndarray]:

@@ -76,37 +76,61 @@ class DrJitBitmapTexture:
         """The maps level ``lvl`` holds."""
         return ("albedo",) if lvl < self.material_skip else MAPS
 
+    def native_level(self, name: str) -> int:
+        """The finest level holding map ``name``: roughness and metallic at ``material_skip``,
+        albedo at 0; above it the map is a pure upsampling."""
+        return 0 if name == "albedo" else self.material_skip
+
+    def native_size(self, name: str) -> int:
+        """The resolution map ``name`` varies at (its finest level's), what :meth:`maps`
+        gives the renderer."""
+        return self.sizes[self.native_level(name)]
+
+    def _upsampling_sizes(self, name: str) -> list[int]:
+        """The doublings from map ``name``'s native size to ``res``: through the finer
+        levels that do not hold it, then one per left-out detail level."""
+        finer = [self.sizes[lvl] for lvl in range(self.native_level(name) - 1, -1, -1)]
+        return finer + [self.res >> (i - 1) for i in range(self.detail_skip, 0, -1)]
+
     # -- the maps ---------------------------------------------------------------------------
     def maps(self) -> dict:
-        """{'albedo': (res, res, 3), 'roughness': (.., 1), 'metallic': (.., 1)} as fresh
-        ``mi.TensorXf`` AD leaves (a loss's ``dr.backward`` leaves their gradients for
-        :meth:`backward`)."""
-        out = self._sum_levels()
+        """{'albedo': (n, n, 3), 'roughness': (m, m, 1), 'metallic': (m, m, 1)} as fresh
+        ``mi.TensorXf`` AD leaves, each at the resolution it varies at (:meth:`native_size`:
+        n = res / 2**detail_skip, m = n / 2**material_skip); a loss's ``dr.backward`` leaves
+        their gradients for :meth:`backward`.
+
+        The renderer looks them up there (bilinear, as every map): the written maps
+        (:meth:`bake`) are their bilinear upsampling to ``res``, whose lookups differ only
+        below a texel of these (measured: tests/test_drjit_texture.py), while the render's
+        texture work and its gradient arrays shrink by the texel ratio (roughness and
+        metallic: 16x at the default material_skip 2)."""
+        out = self._sum_levels(full=False)
         for t in out.values():
             dr.enable_grad(t)
         self._maps = out
         return out
 
-    def _sum_levels(self) -> dict:
+    def _sum_levels(self, full: bool = True) -> dict:
         """The maps' values: levels summed coarse to fine, upsampling by 2 at each level,
-        then by 2 per left-out detail level, clamped to the maps' ranges."""
+        clamped to the maps' ranges at their native level, then (``full``) upsampled to
+        ``res`` (bilinear weights are convex: the maps stay in range)."""
         out = {}
         with dr.suspend_grad():
             for k in MAPS:
                 c = CHANNELS[k]
                 size = self.sizes[-1]
                 total = self.levels[-1][k]
-                for lvl in range(self.n_levels - 2, -1, -1):
+                for lvl in range(self.n_levels - 2, self.native_level(k) - 1, -1):
                     total = resize_bilinear(total, (size, size), (self.sizes[lvl],) * 2, c)
                     size = self.sizes[lvl]
-                    if k in self.levels[lvl]:
-                        total = total + self.levels[lvl][k]
-                for i in range(self.detail_skip, 0, -1):
-                    nxt = self.res >> (i - 1)
-                    total = resize_bilinear(total, (size, size), (nxt, nxt), c)
-                    size = nxt
+                    total = total + self.levels[lvl][k]
                 lo, hi = self.bounds[k]
-                out[k] = mi.TensorXf(dr.clip(total, lo, hi), (self.res, self.res, c))
+                total = dr.clip(total, lo, hi)
+                if full:
+                    for nxt in self._upsampling_sizes(k):
+                        total = resize_bilinear(total, (size, size), (nxt, nxt), c)
+                        size = nxt
+                out[k] = mi.TensorXf(total, (size, size, c))
         return out
 
     def backward(self) -> None:
@@ -117,16 +141,11 @@ class DrJitBitmapTexture:
         for k, t in self._maps.items():
             c = CHANNELS[k]
             g = dr.grad(t.array)
-            size = self.res
-            for i in range(1, self.detail_skip + 1):
-                src = self.res >> i
-                g = resize_adjoint(g, (src, src), (size, size), c)
-                size = src
-            for lvl in range(self.n_levels):
-                if lvl > 0:
+            first = self.native_level(k)
+            for lvl in range(first, self.n_levels):
+                if lvl > first:
                     g = resize_adjoint(g, (self.sizes[lvl],) * 2, (self.sizes[lvl - 1],) * 2, c)
-                if k in self.levels[lvl]:
-                    self.grads[lvl][k] = self.grads[lvl][k] + g
+                self.grads[lvl][k] = self.grads[lvl][k] + g
         self._maps = None
         dr.eval(self.grads)
 
