@@ -259,7 +259,9 @@ def cmd_demo(args) -> int:
         msg += (
             f"\nappearance ratios to the mean-colour texture (< 1 is better): colour "
             f"{scores['colour_ratio']:.2f}, patch {scores['patch_ratio']:.2f} (block copy of "
-            f"a photo: {bc['colour_ratio']:.2f}, {bc['patch_ratio']:.2f})"
+            f"a photo: {bc['colour_ratio']:.2f}, {bc['patch_ratio']:.2f}); detail ratios to "
+            f"the photos': luminance {scores['luminance_detail_ratio']:.2f}, chroma "
+            f"{scores['chroma_detail_ratio']:.2f}"
         )
     print(msg)
     return 0

@@ -18,6 +18,9 @@ from mitexture.errors import MitextureError
 from mitexture.evaluate import (
     block_copy_maps,
     colour_swd,
+    detail,
+    detail_sums,
+    erode,
     evaluate_appearance,
     evaluate_result,
     extract_patches,
@@ -178,6 +181,60 @@ def test_mean_colour_and_block_copy_maps():
     np.testing.assert_array_equal(bc["albedo"], again["albedo"])
 
 
+def test_detail_of_checkerboards_and_ramps():
+    """|lap| of a one-pixel checkerboard is 4x its contrast; a ramp has none; grey has no
+    chroma; red against green is all chroma in R - G."""
+    yy, xx = np.mgrid[0:40, 0:40]
+    check = ((yy + xx) % 2).astype(bool)[..., None]
+    mask = np.ones((40, 40), np.float32)
+    n_inside = (40 - 6) ** 2  # 3 px off the image border on every side
+    grey = np.where(check, 0.8, 0.2) * np.ones(3)
+    lum, chroma, n = detail_sums(grey, mask)
+    assert n == n_inside
+    assert lum / n == pytest.approx(4 * 0.6) and chroma == pytest.approx(0.0, abs=1e-9)
+    rg = np.where(check, [1.0, 0.0, 0.5], [0.0, 1.0, 0.5])
+    lum, chroma, n = detail_sums(rg, mask)
+    assert lum / n == pytest.approx(4 * (0.7152 - 0.2126))
+    assert chroma / n == pytest.approx(8.0)  # R - G alternates +-1; (R + G) / 2 - B is 0
+    ramp = np.repeat((xx / 40.0)[..., None], 3, -1)
+    assert detail_sums(ramp, mask)[:2] == pytest.approx((0.0, 0.0), abs=1e-9)
+
+
+def test_detail_matches_an_independent_laplacian_and_erosion():
+    from scipy import ndimage
+
+    rng = np.random.default_rng(2)
+    image = rng.random((50, 60, 3))
+    yy, xx = np.mgrid[0:50, 0:60]
+    mask = (np.hypot(yy - 25, xx - 28) < 20).astype(np.float32)
+    mask[20:24, 10:40] = 0.0  # a slot the erosion must keep away from
+    keep = ndimage.binary_erosion(mask > 0.5, np.ones((7, 7)), border_value=0)
+    np.testing.assert_array_equal(erode(mask, 3), keep)
+    lum = ndimage.laplace(image @ np.array([0.2126, 0.7152, 0.0722]))
+    r, g, b = image[..., 0], image[..., 1], image[..., 2]
+    chroma = np.abs(ndimage.laplace(r - g)) + np.abs(ndimage.laplace((r + g) / 2 - b))
+    got = detail_sums(image, mask)
+    assert got[2] == keep.sum() > 100
+    assert got[0] == pytest.approx(np.abs(lum)[keep].sum(), rel=1e-9)
+    assert got[1] == pytest.approx(chroma[keep].sum(), rel=1e-9)
+
+
+def test_detail_of_a_set_is_scale_free_and_sees_chroma_grain():
+    """A photo and its half-size copy have about the same detail (both are measured at
+    128 px); per-pixel chroma noise of zero luminance raises chroma detail, not luminance."""
+    top, bottom = [0.7, 0.6, 0.5], [0.5, 0.45, 0.4]
+    photo = disc_photo(top, bottom, size=(256, 192))
+    small = tuple(a[::2, ::2].copy() for a in photo)
+    rng = np.random.default_rng(0)
+    image, mask = photo
+    noise = rng.normal(0, 0.03, image.shape[:2] + (1,)) * np.array([1.0, -0.2126 / 0.7152, 0])
+    grainy = (np.clip(image + noise * (mask[..., None] > 0), 0, 1).astype(np.float32), mask)
+    a, b, c = detail([photo]), detail([small]), detail([grainy])
+    assert b["luminance"] == pytest.approx(a["luminance"], rel=0.35)
+    assert c["chroma"] > 5 * a["chroma"]
+    assert c["luminance"] < 2 * a["luminance"] + 0.01
+
+
 def test_package_import_is_light():
     code = (
         "import sys, mitexture.evaluate; "
@@ -227,13 +284,18 @@ def test_true_texture_beats_the_mean_colour(sphere, grad_env, sphere_photos):
     assert truth["baseline_mean_colour"]["colour_swd"] == pytest.approx(
         truth["colour_swd"] / truth["colour_ratio"]
     )
-    assert set(truth["baseline_block_copy"]) == {
-        "colour_swd",
-        "patch_swd",
-        "colour_ratio",
-        "patch_ratio",
-    }
-    assert all(np.isfinite(v) for v in truth["baseline_block_copy"].values())
+    ratios = ("colour_ratio", "patch_ratio", "luminance_detail_ratio", "chroma_detail_ratio")
+    block = truth["baseline_block_copy"]
+    assert all(np.isfinite(block[k]) for k in ("colour_swd", "patch_swd", *ratios))
+    # the photos' own texture seen from other views has about the photos' fine detail; the
+    # flat baseline has less (shading only)
+    assert 0.7 < truth["luminance_detail_ratio"] < 1.3, truth
+    assert 0.7 < truth["chroma_detail_ratio"] < 1.3, truth
+    flat = truth["baseline_mean_colour"]
+    assert flat["chroma_detail_ratio"] < 0.5 * truth["chroma_detail_ratio"], flat
+    assert truth["detail"]["chroma"] == pytest.approx(
+        truth["chroma_detail_ratio"] * truth["photo_detail"]["chroma"]
+    )
     assert truth["n_photos"] == 3 and truth["seconds"] > 0
 
     # the mean-colour maps are the baseline itself: same renders, same projections
@@ -245,6 +307,19 @@ def test_true_texture_beats_the_mean_colour(sphere, grad_env, sphere_photos):
     green = {**striped_maps(), "albedo": np.full((T, T, 3), [0.05, 0.6, 0.05], np.float32)}
     wrong = evaluate_appearance(sphere, green, sphere_photos, grad_env, baselines=True, **kw)
     assert wrong["colour_ratio"] > 1.5 and wrong["patch_ratio"] > 1.0, wrong
+
+    # per-texel colour speckle of no luminance: chroma grain the photos do not have (at 64
+    # spp, so that the renders' own noise does not hide it)
+    rng = np.random.default_rng(0)
+    speckled = striped_maps()
+    noise = rng.normal(0, 0.25, (T, T, 1)) * np.array([1.0, -0.2126 / 0.7152, 0.0])
+    speckled["albedo"] = np.clip(speckled["albedo"] + noise, 0, 1).astype(np.float32)
+    clean_64, grain_64 = (
+        evaluate_appearance(sphere, m, sphere_photos, grad_env, res=RES, spp=64, baselines=False)
+        for m in (striped_maps(), speckled)
+    )
+    assert grain_64["chroma_detail_ratio"] > 1.4 * clean_64["chroma_detail_ratio"], grain_64
+    assert grain_64["luminance_detail_ratio"] < 1.25 * clean_64["luminance_detail_ratio"]
 
     plain = evaluate_appearance(sphere, green, sphere_photos, grad_env, baselines=False, **kw)
     assert "colour_ratio" not in plain and plain["colour_swd"] == wrong["colour_swd"]
@@ -275,6 +350,8 @@ def test_evaluate_result_folder(fitted, tmp_path):
     assert scores["n_photos"] == 3
     for key in ("colour_swd", "patch_swd", "colour_ratio", "patch_ratio"):
         assert np.isfinite(scores[key]) and scores[key] >= 0, key
+    for key in ("luminance_detail_ratio", "chroma_detail_ratio"):
+        assert scores[key] >= 0 or math.isnan(scores[key]), key  # 32 px views: maybe no inside
 
     with pytest.raises(MitextureError, match="not found"):
         evaluate_result(tmp_path / "nowhere", views)

@@ -88,6 +88,7 @@ def test_evaluate_cli_end_to_end(fitted, tmp_path, capsys):
     printed = capsys.readouterr().out
     for row in ("envmap.exr (own)", "dim.exr", "bright.exr"):
         assert row in printed
+    assert "detail" in printed.splitlines()[1]  # the table's head
     ev = json.loads((result / "evaluation.json").read_text())  # the default --out
     assert set(ev) == {"appearance", "clip", "notes", "relight"}
     assert ev["notes"] == []
@@ -116,7 +117,8 @@ def test_evaluate_cli_end_to_end(fitted, tmp_path, capsys):
 
     flat = flat_scores(ev)
     assert set(flat) == {
-        "colour_ratio", "patch_ratio", "colour_swd", "patch_swd", "block_colour_ratio",
+        "colour_ratio", "patch_ratio", "luminance_detail_ratio", "chroma_detail_ratio",
+        "colour_swd", "patch_swd", "block_colour_ratio",
         "block_patch_ratio", "clip_similarity", "dim.colour_ratio", "dim.patch_ratio",
         "dim.clip_similarity", "bright.colour_ratio", "bright.patch_ratio",
         "bright.clip_similarity",

@@ -2,8 +2,9 @@
 
 ``appearance`` scores how well a textured mesh's renders match the object's photos: sliced
 Wasserstein distances between their foreground colours and between their 7x7 patches, each
-reported as a ratio to a flat mean-colour texture on the same mesh (offline, no learned
-weights). ``clip`` is the paper's CLIP image-feature similarity (when CLIP weights exist);
+reported as a ratio to a flat mean-colour texture on the same mesh, and the renders' fine
+detail (mean |Laplacian| of luminance and of opponent chroma) as a ratio to the photos'
+(offline, no learned weights). ``clip`` is the paper's CLIP image-feature similarity (when CLIP weights exist);
 ``suite.evaluate_run`` runs both, under the run's envmap and any relighting envmaps, for
 ``mitexture evaluate`` and the sweep. Importing this package is cheap; torch, transformers
 and mitsuba load only when something is rendered or embedded.
@@ -14,6 +15,9 @@ from __future__ import annotations
 from .appearance import (
     block_copy_maps,
     colour_swd,
+    detail,
+    detail_sums,
+    erode,
     evaluate_appearance,
     evaluate_result,
     extract_patches,
@@ -27,6 +31,9 @@ from .appearance import (
 __all__ = [
     "block_copy_maps",
     "colour_swd",
+    "detail",
+    "detail_sums",
+    "erode",
     "evaluate_appearance",
     "evaluate_result",
     "extract_patches",

@@ -19,6 +19,13 @@ Nothing learned is involved, so the number is cheap, deterministic and comparabl
    patterns, no placement, shading baked in twice); its ratios tell how far below 1 a
    method that merely copies the photos gets.
 
+5. **detail ratios**: the mean |Laplacian| (4-neighbour) of the renders over that of the
+   photos, inside the foreground eroded by 3 px (so no stencil reaches the silhouette), on
+   the 128 px crops; for **luminance** (Rec. 709 weights of the sRGB values) and for
+   **opponent chroma** (|lap(R - G)| + |lap((R + G) / 2 - B)|). 1 is the photos' own amount
+   of fine detail; > 1 is grain the photos do not have (per-texel colour speckle shows as a
+   chroma ratio far above the luminance one), < 1 a texture blurrier than the photos.
+
 Distances are in sRGB units of [0, 1] and use the 1-Wasserstein distance of each random
 projection. The projections and the subsampling are fixed by ``seed`` and shared by a result
 and its baselines, so their ratio does not move with sampling noise.
@@ -43,6 +50,9 @@ PATCH_STRIDE = 2
 PATCH_SCALES = (128, 64)
 MAX_POINTS = 20000
 """Points per set that a sliced Wasserstein distance uses (a fixed random subset beyond)."""
+DETAIL_ERODE = 3
+"""Pixels of foreground a detail measurement keeps away from the background."""
+REC709 = (0.2126, 0.7152, 0.0722)
 BASELINE_ROUGHNESS = 0.6
 BASELINE_METALLIC = 0.0
 MAPS = ("albedo", "roughness", "metallic")
@@ -206,12 +216,63 @@ def extract_patches(
     return np.ascontiguousarray(patches.transpose(0, 2, 3, 1)).reshape(len(patches), -1)
 
 
+def erode(mask: np.ndarray, r: int = DETAIL_ERODE) -> np.ndarray:
+    """``mask > 0.5`` eroded by a (2r+1)^2 square: the pixels whose every neighbour within
+    ``r`` px (rows and columns) is foreground; the image border counts as background."""
+    from numpy.lib.stride_tricks import sliding_window_view
+
+    fg = np.pad(np.asarray(mask) > 0.5, r, constant_values=False)
+    if r == 0:
+        return fg
+    k = 2 * r + 1
+    # separable: a square's erosion is the row erosion of the column erosion
+    cols = sliding_window_view(fg, k, axis=0).all(-1)
+    return sliding_window_view(cols, k, axis=1).all(-1)
+
+
+def _laplacian(x: np.ndarray) -> np.ndarray:
+    """The 4-neighbour Laplacian of (H, W) ``x`` (edges replicated; the eroded masks it is
+    read under keep away from them)."""
+    p = np.pad(x, 1, mode="edge")
+    return p[:-2, 1:-1] + p[2:, 1:-1] + p[1:-1, :-2] + p[1:-1, 2:] - 4.0 * x
+
+
+def detail_sums(image: np.ndarray, mask: np.ndarray, erode_px: int = DETAIL_ERODE):
+    """(sum of |lap(luminance)|, sum of opponent-chroma |lap|, pixel count) over ``mask``'s
+    foreground eroded by ``erode_px`` of one sRGB (H, W, 3) ``image``: the terms of the
+    detail measure (module docstring, 5), summed so a set's mean weighs every pixel alike."""
+    img = np.asarray(image, np.float64)[..., :3]
+    keep = erode(mask, erode_px)
+    r, g, b = img[..., 0], img[..., 1], img[..., 2]
+    lum = _laplacian(REC709[0] * r + REC709[1] * g + REC709[2] * b)
+    chroma = np.abs(_laplacian(r - g)) + np.abs(_laplacian(0.5 * (r + g) - b))
+    return float(np.abs(lum)[keep].sum()), float(chroma[keep].sum()), int(keep.sum())
+
+
+def detail(pairs: Sequence[Pair], longest: int = LONGEST) -> dict[str, float]:
+    """The mean |Laplacian| of luminance and of opponent chroma of a set of (image, mask)
+    pairs, each cropped to its foreground at ``longest`` px (``foreground_crop``): {
+    ``luminance``, ``chroma``} (nan when no pixel is ``DETAIL_ERODE`` px inside a
+    foreground)."""
+    return _detail_of([foreground_crop(im, m, longest) for im, m in _pairs(pairs)])
+
+
+def _detail_of(crops: Sequence[Pair]) -> dict[str, float]:
+    sums = np.array([detail_sums(im, m) for im, m in crops], np.float64).sum(0)
+    n = sums[2]
+    return {
+        "luminance": float(sums[0] / n) if n else float("nan"),
+        "chroma": float(sums[1] / n) if n else float("nan"),
+    }
+
+
 @dataclass
 class _Features:
     """What the metric compares for one set of images, computed once per set."""
 
     colours: np.ndarray  # (N, 3) foreground sRGB pixels at LONGEST
     patches: dict[int, np.ndarray]  # scale -> (N, size * size * 3)
+    detail: dict[str, float]  # mean |Laplacian| of luminance and chroma at LONGEST
     _sorted: dict = field(default_factory=dict)
 
     def sorted(self, key, n_proj: int, seed: int) -> np.ndarray:
@@ -257,7 +318,7 @@ def _features(
             raise MitextureError(
                 f"no {size}x{size} patch lies inside the foreground of the {what} at {s} px"
             )
-    return _Features(colours, patches)
+    return _Features(colours, patches, _detail_of(crops[longest]))
 
 
 def _swd(fa: _Features, fb: _Features, n_proj: int, seed: int) -> tuple[float, float]:
@@ -267,6 +328,14 @@ def _swd(fa: _Features, fb: _Features, n_proj: int, seed: int) -> tuple[float, f
         return _swd_sorted(fa.sorted(key, n_proj, seed), fb.sorted(key, n_proj, seed))
 
     return d("colour"), float(np.mean([d(s) for s in fa.patches]))
+
+
+def _detail_ratios(photos: _Features, renders: _Features) -> dict[str, float]:
+    """``luminance_detail_ratio`` and ``chroma_detail_ratio``: renders' over photos'."""
+    return {
+        f"{k}_detail_ratio": _ratio(renders.detail[k], photos.detail[k])
+        for k in ("luminance", "chroma")
+    }
 
 
 def colour_swd(
@@ -491,8 +560,15 @@ class AppearanceScorer:
         ``render_standard_views`` gives them)."""
         return _render_views(self.renderer, self.mesh, maps, res, spp)
 
-    def _score_views(self, views: Sequence[Pair]) -> tuple[float, float]:
-        return _swd(self._photo_feats, _features(views, what="renders"), self.n_proj, self.seed)
+    def _score_views(self, views: Sequence[Pair]) -> dict:
+        feats = _features(views, what="renders")
+        colour, patch = _swd(self._photo_feats, feats, self.n_proj, self.seed)
+        return {
+            "colour_swd": colour,
+            "patch_swd": patch,
+            **_detail_ratios(self._photo_feats, feats),
+            "detail": feats.detail,
+        }
 
     def score(
         self,
@@ -514,22 +590,19 @@ class AppearanceScorer:
             views = self.render(maps, res=res, spp=spp)
         elif len(views) != 4:
             raise MitextureError(f"expected the 4 standard views, got {len(views)} images")
-        colour, patch = self._score_views(views)
-        out: dict = {"colour_swd": colour, "patch_swd": patch}
+        out: dict = self._score_views(views)
+        out["photo_detail"] = dict(self._photo_feats.detail)
         if baselines:
             tex_res = _texture_res(maps)
             mean_maps = _mean_colour_from(self._photo_feats.colours, tex_res)
-            mc, mp = self._score_views(self.render(mean_maps, res=res, spp=spp))
+            mc = self._score_views(self.render(mean_maps, res=res, spp=spp))
             block = block_copy_maps(self.pairs, tex_res, seed=self.seed)
-            bc, bp = self._score_views(self.render(block, res=res, spp=spp))
-            out["colour_ratio"], out["patch_ratio"] = _ratio(colour, mc), _ratio(patch, mp)
-            out["baseline_mean_colour"] = {"colour_swd": mc, "patch_swd": mp}
-            out["baseline_block_copy"] = {
-                "colour_swd": bc,
-                "patch_swd": bp,
-                "colour_ratio": _ratio(bc, mc),
-                "patch_ratio": _ratio(bp, mp),
-            }
+            bc = self._score_views(self.render(block, res=res, spp=spp))
+            for d in (out, bc):
+                d["colour_ratio"] = _ratio(d["colour_swd"], mc["colour_swd"])
+                d["patch_ratio"] = _ratio(d["patch_swd"], mc["patch_swd"])
+            out["baseline_mean_colour"] = mc
+            out["baseline_block_copy"] = bc
         out.update(n_photos=len(self.pairs), res=int(res), spp=int(spp))
         out["seconds"] = time.perf_counter() - t0
         return out
@@ -554,11 +627,13 @@ def evaluate_appearance(
 ) -> dict:
     """Score ``maps`` on ``mesh`` against ``photos`` (``Photos`` or (image, mask) pairs).
 
-    Returns ``colour_swd``, ``patch_swd`` and, with ``baselines``, ``colour_ratio`` and
-    ``patch_ratio`` (each divided by the mean-colour baseline's; < 1 is better than a flat
-    colour), ``baseline_mean_colour`` {colour_swd, patch_swd} and ``baseline_block_copy``
-    {colour_swd, patch_swd, colour_ratio, patch_ratio}; also ``n_photos``, ``res``, ``spp``
-    and ``seconds``. The baselines use the maps' resolution and the same renderer, seeds and
+    Returns ``colour_swd``, ``patch_swd``, ``luminance_detail_ratio`` and
+    ``chroma_detail_ratio`` (the renders' mean |Laplacian| over the photos'; 1 = the photos'
+    own fine detail), ``detail`` and ``photo_detail`` (those means) and, with ``baselines``,
+    ``colour_ratio`` and ``patch_ratio`` (each divided by the mean-colour baseline's; < 1 is
+    better than a flat colour), ``baseline_mean_colour`` {colour_swd, patch_swd, the detail
+    ratios, detail} and ``baseline_block_copy`` (the same plus colour_ratio, patch_ratio);
+    also ``n_photos``, ``res``, ``spp`` and ``seconds``. The baselines use the maps' resolution and the same renderer, seeds and
     projections as the result. ``views``: the result's standard views, when already rendered
     (``render_standard_views`` with the same envmap, res and spp).
     """

@@ -16,6 +16,8 @@ LEGEND = (
     "ratios: sliced Wasserstein distance to the photos (colours; 7x7 patches) divided by that "
     "of a flat mean-colour texture under the same light: < 1 beats one colour; 'block copy' "
     "tiles blocks of a photo into the texture (a naive copy). "
+    "detail: the renders' mean |Laplacian| of luminance / opponent chroma over the photos' "
+    "(1 = the photos' fine detail; chroma far above luminance = colour grain). "
     "CLIP: mean cosine similarity of the photos' and the 4 views' CLIP image features."
 )
 
@@ -43,14 +45,18 @@ def format_table(ev: dict) -> str:
     ]
     width = max(12, *(len(name) for name, _, _ in rows))
     head = (
-        f"{'envmap':<{width}}  {'colour':>7} {'patch':>7} {'CLIP':>7}   block copy: colour  patch"
+        f"{'envmap':<{width}}  {'colour':>7} {'patch':>7} {'detail':>13} {'CLIP':>7}   "
+        "block copy: colour  patch"
     )
     lines = [head]
     for name, a, c in rows:
         block = a.get("baseline_block_copy") or {}
+        det = (
+            f"{_fmt(a.get('luminance_detail_ratio'), 2)} / {_fmt(a.get('chroma_detail_ratio'), 2)}"
+        )
         lines.append(
             f"{name:<{width}}  {_fmt(a.get('colour_ratio')):>7} {_fmt(a.get('patch_ratio')):>7} "
-            f"{_fmt(c['similarity'] if c else None, 4):>7}   "
+            f"{det:>13} {_fmt(c['similarity'] if c else None, 4):>7}   "
             f"{'':>11}{_fmt(block.get('colour_ratio')):>7} {_fmt(block.get('patch_ratio')):>6}"
         )
     return "\n".join(lines)

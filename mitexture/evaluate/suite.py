@@ -166,15 +166,17 @@ def evaluate_run(
     return {"appearance": appearance, "clip": clip_own, "notes": notes, "relight": relight}
 
 
-_APPEARANCE_KEYS = ("colour_ratio", "patch_ratio", "colour_swd", "patch_swd")
+_DETAIL_KEYS = ("luminance_detail_ratio", "chroma_detail_ratio")
+_APPEARANCE_KEYS = ("colour_ratio", "patch_ratio", *_DETAIL_KEYS, "colour_swd", "patch_swd")
 _RELIGHT_KEYS = ("colour_ratio", "patch_ratio")
 
 
 def flat_scores(ev: dict) -> dict[str, float]:
     """The numeric columns of one evaluation (``evaluate_run``'s dict) for a CSV row.
 
-    ``colour_ratio``, ``patch_ratio``, ``colour_swd``, ``patch_swd``, ``block_colour_ratio``
-    and ``block_patch_ratio`` (the block-copy baseline's ratios), those present;
+    ``colour_ratio``, ``patch_ratio``, ``luminance_detail_ratio``, ``chroma_detail_ratio``,
+    ``colour_swd``, ``patch_swd``, ``block_colour_ratio`` and ``block_patch_ratio`` (the
+    block-copy baseline's ratios), those present;
     ``clip_similarity`` when CLIP ran; per relight envmap ``<stem>.colour_ratio``,
     ``<stem>.patch_ratio`` and ``<stem>.clip_similarity`` (when CLIP ran).
     """

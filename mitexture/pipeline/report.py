@@ -60,9 +60,12 @@ def _scores_table(scores: dict) -> list[str]:
         "<h2>Appearance metric</h2><p>Sliced Wasserstein distances (SWD) between the photos' "
         "and the 4 views' foreground colours and 7x7 patches, and the same as ratios to the "
         "mean-colour texture's (&lt; 1 is better than painting the object one colour). A "
-        "method should beat both baselines on both ratios.</p><table>",
+        "method should beat both baselines on both ratios. Detail: the views' mean "
+        "|Laplacian| of luminance and of opponent chroma over the photos' (1 = the photos' "
+        "own fine detail; a chroma ratio far above the luminance one is colour grain the "
+        "photos do not have; below 1, blur).</p><table>",
         "<tr><th></th><th>colour SWD</th><th>patch SWD</th><th>colour ratio</th>"
-        "<th>patch ratio</th></tr>",
+        "<th>patch ratio</th><th>luminance detail</th><th>chroma detail</th></tr>",
     ]
     for name, d, cr, pr in rows:
         if not d:
@@ -70,7 +73,9 @@ def _scores_table(scores: dict) -> list[str]:
         out.append(
             f"<tr><td style='text-align:left'>{html.escape(name)}</td>"
             f"<td>{cell(d.get('colour_swd'))}</td><td>{cell(d.get('patch_swd'))}</td>"
-            f"<td>{cell(cr)}</td><td>{cell(pr)}</td></tr>"
+            f"<td>{cell(cr)}</td><td>{cell(pr)}</td>"
+            f"<td>{cell(d.get('luminance_detail_ratio'))}</td>"
+            f"<td>{cell(d.get('chroma_detail_ratio'))}</td></tr>"
         )
     out.append("</table>")
     return out

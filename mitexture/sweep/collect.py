@@ -29,6 +29,8 @@ FIXED = [
 METRIC_ORDER = [
     "colour_ratio",
     "patch_ratio",
+    "luminance_detail_ratio",
+    "chroma_detail_ratio",
     "clip_similarity",
     "colour_swd",
     "patch_swd",
@@ -106,8 +108,11 @@ def summary_markdown(records: list[dict], title: str = "Sweep results") -> str:
             ok = [r for r in records if r["preset"] == p and r.get("status") == "done"]
             cells = [_fmt([(r.get("scores") or {}).get(c) for r in ok]) for c in relit]
             lines.append(f"| {p} | " + " | ".join(cells) + " |")
-    lines += ["", "## Runs", "", "| run | status | colour | patch | minutes | error |"]
-    lines.append("|---|---|---|---|---|---|")
+    lines += ["", "## Runs", ""]
+    lines.append(
+        "| run | status | colour | patch | lum. detail | chroma detail | minutes | error |"
+    )
+    lines.append("|---|---|---|---|---|---|---|---|")
     for r in records:
         s = r.get("scores") or {}
 
@@ -117,6 +122,7 @@ def summary_markdown(records: list[dict], title: str = "Sweep results") -> str:
         err = (r.get("error") or "").replace("|", "/")
         lines.append(
             f"| {r['run_id']} | {r.get('status')} | {g('colour_ratio')} | {g('patch_ratio')} | "
+            f"{g('luminance_detail_ratio')} | {g('chroma_detail_ratio')} | "
             f"{r.get('seconds', 0.0) / 60:.1f} | {err} |"
         )
     return "\n".join(lines) + "\n"

@@ -35,6 +35,10 @@ def _line(rec: dict) -> str:
         parts = [f"colour {s['colour_ratio']:.2f}"] if "colour_ratio" in s else []
         if "patch_ratio" in s:
             parts.append(f"patch {s['patch_ratio']:.2f}")
+        if "chroma_detail_ratio" in s:
+            parts.append(
+                f"detail {s['luminance_detail_ratio']:.2f} / {s['chroma_detail_ratio']:.2f}"
+            )
         if "clip_similarity" in s:
             parts.append(f"clip {s['clip_similarity']:.3f}")
         return f"done   {rec['run_id']}: {', '.join(parts)} ({rec.get('seconds', 0):.0f} s)"
