@@ -109,6 +109,10 @@ class TextureConfig:
     """Finest pyramid levels that hold albedo only: roughness and metallic vary at
     res / 2**(detail_skip + material_skip) at most (a prior; they are far less observable
     than albedo)."""
+    chroma_skip: int = 0
+    """Finest pyramid levels whose albedo is one grey channel (a luminance offset added to
+    R, G and B alike): colour varies at res / 2**(detail_skip + chroma_skip) at most, while
+    luminance detail keeps every level (a prior against per-texel colour grain)."""
     detail_skip: int | Literal["auto"] = "auto"
     """Finest levels of res, res/2, ... left out of the bitmap pyramid (the maps are the
     bilinear upsampling of the rest). ``auto``: fit measures how many texels one pixel of
@@ -133,6 +137,8 @@ class TextureConfig:
         _positive(self, "res", "levels")
         if self.material_skip < 0:
             raise MitextureError("texture.material_skip must be >= 0")
+        if self.chroma_skip < 0:
+            raise MitextureError("texture.chroma_skip must be >= 0")
         if self.detail_skip != "auto" and self.detail_skip < 0:
             raise MitextureError("texture.detail_skip must be 'auto' or >= 0")
         if not 0.0 <= self.roughness_min < self.roughness_max <= 1.0:

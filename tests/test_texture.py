@@ -65,3 +65,84 @@ def test_parameter_average_removes_jitter():
     ema.copy_to(tex)
     avg_err = (tex.pyramid[0] - target).abs().mean()
     assert avg_err < last_err / 3, (float(avg_err), float(last_err))
+
+
+def opponent(albedo: torch.Tensor) -> torch.Tensor:
+    """(R - G, (R + G) / 2 - B) of an (H, W, 3) map."""
+    r, g, b = albedo.unbind(-1)
+    return torch.stack([r - g, (r + g) / 2 - b], -1)
+
+
+def test_chroma_skip_leaves_colour_to_the_coarse_levels():
+    """Below chroma_skip a level is one grey channel: the maps' opponent chroma is that of
+    the coarse levels alone, their luminance has the fine detail, and the grey channel's
+    gradient is the sum of the map's R, G and B gradients."""
+    tex = BitmapTexture(32, 4, material_skip=1, chroma_skip=2)
+    assert [tex.level_channels(i) for i in range(4)] == [1, 3, 5, 5]
+    assert [p.shape[0] for p in tex.pyramid] == [1, 3, 5, 5]
+    torch.manual_seed(0)
+    with torch.no_grad():
+        for p in tex.pyramid[:-1]:
+            p.add_(torch.randn_like(p) * 0.05)  # small: no texel reaches a bound
+    full = tex.maps()["albedo"]
+    assert 0 < full.min() and full.max() < 1
+    with torch.no_grad():
+        fine = [p.clone() for p in tex.pyramid[:2]]
+        for p in tex.pyramid[:2]:
+            p.zero_()
+        coarse = tex.maps()["albedo"]
+        for p, f in zip(tex.pyramid[:2], fine, strict=True):
+            p.copy_(f)
+    torch.testing.assert_close(opponent(full), opponent(coarse), atol=1e-6, rtol=0)
+    lum = torch.tensor([0.2126, 0.7152, 0.0722])
+    assert ((full - coarse) @ lum).abs().max() > 0.05  # the grey levels' luminance detail
+    w = torch.randn(32, 32, 3)
+    (tex.maps()["albedo"] * w).sum().backward()
+    torch.testing.assert_close(tex.pyramid[0].grad[0], w.sum(-1), atol=1e-5, rtol=1e-5)
+
+
+def test_set_maps_with_chroma_skip_keeps_luminance_and_coarse_colour():
+    """set_maps puts colour at level chroma_skip and the luminance the coarse colour misses
+    in the grey finest level: the maps' luminance is the input's, their chroma the input's
+    area average (here a map whose colour varies at 4x4: nearly the input)."""
+    rng = np.random.default_rng(1)
+    coarse = rng.uniform(0.3, 0.7, (4, 4, 3)).astype(np.float32)
+    colour = torch.nn.functional.interpolate(
+        torch.from_numpy(coarse).permute(2, 0, 1)[None], size=(32, 32), mode="bilinear",
+        align_corners=False,
+    )[0].permute(1, 2, 0)  # fmt: skip
+    grey = torch.from_numpy(rng.uniform(-0.1, 0.1, (32, 32, 1)).astype(np.float32))
+    albedo = (colour + grey).numpy()
+    maps = {
+        "albedo": albedo,
+        "roughness": np.full((32, 32, 1), 0.4, np.float32),
+        "metallic": np.zeros((32, 32, 1), np.float32),
+    }
+    tex = BitmapTexture(32, 3, chroma_skip=2)
+    tex.set_maps(maps)
+    got = tex.maps()["albedo"].detach()
+    lum = torch.tensor([0.2126, 0.7152, 0.0722])
+    torch.testing.assert_close(got @ lum, torch.from_numpy(albedo) @ lum, atol=1e-5, rtol=0)
+    # the colour survives as far as an 8x8 pyramid level can hold it
+    err = (opponent(got) - opponent(torch.from_numpy(albedo))).abs()
+    assert err.mean() < 0.02 and err.max() < 0.1, (err.mean(), err.max())
+    torch.testing.assert_close(tex.maps()["roughness"].detach(), torch.full((32, 32, 1), 0.4))
+
+
+def test_chroma_skip_config_and_fit_backend():
+    import pytest
+
+    from mitexture.config import FitConfig, load_config
+    from mitexture.errors import MitextureError
+    from mitexture.texture import make_texture
+
+    with pytest.raises(MitextureError, match="chroma_skip"):
+        load_config(FitConfig, overrides=["texture.chroma_skip=-1"])
+    cfg = load_config(
+        FitConfig, overrides=["texture.chroma_skip=1", "texture.res=32", "texture.levels=3"]
+    )
+    tex = make_texture(cfg, backend="drjit")  # the grey-detail pyramid is a torch module
+    assert isinstance(tex, BitmapTexture) and tex.pyramid[0].shape[0] == 1
+    other = BitmapTexture(32, 3, material_skip=2)
+    with pytest.raises(RuntimeError):
+        tex.load_state_dict(other.state_dict())

@@ -57,13 +57,15 @@ def make_texture(
         material_skip=tc.material_skip,
         detail_skip=resolve_detail_skip(tc, detail_skip),
     )
-    if backend == "drjit":
+    if backend == "drjit" and not tc.chroma_skip:
         from .drjit_bitmap import DrJitBitmapTexture
 
         return DrJitBitmapTexture(tc.res, tc.levels, **kw)
     from .bitmap import BitmapTexture
 
-    return BitmapTexture(tc.res, tc.levels, device=device, **kw)
+    # a grey-detail pyramid (texture.chroma_skip) exists as a torch module only: fit then
+    # runs its torch loop, as for the hash-grid field
+    return BitmapTexture(tc.res, tc.levels, device=device, chroma_skip=tc.chroma_skip, **kw)
 
 
 def resolve_detail_skip(tc, measured: int | None = None) -> int:

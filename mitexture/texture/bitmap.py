@@ -9,7 +9,11 @@ res / 2**detail_skip and the maps are its upsampling to res, one bilinear doubli
 left-out level (as if those levels were there, at zero). Texels finer than what any pixel
 resolves are otherwise a null space of the photometric loss (only their average over a
 pixel's footprint is observed), in which Adam's per-texel normalisation turns Monte Carlo
-noise into a random walk: texel speckle. Values are kept in range by
+noise into a random walk: texel speckle. ``chroma_skip`` gives the finest levels one grey
+channel for albedo instead of three: below res / 2**chroma_skip albedo detail is a
+luminance offset added alike to R, G and B, which leaves both opponent chroma differences
+(R - G, (R + G) / 2 - B) where the coarser levels put them, so per-texel colour grain
+cannot form while luminance detail can. Values are kept in range by
 a straight-through clamp: the forward pass clamps, the backward pass lets gradients through,
 so a texel pushed past a bound can still come back.
 """
@@ -23,6 +27,8 @@ import torch.nn.functional as F
 from ..render.scene import MAPS
 from ..tensors import to_numpy
 
+REC709 = (0.2126, 0.7152, 0.0722)
+"""Luminance weights of linear RGB (a grey offset d adds d to it: the weights sum to 1)."""
 # channel slices of the packed (5, H, W) tensor
 SLICES = {"albedo": slice(0, 3), "roughness": slice(3, 4), "metallic": slice(4, 5)}
 
@@ -74,6 +80,7 @@ class BitmapTexture(PackedTexture):
         roughness_range: tuple[float, float] = (0.05, 1.0),
         material_skip: int = 0,
         detail_skip: int = 0,
+        chroma_skip: int = 0,
         device: str = "cpu",
     ):
         super().__init__()
@@ -83,19 +90,40 @@ class BitmapTexture(PackedTexture):
         # the finest `material_skip` levels carry albedo only: roughness and metallic vary at
         # res / 2**material_skip at most, a prior against fitting Monte Carlo noise into them
         self.material_skip = min(max(0, int(material_skip)), self.levels - 1)
-        init = torch.tensor([init_albedo] * 3 + [init_roughness, init_metallic])
+        # the finest `chroma_skip` levels carry albedo's luminance only (one grey channel)
+        self.chroma_skip = min(max(0, int(chroma_skip)), self.levels - 1)
         pyr = []
         for lvl in range(self.levels):
             r = max(1, self.res >> (lvl + self.detail_skip))
-            t = torch.zeros(3 if lvl < self.material_skip else 5, r, r)
+            t = torch.zeros(self.level_channels(lvl), r, r)
             if lvl == self.levels - 1:  # the coarsest level holds the initial values
-                t += init[:, None, None]
+                t += torch.tensor([init_albedo] * 3 + [init_roughness, init_metallic])[
+                    :, None, None
+                ]
             pyr.append(torch.nn.Parameter(t.to(device)))
         self.pyramid = torch.nn.ParameterList(pyr)
         lo = torch.tensor([0.0, 0.0, 0.0, roughness_range[0], 0.0])
         hi = torch.tensor([1.0, 1.0, 1.0, roughness_range[1], 1.0])
         self.register_buffer("lo", lo[:, None, None].to(device))
         self.register_buffer("hi", hi[:, None, None].to(device))
+
+    def level_channels(self, lvl: int) -> int:
+        """Channels of level ``lvl``: albedo (3, or 1 grey below ``chroma_skip``), then
+        roughness and metallic from level ``material_skip`` on."""
+        return (1 if lvl < self.chroma_skip else 3) + (2 if lvl >= self.material_skip else 0)
+
+    def _as_five(self, lvl: int, level: torch.Tensor) -> torch.Tensor:
+        """Level ``lvl`` as 5 channels: a grey channel repeated into R, G and B, absent
+        materials zero."""
+        if lvl >= self.chroma_skip and lvl >= self.material_skip:
+            return level
+        n = 1 if lvl < self.chroma_skip else 3
+        albedo = level[:1].expand(3, -1, -1) if n == 1 else level[:3]
+        if lvl >= self.material_skip:
+            mats = level[n : n + 2]
+        else:
+            mats = level.new_zeros((2, *level.shape[-2:]))
+        return torch.cat([albedo, mats])
 
     def packed(self) -> torch.Tensor:
         """(5, res, res) maps, clamped to their ranges.
@@ -109,13 +137,11 @@ class BitmapTexture(PackedTexture):
         """
         total = self.pyramid[-1]
         for lvl in range(self.levels - 2, -1, -1):
-            level = self.pyramid[lvl]
-            if level.shape[0] == 3:  # albedo-only level
-                if total.shape[0] == 5 and lvl == self.material_skip - 1:
-                    # roughness and metallic are complete: clamp them where they vary
-                    mats = _ClampST.apply(total[3:], self.lo[3:], self.hi[3:])
-                    total = torch.cat([total[:3], mats])
-                level = F.pad(level, (0, 0, 0, 0, 0, 2))
+            if lvl == self.material_skip - 1:
+                # roughness and metallic are complete: clamp them where they vary
+                mats = _ClampST.apply(total[3:], self.lo[3:], self.hi[3:])
+                total = torch.cat([total[:3], mats])
+            level = self._as_five(lvl, self.pyramid[lvl])
             total = (
                 F.interpolate(
                     total[None], size=tuple(level.shape[-2:]), mode="bilinear", align_corners=False
@@ -138,7 +164,9 @@ class BitmapTexture(PackedTexture):
     @torch.no_grad()
     def set_maps(self, maps: dict[str, np.ndarray]) -> None:
         """Make the texture equal to ``maps`` (finest level holds the detail, the rest zero;
-        with ``detail_skip`` the maps are area-averaged to the finest level's resolution)."""
+        with ``detail_skip`` the maps are area-averaged to the finest level's resolution).
+        With ``chroma_skip`` only as near as the pyramid can: the colour area-averaged to
+        level ``chroma_skip``, the finest level the luminance its upsampling misses."""
         r0 = self.res >> self.detail_skip
         full = torch.zeros(5, r0, r0)
         for k in MAPS:
@@ -150,13 +178,27 @@ class BitmapTexture(PackedTexture):
             full[SLICES[k]] = m
         for level in self.pyramid:
             level.zero_()
-        self.pyramid[0][:3].copy_(full[:3].to(self.pyramid[0].device))
-        # roughness/metallic go to the finest level that holds them
-        target = self.pyramid[self.material_skip]
-        mat = full[3:]
-        if tuple(target.shape[-2:]) != tuple(mat.shape[-2:]):
-            mat = F.interpolate(mat[None], size=tuple(target.shape[-2:]), mode="area")[0]
-        target[3:].copy_(mat.to(target.device))
+
+        def area(x, lvl):
+            size = tuple(self.pyramid[lvl].shape[-2:])
+            return (
+                x if tuple(x.shape[-2:]) == size else F.interpolate(x[None], size, mode="area")[0]
+            )
+
+        dev = self.pyramid[0].device
+        cs = self.chroma_skip
+        coarse = area(full[:3], cs)  # colour goes to the finest level that holds it
+        self.pyramid[cs][:3].copy_(coarse.to(dev))
+        if cs > 0:
+            # the grey finer levels: the luminance the coarse colour's upsampling misses
+            up = coarse
+            for lvl in range(cs - 1, -1, -1):
+                size = tuple(self.pyramid[lvl].shape[-2:])
+                up = F.interpolate(up[None], size, mode="bilinear", align_corners=False)[0]
+            w = torch.tensor(REC709)[:, None, None]
+            self.pyramid[0][:1].copy_(((full[:3] - up) * w).sum(0, keepdim=True).to(dev))
+        # roughness/metallic go to the finest level that holds them (its last 2 channels)
+        self.pyramid[self.material_skip][-2:].copy_(area(full[3:], self.material_skip).to(dev))
 
 
 def resample_packed(packed: torch.Tensor, res: int | None = None) -> dict[str, np.ndarray]:
