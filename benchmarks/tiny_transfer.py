@@ -3,8 +3,10 @@
 For every photo set in ``shared/data/photos`` and each of two shared meshes, runs
 ``mitexture transfer`` with the defaults (the tiny backend, the studio envmap; the prior is
 trained once per photo set and cached), then scores the result with
-``mitexture.evaluate.evaluate_result``: colour and patch SWD as ratios to the mean-colour
-texture (< 1 is better), next to the naive block-copy baseline. Writes a markdown table and a
+``mitexture.evaluate.evaluate_result`` as ``mitexture evaluate`` does (256 px, 64 spp): colour
+and patch SWD as ratios to the mean-colour texture (< 1 is better), next to the naive
+block-copy baseline, and the luminance / chroma detail ratios to the photos (1 = the photos'
+own fine detail; chroma far above luminance = colour grain). Writes a markdown table and a
 contact sheet (photo, then the 4 standard views, per row).
 
     .venv/bin/python benchmarks/tiny_transfer.py [--sets a,b] [--meshes teddy,spot]
@@ -66,7 +68,7 @@ def main() -> int:
                 root / s, MESHES[m], None, out, cfg, overwrite=True, progress=False
             )
             wall = time.perf_counter() - t0
-            ev = evaluate_result(out, root / s, res=256, spp=32)
+            ev = evaluate_result(out, root / s, res=256, spp=64)
             bc = ev["baseline_block_copy"]
             rows.append(
                 {
@@ -76,6 +78,9 @@ def main() -> int:
                     "patch_ratio": ev["patch_ratio"],
                     "block_colour_ratio": bc["colour_ratio"],
                     "block_patch_ratio": bc["patch_ratio"],
+                    "luminance_detail_ratio": ev["luminance_detail_ratio"],
+                    "chroma_detail_ratio": ev["chroma_detail_ratio"],
+                    "block_chroma_detail_ratio": bc["chroma_detail_ratio"],
                     "minutes": wall / 60,
                     "prior_cached": metrics["personalize"]["cached"],
                     "prior_s": metrics["timings"]["personalize_s"],
@@ -91,17 +96,23 @@ def main() -> int:
             ]
             sheet_rows.append([photo, *views])
     (work / "results.json").write_text(json.dumps(rows, indent=1))
-    print("\n| photos | mesh | colour ratio | patch ratio | block-copy colour | block-copy patch "
-          "| minutes |")  # fmt: skip
-    print("|---|---|---|---|---|---|---|")
+    print("\n| photos | mesh | colour ratio | patch ratio | luminance detail | chroma detail "
+          "| block-copy colour / patch | minutes | prior s |")  # fmt: skip
+    print("|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         print(
             f"| {r['set']} | {r['mesh']} | {r['colour_ratio']:.2f} | {r['patch_ratio']:.2f} | "
-            f"{r['block_colour_ratio']:.2f} | {r['block_patch_ratio']:.2f} | "
-            f"{r['minutes']:.1f}{' (prior cached)' if r['prior_cached'] else ''} |"
+            f"{r['luminance_detail_ratio']:.2f} | {r['chroma_detail_ratio']:.2f} | "
+            f"{r['block_colour_ratio']:.2f} / {r['block_patch_ratio']:.2f} | "
+            f"{r['minutes']:.1f}{' (prior cached)' if r['prior_cached'] else ''} | "
+            f"{r['prior_s']:.0f} |"
         )
-    c = np.mean([[r["colour_ratio"], r["patch_ratio"]] for r in rows], 0)
-    print(f"mean ratios: colour {c[0]:.2f}, patch {c[1]:.2f}")
+    keys = ("colour_ratio", "patch_ratio", "luminance_detail_ratio", "chroma_detail_ratio")
+    c = np.mean([[r[k] for k in keys] for r in rows], 0)
+    print(
+        f"mean: colour {c[0]:.2f}, patch {c[1]:.2f}, luminance detail {c[2]:.2f}, "
+        f"chroma detail {c[3]:.2f}"
+    )
     sheet = Image.new("RGB", (5 * 196, len(sheet_rows) * 196), "white")
     for i, row in enumerate(sheet_rows):
         for j, im in enumerate(row):
