@@ -825,7 +825,11 @@ TINY_TRANSFER_DEFAULTS = {
     # to remove it is to saturate the albedo to white (measured: 2 spp -> ratios ~3.0,
     # 16 spp -> ~0.5 on bear_plushie -> teddy)
     "render": {"res": 128, "spp": 16, "forward_spp": 0, "views_res": 512},
-    "texture": {"res": 512, "levels": 5, "init_from_photos": True},
+    # colour on the pyramid's 64^2 level and coarser, luminance detail on every level: finer
+    # colour levels collect the guidance's noise as rainbow grain (chroma detail 5.4-5.5x
+    # the photos' on colorful_sneaker and berry_bowl -> animal; chroma_skip 2: 2.1 / 1.8,
+    # 3: 1.2 / 0.9, with the colour ratio better too; table in benchmarks/README.md)
+    "texture": {"res": 512, "levels": 5, "init_from_photos": True, "chroma_skip": 3},
     "guidance": {
         "phi": "copy",
         "patches": 8,

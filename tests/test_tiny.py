@@ -153,7 +153,22 @@ def test_load_photos_helper_shapes(tmp_path):
     assert len(ph) == 2 and ph.images[0].shape[2] == 3
 
 
-def test_tiny_transfer_resumes_exactly(tmp_path, monkeypatch, kill_at):
+@pytest.fixture
+def restore_threads():
+    """Give Dr.Jit's and torch's thread pools back their sizes after a test that caps them
+    (render.threads caps them for the whole process)."""
+    import drjit as dr
+
+    from mitexture.render import init
+
+    init()
+    before = (dr.thread_count(), torch.get_num_threads())
+    yield
+    dr.set_thread_count(before[0])
+    torch.set_num_threads(before[1])
+
+
+def test_tiny_transfer_resumes_exactly(tmp_path, monkeypatch, kill_at, restore_threads):
     """A tiny-backend run killed past the warm-up resumes to the uninterrupted result
     (eps_phi's copy and its optimiser are part of the checkpoint), to a tolerance far below
     how far the texture moved after the kill."""
@@ -170,7 +185,11 @@ def test_tiny_transfer_resumes_exactly(tmp_path, monkeypatch, kill_at):
             "--set", "tiny.size=16", "--set", "tiny.channels=[8, 16]", "--set", "tiny.steps=3",
             "--set", "tiny.photo_res=40", "--set", "texture.levels=2",
             "--set", "render.views_res=32", "--set", "render.views_spp=2",
-            "--set", "optim.checkpoint_every=24", *extra,
+            "--set", "optim.checkpoint_every=24",
+            # one render thread: the gradient's scatter-adds then sum in one order, so the
+            # uninterrupted run is a single reference to compare with (with two, their
+            # order, and so the last bits of every step, vary from run to run)
+            "--set", "render.threads=1", *extra,
         ]  # fmt: skip
         return [str(x) for x in a]
 
