@@ -39,9 +39,10 @@ def fit_argv(sample, out, *extra):
 def test_a_nan_texel_stops_fit_and_keeps_the_last_good_checkpoint(
     sample, tmp_path, capsys, monkeypatch
 ):
-    """Mitsuba drops non-finite samples, so a NaN texel never shows in the loss: it is
-    caught before the next checkpoint. Exit 2, one line, no textures or metrics.json, and
-    the checkpoint before it, finite, stays for the user."""
+    """Mitsuba drops most non-finite samples, so a NaN texel may never show in the loss:
+    then it is caught before the next checkpoint; from views where it does reach the render
+    (and the loss), the step it reaches stops the run. Either way exit 2, one line, no
+    textures or metrics.json, and the checkpoint before it, finite, stays for the user."""
     import torch
 
     from mitexture.pipeline.run_folder import load_state
@@ -62,7 +63,8 @@ def test_a_nan_texel_stops_fit_and_keeps_the_last_good_checkpoint(
     code = main(fit_argv(sample, out, "--steps", "40", "--set", "optim.checkpoint_every=25"))
     err = capsys.readouterr().err.strip()
     assert code == 2, err
-    assert len(err.splitlines()) == 1 and "diverged" in err and "non-finite" in err
+    assert len(err.splitlines()) == 1 and "diverged" in err
+    assert "non-finite" in err or "loss is nan" in err, err
     assert not (out / "metrics.json").exists() and not (out / "textures").exists()
     state = load_state(out / "checkpoints" / "state.pt")
     assert state["step"] == 25
