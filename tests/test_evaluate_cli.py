@@ -96,6 +96,12 @@ def test_evaluate_cli_end_to_end(fitted, tmp_path, capsys):
     assert app["envmap"].endswith("envmap.exr") and app["n_photos"] == 3 and app["res"] == RES
     for key in ("colour_swd", "patch_swd", "colour_ratio", "patch_ratio"):
         assert np.isfinite(app[key]) and app[key] > 0, key
+    # the detail ratios are the renders' mean |Laplacian| over the photos', as printed
+    for k in ("luminance", "chroma"):
+        ratio = app["detail"][k] / app["photo_detail"][k]
+        assert app[f"{k}_detail_ratio"] == pytest.approx(ratio) and ratio > 0
+    det = f"{app['luminance_detail_ratio']:.2f} / {app['chroma_detail_ratio']:.2f}"
+    assert det in next(line for line in printed.splitlines() if "(own)" in line)
     assert set(ev["clip"]["per_view"]) == set(VIEWS)
     assert -1.0 <= ev["clip"]["similarity"] <= 1.0
     assert ev["clip"]["similarity"] == pytest.approx(np.mean(list(ev["clip"]["per_view"].values())))

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mitexture.assets.images import load_exr, load_hdr, save_exr
+from mitexture.assets.images import REC709_LUMINANCE, load_exr, load_hdr, save_exr
 from mitexture.errors import MitextureError
 
 __all__ = ["envmap_mean_luminance", "load_envmap", "normalize_envmap", "save_envmap_exr"]
@@ -19,7 +19,7 @@ __all__ = ["envmap_mean_luminance", "load_envmap", "normalize_envmap", "save_env
 PathLike = str | os.PathLike
 
 # Rec. 709 / sRGB primaries, the colour space of every map we read.
-_LUMINANCE = np.array([0.2126, 0.7152, 0.0722])
+_LUMINANCE = np.array(REC709_LUMINANCE)
 
 
 def _validate(env: np.ndarray, path: PathLike | str) -> np.ndarray:

@@ -69,6 +69,9 @@ _EXIF_ORIENTATION = 0x0112
 # sRGB transfer curve
 # --------------------------------------------------------------------------------------------
 
+REC709_LUMINANCE = (0.2126, 0.7152, 0.0722)
+"""Rec. 709 / sRGB luminance weights of R, G and B (they sum to 1: a grey offset d adds d)."""
+
 
 def srgb_to_linear(x: np.ndarray) -> np.ndarray:
     """Decode sRGB-encoded values to linear with the exact piecewise sRGB curve.

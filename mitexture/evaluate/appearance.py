@@ -41,6 +41,7 @@ from pathlib import Path
 import numpy as np
 
 from ..assets import MeshData
+from ..assets.images import REC709_LUMINANCE
 from ..errors import MitextureError
 
 LONGEST = 128
@@ -52,7 +53,6 @@ MAX_POINTS = 20000
 """Points per set that a sliced Wasserstein distance uses (a fixed random subset beyond)."""
 DETAIL_ERODE = 3
 """Pixels of foreground a detail measurement keeps away from the background."""
-REC709 = (0.2126, 0.7152, 0.0722)
 BASELINE_ROUGHNESS = 0.6
 BASELINE_METALLIC = 0.0
 MAPS = ("albedo", "roughness", "metallic")
@@ -244,7 +244,8 @@ def detail_sums(image: np.ndarray, mask: np.ndarray, erode_px: int = DETAIL_EROD
     img = np.asarray(image, np.float64)[..., :3]
     keep = erode(mask, erode_px)
     r, g, b = img[..., 0], img[..., 1], img[..., 2]
-    lum = _laplacian(REC709[0] * r + REC709[1] * g + REC709[2] * b)
+    w = REC709_LUMINANCE
+    lum = _laplacian(w[0] * r + w[1] * g + w[2] * b)
     chroma = np.abs(_laplacian(r - g)) + np.abs(_laplacian(0.5 * (r + g) - b))
     return float(np.abs(lum)[keep].sum()), float(chroma[keep].sum()), int(keep.sum())
 

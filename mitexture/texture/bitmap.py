@@ -24,11 +24,10 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from ..assets.images import REC709_LUMINANCE
 from ..render.scene import MAPS
 from ..tensors import to_numpy
 
-REC709 = (0.2126, 0.7152, 0.0722)
-"""Luminance weights of linear RGB (a grey offset d adds d to it: the weights sum to 1)."""
 # channel slices of the packed (5, H, W) tensor
 SLICES = {"albedo": slice(0, 3), "roughness": slice(3, 4), "metallic": slice(4, 5)}
 
@@ -195,7 +194,7 @@ class BitmapTexture(PackedTexture):
             for lvl in range(cs - 1, -1, -1):
                 size = tuple(self.pyramid[lvl].shape[-2:])
                 up = F.interpolate(up[None], size, mode="bilinear", align_corners=False)[0]
-            w = torch.tensor(REC709)[:, None, None]
+            w = torch.tensor(REC709_LUMINANCE)[:, None, None]
             self.pyramid[0][:1].copy_(((full[:3] - up) * w).sum(0, keepdim=True).to(dev))
         # roughness/metallic go to the finest level that holds them (its last 2 channels)
         self.pyramid[self.material_skip][-2:].copy_(area(full[3:], self.material_skip).to(dev))
