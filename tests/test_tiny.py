@@ -285,3 +285,50 @@ def test_colour_anchor_pulls_the_renders_to_the_photos_mean_colour(tmp_path, mon
     # the mean varies from view to view: compare the last 10 steps' average
     assert np.mean(anchored[-10:]) < 0.6 * np.mean(free[-10:])
     assert np.mean(anchored[-10:]) < 0.6 * anchored[0]
+
+
+def test_the_prior_step_in_channels_last_and_fused_adamw_is_the_nchw_step():
+    """Training's layout (NHWC weights and input, fused AdamW) must only be faster: from the
+    same weights on the same batch, the loss and every (clipped) gradient match the plain
+    layout's, and the fused AdamW moves weights as the per-tensor one does."""
+    import copy
+
+    ab = tiny.make_scheduler().alphas_cumprod.float()
+    base = tiny.build_unet(16, [8, 16], seed=0).train()
+    gen = torch.Generator().manual_seed(0)
+    x0 = torch.rand(8, 3, 16, 16, generator=gen) * 2 - 1
+    noise, t = torch.randn(x0.shape, generator=gen), torch.randint(0, 1000, (8,), generator=gen)
+    nets, losses = [], []
+    for cl in (False, True):
+        net = copy.deepcopy(base)
+        if cl:
+            net.to(memory_format=torch.channels_last)
+        # lr 0: the step leaves the weights alone and its gradients in .grad
+        losses.append(tiny.prior_step(net, tiny.prior_optimizer(net, 0.0), x0, noise, t, ab, cl))
+        nets.append(net)
+    assert abs(losses[0] - losses[1]) < 1e-5 * losses[0]
+    # against the whole gradient's scale: biases in front of a per-channel GroupNorm have a
+    # gradient that is zero but for rounding (~1e-9), which layouts round differently
+    scale = max(float(p.grad.abs().max()) for p in nets[0].parameters())
+    for pa, pb in zip(nets[0].parameters(), nets[1].parameters(), strict=True):
+        torch.testing.assert_close(pa.grad / scale, pb.grad / scale, rtol=0, atol=1e-5)
+    # the fused AdamW against the per-tensor one, on the same gradients
+    a, b = copy.deepcopy(base), copy.deepcopy(base)
+    opts = [tiny.prior_optimizer(a, 1e-2, fused=False), tiny.prior_optimizer(b, 1e-2)]
+    assert opts[1].defaults.get("fused")
+    for k in range(3):
+        for pa, pb, g in zip(a.parameters(), b.parameters(), nets[0].parameters(), strict=True):
+            pa.grad = g.grad * (k + 1)
+            pb.grad = g.grad.clone() * (k + 1)
+        for o in opts:
+            o.step()
+    for pa, pb in zip(a.parameters(), b.parameters(), strict=True):
+        torch.testing.assert_close(pa, pb, rtol=1e-5, atol=1e-6)
+    moved = zip(a.parameters(), base.parameters(), strict=True)
+    assert any(not torch.equal(pa, p0) for pa, p0 in moved)
+
+
+def test_the_prior_rate_decays_by_a_cosine_to_a_tenth():
+    rates = [tiny.prior_lr(1e-3, s, 100) for s in range(101)]
+    assert rates[0] == pytest.approx(1e-3) and rates[50] == pytest.approx(0.55e-3)
+    assert rates[100] == pytest.approx(1e-4) and all(np.diff(rates) <= 0)

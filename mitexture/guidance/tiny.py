@@ -183,6 +183,39 @@ def tiny_cache_key(photos_digest: str, tiny_cfg, seed: int) -> str:
     return "tiny-" + hashlib.sha256(blob.encode()).hexdigest()[:20]
 
 
+def prior_optimizer(unet, lr: float, fused: bool = True):
+    """AdamW over the prior's weights; the fused kernel (one pass over all tensors instead of
+    ~10 ops per tensor: a 20th of a step at the default size) where the build has one."""
+    if fused:
+        try:
+            return torch.optim.AdamW(unet.parameters(), lr=lr, weight_decay=0.0, fused=True)
+        except (RuntimeError, TypeError):  # devices/builds without a fused AdamW
+            pass
+    return torch.optim.AdamW(unet.parameters(), lr=lr, weight_decay=0.0)
+
+
+def prior_step(unet, opt, x0, noise, t, alphas_cumprod, channels_last: bool = True) -> float:
+    """One denoising-score-matching step of eps_psi on clean patches ``x0`` (epsilon target,
+    gradient norm clipped to 1); the loss. ``channels_last`` hands the UNet NHWC input (the
+    layout its weights should then have: oneDNN's convolutions, forward and backward, are
+    ~16 % faster in it on the CPU at these sizes; ``benchmarks/prior_step.py``)."""
+    ab = alphas_cumprod[t].view(-1, 1, 1, 1)
+    x_t = ab.sqrt() * x0 + (1 - ab).sqrt() * noise
+    if channels_last:
+        x_t = x_t.contiguous(memory_format=torch.channels_last)
+    loss = F.mse_loss(unet(x_t, t).sample, noise)
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    torch.nn.utils.clip_grad_norm_(unet.parameters(), 1.0, foreach=True)
+    opt.step()
+    return float(loss.detach())
+
+
+def prior_lr(lr: float, step: int, steps: int) -> float:
+    """Cosine decay to 10 %: a from-scratch model needs a large rate early, a small one late."""
+    return lr * (0.1 + 0.45 * (1 + np.cos(np.pi * step / max(1, steps))))
+
+
 def train_tiny_prior(photos, tiny_cfg, *, seed: int = 0, progress: bool = True, device="cpu"):
     """Train eps_psi from scratch on foreground patches of the photos; (unet, losses)."""
     from tqdm import tqdm
@@ -191,30 +224,25 @@ def train_tiny_prior(photos, tiny_cfg, *, seed: int = 0, progress: bool = True, 
     gen = torch.Generator().manual_seed(seed)
     sampler = PatchSampler(photos, c.size, c.photo_res, min_fg=c.min_fg)
     unet = build_unet(c.size, c.channels, c.layers_per_block, seed=seed).to(device)
+    unet.to(memory_format=torch.channels_last)
     unet.train()
-    sched = make_scheduler()
-    ab_all = sched.alphas_cumprod.to(device, torch.float32)
-    opt = torch.optim.AdamW(unet.parameters(), lr=c.lr, weight_decay=0.0)
+    ab_all = make_scheduler().alphas_cumprod.to(device, torch.float32)
+    opt = prior_optimizer(unet, c.lr)
     losses = []
     bar = tqdm(range(c.steps), desc="personalize (tiny)", unit="step", disable=not progress)
     for step in bar:
-        # cosine decay to 10 %: a from-scratch model needs a large rate early, a small one late
         for g in opt.param_groups:
-            g["lr"] = c.lr * (0.1 + 0.45 * (1 + np.cos(np.pi * step / max(1, c.steps))))
+            g["lr"] = prior_lr(c.lr, step, c.steps)
         x0 = sampler.sample(c.batch, gen).to(device)
         noise = torch.randn(x0.shape, generator=gen).to(device)
         t = torch.randint(0, 1000, (x0.shape[0],), generator=gen).to(device)
-        ab = ab_all[t].view(-1, 1, 1, 1)
-        pred = unet(ab.sqrt() * x0 + (1 - ab).sqrt() * noise, t).sample
-        loss = F.mse_loss(pred, noise)
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(unet.parameters(), 1.0)
-        opt.step()
-        losses.append(float(loss.detach()))
+        losses.append(prior_step(unet, opt, x0, noise, t, ab_all))
         if step % 10 == 0:
             bar.set_postfix(loss=f"{np.mean(losses[-50:]):.4f}")
     bar.close()
+    # back to NCHW: the prior a transfer uses right after training is then the prior it
+    # loads from the cache (same layout, same kernels, same last bits on resume)
+    unet.to(memory_format=torch.contiguous_format)
     unet.eval().requires_grad_(False)
     return unet, losses
 
