@@ -60,7 +60,10 @@ class DrJitAdam:
                     v = dr.fma(self.exp_avg_sq[lvl][k], b2, (1 - b2) * g * g)
                     self.exp_avg[lvl][k], self.exp_avg_sq[lvl][k] = m, v
                     new[k] = p - step_size * m / (dr.sqrt(v) / bc2_sqrt + self.eps)
-                    fresh += [m, v, new[k]]
+                    if lvl == tex.native_level(k):
+                        tex.defer([m, v, new[k]])  # fused into the next maps()
+                    else:
+                        fresh += [m, v, new[k]]
                 tex.set_level(lvl, new)
         dr.schedule(fresh)  # evaluated with the moving average's update, in one pass
 
@@ -122,13 +125,16 @@ class DrJitEMA:
         d = min(self.decay, (1 + self.steps) / (10 + self.steps))
         w = dr.opaque(mi.Float, 1.0 - d)
         out = []
-        for shadow, level in zip(self.shadow, texture.levels, strict=True):
+        for lvl, (shadow, level) in enumerate(zip(self.shadow, texture.levels, strict=True)):
             for k, p in level.items():
                 s = shadow[k]
                 shadow[k] = dr.fma(w, dr.detach(p) - s, s)
-                out.append(shadow[k])
-        # one pass with Adam's scheduled update (and the levels it wrote)
-        dr.eval(out, texture.parameters())
+                if lvl == texture.native_level(k):
+                    texture.defer([shadow[k]])  # with the level's deferred Adam update
+                else:
+                    out.append(shadow[k])
+        # one pass with Adam's scheduled update of the other levels
+        dr.schedule(out)
 
     def copy_to(self, texture) -> None:
         for lvl, shadow in enumerate(self.shadow):

@@ -71,6 +71,7 @@ class DrJitBitmapTexture:
         self.grads: list[dict] = []
         self.zero_grad()
         self._maps: dict | None = None
+        self._pending: list = []
 
     def level_maps(self, lvl: int) -> tuple[str, ...]:
         """The maps level ``lvl`` holds."""
@@ -105,10 +106,22 @@ class DrJitBitmapTexture:
         texture work and its gradient arrays shrink by the texel ratio (roughness and
         metallic: 16x at the default material_skip 2)."""
         out = self._sum_levels(full=False)
+        # the maps and the optimiser's deferred updates of their native levels are the same
+        # size: one kernel computes the new level, its Adam moments and the map from it
+        dr.eval(out, self._pending)
+        self._pending = []
         for t in out.values():
             dr.enable_grad(t)
         self._maps = out
         return out
+
+    def defer(self, arrays) -> None:
+        """Leave ``arrays`` (unevaluated updates of native-level values, such as Adam's new
+        level and moments) to be evaluated with the next :meth:`maps`, in the kernel that
+        reads the level to make the map, instead of a pass of their own that writes the
+        level for that kernel to read again (a 2048^2 albedo: ~8 ms of a 100 ms step).
+        Anything that reads them sooner evaluates them then, as Dr.Jit always does."""
+        self._pending.extend(arrays)
 
     def _sum_levels(self, full: bool = True) -> dict:
         """The maps' values: levels summed coarse to fine, upsampling by 2 at each level,
@@ -145,6 +158,10 @@ class DrJitBitmapTexture:
             for lvl in range(first, self.n_levels):
                 if lvl > first:
                     g = resize_adjoint(g, (self.sizes[lvl],) * 2, (self.sizes[lvl - 1],) * 2, c)
+                    # the next level's adjoint gathers from this one: evaluated, or Dr.Jit
+                    # inlines its whole expression into every gather (199 ops instead of 54
+                    # a texel, 7 ms of a 2048^2 pyramid's backward; benchmarks/README.md)
+                    dr.eval(g)
                 self.grads[lvl][k] = self.grads[lvl][k] + g
         self._maps = None
         dr.eval(self.grads)
