@@ -212,3 +212,19 @@ def perturbed(unet, scale=0.05, seed=1):
         for p in u.parameters():
             p.add_(scale * p.abs().mean() * torch.randn(p.shape, generator=g))
     return u
+
+
+@pytest.fixture
+def restore_threads():
+    """Give Dr.Jit's and torch's thread pools back their sizes after a test that caps them
+    (render.threads caps them for the whole process)."""
+    import drjit as dr
+    import torch
+
+    from mitexture.render import init
+
+    init()
+    before = (dr.thread_count(), torch.get_num_threads())
+    yield
+    dr.set_thread_count(before[0])
+    torch.set_num_threads(before[1])

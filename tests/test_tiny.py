@@ -153,21 +153,6 @@ def test_load_photos_helper_shapes(tmp_path):
     assert len(ph) == 2 and ph.images[0].shape[2] == 3
 
 
-@pytest.fixture
-def restore_threads():
-    """Give Dr.Jit's and torch's thread pools back their sizes after a test that caps them
-    (render.threads caps them for the whole process)."""
-    import drjit as dr
-
-    from mitexture.render import init
-
-    init()
-    before = (dr.thread_count(), torch.get_num_threads())
-    yield
-    dr.set_thread_count(before[0])
-    torch.set_num_threads(before[1])
-
-
 def test_tiny_transfer_resumes_exactly(tmp_path, monkeypatch, kill_at, restore_threads):
     """A tiny-backend run killed past the warm-up resumes to the uninterrupted result
     (eps_phi's copy and its optimiser are part of the checkpoint), to a tolerance far below

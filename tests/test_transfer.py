@@ -130,13 +130,15 @@ def test_the_texture_moves_and_only_it_and_rho_train(inputs, tiny_sd_dirs, cache
     assert np.abs(albedo - 0.5).max() > 1e-3  # the texture moved from its grey start
 
 
-def test_resume_continues_exactly(inputs, tiny_sd_dirs, cache, tmp_path, kill_at):
+def test_resume_continues_exactly(inputs, tiny_sd_dirs, cache, tmp_path, kill_at, restore_threads):
     """Killed past the warm-up, resumed: the texture and rho land where the uninterrupted
     run's do, to a tolerance far below how far they moved after the kill."""
     from conftest import assert_resumed_like_whole, state_maps
 
     full = tmp_path / "full"
-    sets = ["optim.steps=30", "optim.checkpoint_every=22"]
+    # one render thread: the gradient's scatter-adds then sum in one order, so the whole run
+    # is a single reference (with two, the order and so every step's last bits vary)
+    sets = ["optim.steps=30", "optim.checkpoint_every=22", "render.threads=1"]
     assert main(transfer_args(inputs, tiny_sd_dirs, full, sets=sets)) == 0
 
     cut = tmp_path / "cut"

@@ -160,10 +160,11 @@ def personalize(
             )
         unet, losses = train_dreambooth(models, photos, cfg, prompt, seed=seed, progress=progress)
         _save(unet, path, {"prompt": prompt, "steps": cfg.steps, "losses": losses, "key": key})
-    from .models import quiet_libraries
-
-    with quiet_libraries():
-        unet.to(models.device, models.dtype)
+        # the run goes on with the UNet as cached, not as trained: the two differ in their
+        # last bits (diffusers 0.43 rebuilds the model on loading), and a run that trained
+        # must be the run its --resume, which loads, continues (tests/test_transfer.py)
+        del unet
+        unet = load_personalized(models, path)
     return PersonalizeResult(
         unet, key, path, cached=False, prompt=prompt, losses=losses,
         seconds=time.perf_counter() - t0,
@@ -188,6 +189,7 @@ def personalize_tiny(
             )
         unet, losses = tiny.train_tiny_prior(photos, tiny_cfg, seed=seed, progress=progress)
         _save(unet, path, {"steps": tiny_cfg.steps, "losses": losses, "key": key})
+        unet = _load_cached(path, lambda: tiny.load_tiny(path))  # as cached (see above)
     return PersonalizeResult(
         unet, key, path, cached=False, prompt="", losses=losses, seconds=time.perf_counter() - t0
     )
