@@ -358,6 +358,10 @@ class TinyConfig:
     show the object at about this size too."""
     min_fg: float = 0.95
     """Fraction of a training patch that must be foreground."""
+    precision: Literal["auto", "float32", "bfloat16"] = "auto"
+    """Arithmetic of the prior's training: bfloat16 autocast (float32 weights, ~0.8x the
+    step) or float32; auto = bfloat16 where the CPU has native bfloat16 (AVX512-BF16, AMX)
+    and the prior trains on the CPU, else float32 (emulated bfloat16 is slower)."""
 
     def validate(self) -> None:
         _positive(self, "size", "layers_per_block", "steps", "batch", "lr", "photo_res")

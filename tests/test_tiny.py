@@ -7,6 +7,7 @@ import json
 import numpy as np
 import pytest
 import torch
+import torch.nn.functional as F
 from conftest import write_photos
 
 from mitexture.assets.photos import Photos, load_photos
@@ -317,3 +318,35 @@ def test_the_prior_rate_decays_by_a_cosine_to_a_tenth():
     rates = [tiny.prior_lr(1e-3, s, 100) for s in range(101)]
     assert rates[0] == pytest.approx(1e-3) and rates[50] == pytest.approx(0.55e-3)
     assert rates[100] == pytest.approx(1e-4) and all(np.diff(rates) <= 0)
+
+
+def test_the_bfloat16_prior_step_follows_the_float32_gradient():
+    """tiny.precision bfloat16: the forward under autocast, everything else float32; the
+    loss and the gradient direction are the float32 step's up to bfloat16's 8-bit mantissa."""
+    import copy
+
+    ab = tiny.make_scheduler().alphas_cumprod.float()
+    base = tiny.build_unet(16, [8, 16], seed=0).train()
+    gen = torch.Generator().manual_seed(0)
+    x0 = torch.rand(8, 3, 16, 16, generator=gen) * 2 - 1
+    noise, t = torch.randn(x0.shape, generator=gen), torch.randint(0, 1000, (8,), generator=gen)
+    nets, losses = [], []
+    for bf16 in (False, True):
+        net = copy.deepcopy(base)
+        opt = tiny.prior_optimizer(net, 0.0)
+        losses.append(tiny.prior_step(net, opt, x0, noise, t, ab, False, bf16))
+        nets.append(net)
+    assert abs(losses[0] - losses[1]) < 0.02 * losses[0]
+    ga = torch.cat([p.grad.flatten() for p in nets[0].parameters()])
+    gb = torch.cat([p.grad.flatten() for p in nets[1].parameters()])
+    assert float(F.cosine_similarity(ga, gb, dim=0)) > 0.99
+    assert all(p.dtype == torch.float32 for p in nets[1].parameters())
+
+
+def test_auto_precision_is_bfloat16_only_where_it_is_native(monkeypatch):
+    for native, want in ((True, "bfloat16"), (False, "float32")):
+        monkeypatch.setattr(tiny, "bfloat16_native", lambda device="cpu", n=native: n)
+        assert tiny.prior_precision(TinyConfig(), "cpu") == want
+        assert tiny.prior_precision(TinyConfig(precision="float32"), "cpu") == "float32"
+        assert tiny.prior_precision(TinyConfig(precision="bfloat16"), "cpu") == "bfloat16"
+    assert not tiny.bfloat16_native("cuda")  # the CPU check says nothing of a GPU

@@ -194,16 +194,40 @@ def prior_optimizer(unet, lr: float, fused: bool = True):
     return torch.optim.AdamW(unet.parameters(), lr=lr, weight_decay=0.0)
 
 
-def prior_step(unet, opt, x0, noise, t, alphas_cumprod, channels_last: bool = True) -> float:
+def bfloat16_native(device="cpu") -> bool:
+    """Whether bfloat16 convolutions run natively here (CPUs with AVX512-BF16 or AMX)."""
+    if torch.device(device).type != "cpu":
+        return False
+    try:
+        return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+    except (AttributeError, RuntimeError):
+        return False
+
+
+def prior_precision(tiny_cfg, device="cpu") -> str:
+    """``tiny.precision`` resolved: ``auto`` is bfloat16 where it is native, else float32."""
+    p = tiny_cfg.precision
+    if p == "auto":
+        return "bfloat16" if bfloat16_native(device) else "float32"
+    return p
+
+
+def prior_step(
+    unet, opt, x0, noise, t, alphas_cumprod, channels_last: bool = True, bf16: bool = False
+) -> float:
     """One denoising-score-matching step of eps_psi on clean patches ``x0`` (epsilon target,
     gradient norm clipped to 1); the loss. ``channels_last`` hands the UNet NHWC input (the
-    layout its weights should then have: oneDNN's convolutions, forward and backward, are
-    ~16 % faster in it on the CPU at these sizes; ``benchmarks/prior_step.py``)."""
+    layout its weights should then have: oneDNN's float32 convolutions, forward and backward,
+    are ~10 % faster in it on the CPU at these sizes); ``bf16``: the UNet's forward under
+    bfloat16 autocast (weights, gradients, loss and AdamW stay float32; ~0.8x the step, in
+    NCHW, where bfloat16 is native). ``benchmarks/prior_step.py``."""
     ab = alphas_cumprod[t].view(-1, 1, 1, 1)
     x_t = ab.sqrt() * x0 + (1 - ab).sqrt() * noise
     if channels_last:
         x_t = x_t.contiguous(memory_format=torch.channels_last)
-    loss = F.mse_loss(unet(x_t, t).sample, noise)
+    with torch.autocast(x_t.device.type, dtype=torch.bfloat16, enabled=bf16):
+        pred = unet(x_t, t).sample
+    loss = F.mse_loss(pred.float(), noise)
     opt.zero_grad(set_to_none=True)
     loss.backward()
     torch.nn.utils.clip_grad_norm_(unet.parameters(), 1.0, foreach=True)
@@ -224,7 +248,10 @@ def train_tiny_prior(photos, tiny_cfg, *, seed: int = 0, progress: bool = True, 
     gen = torch.Generator().manual_seed(seed)
     sampler = PatchSampler(photos, c.size, c.photo_res, min_fg=c.min_fg)
     unet = build_unet(c.size, c.channels, c.layers_per_block, seed=seed).to(device)
-    unet.to(memory_format=torch.channels_last)
+    bf16 = prior_precision(c, device) == "bfloat16"
+    channels_last = not bf16  # bfloat16's fast kernels here are NCHW ones (measured)
+    if channels_last:
+        unet.to(memory_format=torch.channels_last)
     unet.train()
     ab_all = make_scheduler().alphas_cumprod.to(device, torch.float32)
     opt = prior_optimizer(unet, c.lr)
@@ -236,7 +263,7 @@ def train_tiny_prior(photos, tiny_cfg, *, seed: int = 0, progress: bool = True, 
         x0 = sampler.sample(c.batch, gen).to(device)
         noise = torch.randn(x0.shape, generator=gen).to(device)
         t = torch.randint(0, 1000, (x0.shape[0],), generator=gen).to(device)
-        losses.append(prior_step(unet, opt, x0, noise, t, ab_all))
+        losses.append(prior_step(unet, opt, x0, noise, t, ab_all, channels_last, bf16))
         if step % 10 == 0:
             bar.set_postfix(loss=f"{np.mean(losses[-50:]):.4f}")
     bar.close()
