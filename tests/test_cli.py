@@ -232,7 +232,7 @@ def test_fit_end_to_end_then_refuse_overwrite_resume_export_relight(sample, tmp_
 
 
 @pytest.mark.parametrize("kind", ["bitmap", "hashgrid"])
-def test_resume_continues_a_killed_run(sample, tmp_path, capsys, kind, kill_at):
+def test_resume_continues_a_killed_run(sample, tmp_path, capsys, kind, kill_at, restore_threads):
     """A run killed after a checkpoint past the warm-up resumes, finishes with the full step
     count and lands where an uninterrupted run lands, to a tolerance far below how far the
     maps moved after the kill."""
@@ -241,7 +241,11 @@ def test_resume_continues_a_killed_run(sample, tmp_path, capsys, kind, kill_at):
     from mitexture.export.textures import read_textures
     from mitexture.pipeline.run_folder import load_state
 
+    # one render thread: with two, the order of the gradient's scatter-adds varies from run
+    # to run, and so the last bits of a step: 1 in 5 whole runs then ended 2 % of the maps'
+    # movement away from the resumed one (the same 0.0050 every time: two orders, measured)
     every = ["--set", "optim.checkpoint_every=25", "--steps", "45", "--texture", kind]
+    every += ["--set", "render.threads=1"]
     whole = tmp_path / "whole"
     code, err = run_cli(fit_args(sample, whole, *every), capsys)
     assert code == 0, err
