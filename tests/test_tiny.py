@@ -273,17 +273,23 @@ def test_colour_anchor_pulls_the_renders_to_the_photos_mean_colour(tmp_path, mon
     assert np.mean(anchored[-10:]) < 0.6 * anchored[0]
 
 
+def _small_prior_and_batch():
+    """The noise schedule, a small untrained prior and one (patches, noise, timesteps) batch."""
+    ab = tiny.make_scheduler().alphas_cumprod.float()
+    base = tiny.build_unet(16, [8, 16], seed=0).train()
+    gen = torch.Generator().manual_seed(0)
+    x0 = torch.rand(8, 3, 16, 16, generator=gen) * 2 - 1
+    noise, t = torch.randn(x0.shape, generator=gen), torch.randint(0, 1000, (8,), generator=gen)
+    return ab, base, (x0, noise, t)
+
+
 def test_the_prior_step_in_channels_last_and_fused_adamw_is_the_nchw_step():
     """Training's layout (NHWC weights and input, fused AdamW) must only be faster: from the
     same weights on the same batch, the loss and every (clipped) gradient match the plain
     layout's, and the fused AdamW moves weights as the per-tensor one does."""
     import copy
 
-    ab = tiny.make_scheduler().alphas_cumprod.float()
-    base = tiny.build_unet(16, [8, 16], seed=0).train()
-    gen = torch.Generator().manual_seed(0)
-    x0 = torch.rand(8, 3, 16, 16, generator=gen) * 2 - 1
-    noise, t = torch.randn(x0.shape, generator=gen), torch.randint(0, 1000, (8,), generator=gen)
+    ab, base, (x0, noise, t) = _small_prior_and_batch()
     nets, losses = [], []
     for cl in (False, True):
         net = copy.deepcopy(base)
@@ -325,11 +331,7 @@ def test_the_bfloat16_prior_step_follows_the_float32_gradient():
     loss and the gradient direction are the float32 step's up to bfloat16's 8-bit mantissa."""
     import copy
 
-    ab = tiny.make_scheduler().alphas_cumprod.float()
-    base = tiny.build_unet(16, [8, 16], seed=0).train()
-    gen = torch.Generator().manual_seed(0)
-    x0 = torch.rand(8, 3, 16, 16, generator=gen) * 2 - 1
-    noise, t = torch.randn(x0.shape, generator=gen), torch.randint(0, 1000, (8,), generator=gen)
+    ab, base, (x0, noise, t) = _small_prior_and_batch()
     nets, losses = [], []
     for bf16 in (False, True):
         net = copy.deepcopy(base)

@@ -161,8 +161,8 @@ def personalize(
         unet, losses = train_dreambooth(models, photos, cfg, prompt, seed=seed, progress=progress)
         _save(unet, path, {"prompt": prompt, "steps": cfg.steps, "losses": losses, "key": key})
         # the run goes on with the UNet as cached, not as trained: the two differ in their
-        # last bits (diffusers 0.43 rebuilds the model on loading), and a run that trained
-        # must be the run its --resume, which loads, continues (tests/test_transfer.py)
+        # last bits (measured with diffusers 0.43), and a run that trained must be the run
+        # its --resume, which loads, continues (tests/test_transfer.py)
         del unet
         unet = load_personalized(models, path)
     return PersonalizeResult(

@@ -267,8 +267,8 @@ def train_tiny_prior(photos, tiny_cfg, *, seed: int = 0, progress: bool = True, 
         if step % 10 == 0:
             bar.set_postfix(loss=f"{np.mean(losses[-50:]):.4f}")
     bar.close()
-    # back to NCHW: the prior a transfer uses right after training is then the prior it
-    # loads from the cache (same layout, same kernels, same last bits on resume)
+    # back to NCHW, the layout the cache holds and load_tiny gives (the training layout is
+    # a speed choice of this loop, not a property of the prior)
     unet.to(memory_format=torch.contiguous_format)
     unet.eval().requires_grad_(False)
     return unet, losses
