@@ -191,6 +191,9 @@ def time_interleaved(runners: dict, warmup: int, steps: int, dr) -> dict[str, fl
             dr.sync_thread()
             t0 = time.perf_counter()
             runner.step(i)
+            # a step's scheduled (not yet evaluated) work is its own: run it before the timer
+            # stops, not in the next runner's step
+            dr.eval()
             dr.sync_thread()
             if i >= warmup:
                 times[name].append(1000 * (time.perf_counter() - t0))

@@ -347,3 +347,21 @@ def test_fit_step_gradient_matches_finite_difference(sphere, spp_grad, tol):
     print(f"level {lvl}: autodiff {ad:.5f} finite difference {fd:.5f} rel. error {rel:.4f}")
     assert abs(fd) > 1e-3
     assert rel < tol
+
+
+@pytest.mark.parametrize("h, w, c", [(1, 4, 3), (3, 8, 1), (8, 4, 2), (5, 12, 4), (16, 16, 3)])
+def test_packet_upsampling_equals_the_per_element_one(h, w, c):
+    """The doubling's packet path (widths divisible by 4) gives bit for bit what the
+    one-lane-per-element path gives, edges included, and both equal torch's bilinear."""
+    rng = np.random.default_rng(h * 100 + w * 10 + c)
+    a = rng.normal(size=(h, w, c)).astype(np.float32)
+    x = mi.Float(a.ravel())
+    packets = np.array(drjit_ops._upsample2_packets(x, h, w, c))
+    elements = np.array(drjit_ops._upsample2_elements(x, h, w, c))
+    assert np.array_equal(packets, elements)
+    ref = torch.nn.functional.interpolate(
+        torch.from_numpy(a).permute(2, 0, 1)[None], size=(2 * h, 2 * w), mode="bilinear"
+    )
+    np.testing.assert_allclose(
+        packets.reshape(2 * h, 2 * w, c), ref[0].permute(1, 2, 0).numpy(), atol=1e-6
+    )

@@ -111,7 +111,7 @@ class DrJitFitObjective(FitViews):
 
     def compute(self, step: int, timings) -> dict:
         oc = self.cfg.optim
-        total = 0.0
+        losses = []
         for b in range(oc.batch):
             i, seed = self.view_at(step, b)
             with timings.phase("texture"):
@@ -119,9 +119,14 @@ class DrJitFitObjective(FitViews):
                 dr.eval(maps)
             with timings.phase("render"):
                 loss = self.view_loss(maps, i, seed)
-                value = float(loss[0])
+                dr.schedule(loss)  # evaluated with the adjoint's first kernel
             with timings.phase("backward"):
                 dr.backward(loss / oc.batch)
                 self.texture.backward()
-            total += value / oc.batch
+            losses.append(loss)
+        # Read only now, when every kernel of the step is launched: reading a loss waits for
+        # its kernels, and read before dr.backward it kept Python from tracing the adjoint
+        # pass while the primal ran (15-20 ms of a 130 ms step at 256 px, benchmarks/README.md)
+        with timings.phase("backward"):
+            total = sum(float(loss[0]) for loss in losses) / oc.batch
         return {"step": step, "loss": total}

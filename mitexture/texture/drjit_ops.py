@@ -41,9 +41,66 @@ def _bilinear(x, w: int, c: int, ch, rows, cols):
 
 
 def _upsample2_primal(x, h: int, w: int, c: int):
+    if w % 4 == 0 and c <= 4:
+        return _upsample2_packets(x, h, w, c)
+    return _upsample2_elements(x, h, w, c)
+
+
+def _upsample2_elements(x, h: int, w: int, c: int):
+    """The 2x upsampling with one lane per output element (any ``w`` and ``c``)."""
     idx = dr.arange(mi.UInt32, 4 * h * w * c)
     t = idx // c
     return _bilinear(x, w, c, idx % c, _taps(t // (2 * w), h), _taps(t % (2 * w), w))
+
+
+def _upsample2_packets(x, h: int, w: int, c: int):
+    """:func:`_upsample2_primal` with packet loads and stores (``w % 4 == 0``, ``c <= 4``).
+
+    One lane per fine row and block of 4 coarse texels reads the two source rows' texels
+    4m-1 .. 4m+4 as c+2 aligned packets of 4 floats each and writes its 8 fine texels with
+    one scatter, where :func:`_upsample2_elements` does 4 scalar gathers per output element
+    (most of its time: 23 ms against 5.4 ms for a 1024^2 x 3 source on 2 cores, measured).
+    The same taps, weights and order of operations: the result is bit for bit the same."""
+    nb = w // 4
+    row = w * c  # floats per source row: a whole number of packets
+    packets = h * row // 4
+    lane = dr.arange(mi.UInt32, 2 * h * nb)
+    fine_row = lane // nb
+    m = lane - fine_row * nb
+    y0, y1, fy = _taps(fine_row, h)
+    first, last = m == 0, m == nb - 1
+
+    def source_row(y):
+        # floats 4cm-4 .. 4cm+4c+3 of source row y; reads past either end of the row are
+        # replaced below by the edge texel (clamped edges, as _taps clamps)
+        base = mi.Int32(y * (row // 4) + m * c)
+        vals = []
+        for k in range(-1, c + 1):
+            pk = mi.UInt32(dr.clip(base + k, 0, packets - 1))
+            vals.extend(dr.gather(mi.Array4f, x, pk))
+        return vals
+
+    rows = source_row(y0), source_row(y1)
+    outs = []
+    for fine in range(8):  # fine texel 8m + fine reads block texels t0, t1 (-1 .. 4)
+        j = fine >> 1
+        t0, t1, fx = (j, j + 1, 0.25) if fine & 1 else (j - 1, j, 0.75)
+        for ch in range(c):
+            interp = []
+            for vals in rows:
+                a, b = vals[4 + t0 * c + ch], vals[4 + t1 * c + ch]
+                if t0 == -1:
+                    a = dr.select(first, b, a)
+                if t1 == 4:
+                    b = dr.select(last, a, b)
+                interp.append(dr.fma(fx, b - a, a))
+            top, bottom = interp
+            outs.append(dr.fma(fy, bottom - top, top))
+    out = dr.empty(mi.Float, 4 * h * w * c)
+    # one scatter of the lane's 8c floats: scatters into a target with pending writes each
+    # flush them, so one per packet would make one kernel per packet (measured)
+    dr.scatter(out, mi.ArrayXf(outs), lane)
+    return out
 
 
 # the transpose of one axis of the 2x upsampling: coarse k receives 1/4, 3/4, 3/4, 1/4 of fine
