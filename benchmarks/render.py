@@ -11,10 +11,13 @@
     mi.render(scene, params, spp, seed) -> dr.mean(dr.abs(img - ref)) -> dr.backward ->
     opt.step() -> params.update(opt).
 
-All run in the same process, stepped round-robin (the machine may be shared), warm-up steps
-excluded, dr.sync_thread() before each timer read (Dr.Jit launches kernels asynchronously);
-the median step time is reported. Prints ms/step per configuration, the ratios to bare, and
-the peak RSS.
+Each runs in a process of its own (as a fit does; see ``serve`` for what one process shared
+between them distorted), the processes stepped in turn, one step each per round (the machine
+may be shared), warm-up steps excluded, the step's scheduled work evaluated and
+dr.sync_thread() before each timer read (Dr.Jit launches kernels asynchronously); the median
+step time is reported, and each ratio to bare as the median over rounds of the two steps'
+ratio in that round. Prints ms/step per configuration, the ratios, and the largest peak RSS
+of a configuration.
 
     .venv/bin/python benchmarks/render.py            # 256/512 px x 4/16 spp x 1024/2048 tex
     .venv/bin/python benchmarks/render.py --quick    # 256 px, 4 spp, 1024 tex, fewer steps
@@ -129,12 +132,17 @@ class Bare:
                 "wrap_mode": "clamp",
             }
 
+        # two-sided, as fit's scene is (scans and open meshes show back faces): the same
+        # BSDF code in both loops' kernels
         bsdf = mi.load_dict(
             {
-                "type": "principled",
-                "base_color": bitmap(3),
-                "roughness": bitmap(1),
-                "metallic": bitmap(1),
+                "type": "twosided",
+                "bsdf": {
+                    "type": "principled",
+                    "base_color": bitmap(3),
+                    "roughness": bitmap(1),
+                    "metallic": bitmap(1),
+                },
             }
         )
         self.scene = mi.load_dict(
@@ -181,23 +189,119 @@ class Bare:
         self.params.update(self.opt)
 
 
-def time_interleaved(runners: dict, warmup: int, steps: int, dr) -> dict[str, float]:
-    """Median ms per step of each runner, stepping them round-robin (one step each per round)
-    so that load from other processes hits every variant alike; each step ends with
-    dr.sync_thread() so no kernel is still running when the timer is read."""
-    times = {k: [] for k in runners}
-    for i in range(warmup + steps):
-        for name, runner in runners.items():
+def build_runner(name: str, res: int, spp: int, tex: int, threads: int):
+    """One configuration of the table, in the calling process: its renderer and reference
+    view (spot under the shared envmap, 16 spp of constant maps) and its runner."""
+    from mitexture.render import init
+    from mitexture.render.bridge import Renderer
+    from mitexture.render.camera import framing_distance, orbit_camera
+
+    mi = init("llvm_ad_rgb", threads)
+    mesh = load_spot()
+    env = np.array(mi.Bitmap(str(HDRI)), np.float32)[..., :3]
+    renderer = Renderer(mesh, env, texture_res=tex)
+    dr = renderer.dr
+    cam = orbit_camera(30.0, 15.0, framing_distance(1.0, 40.0), width=res)
+    ref_maps = {
+        "albedo": np.full((tex, tex, 3), 0.7, np.float32),
+        "roughness": np.full((tex, tex, 1), 0.3, np.float32),
+        "metallic": np.full((tex, tex, 1), 0.1, np.float32),
+    }
+    ref = renderer.render(ref_maps, cam, spp=16, seed=12345).detach()
+    if name == "bare":
+        return Bare(mi, dr, mesh, HDRI, cam, ref, tex, spp), dr
+    levels = 1 if name == "core L1" else 5
+    backend = "torch" if name.startswith("torch") else "drjit"
+    return Fit(renderer, cam, ref, tex, levels, spp, backend, core=name.startswith("core")), dr
+
+
+# bare runs in two processes, its step the mean of theirs: two processes of one configuration
+# differ by 3-7 % in step time (measured), the luck of where a process's memory lands
+BARE = ("bare", "bare#2")
+
+
+def serve(conn, name: str, res: int, spp: int, tex: int, threads: int) -> None:
+    """A configuration's own process (``name``: a configuration, ``#n`` a copy of it):
+    build it, then time one step per request.
+
+    Each configuration runs in a process of its own, as a fit does: in one process, Dr.Jit's
+    symbolic calls trace every BSDF instance of every scene into each render kernel (the
+    adjoint grew from 9479 to 12052 ops), and a render evaluates the other scenes' pending
+    texture updates: bare's copy of its new albedo into the texture's padded storage (5-56
+    ms at 2048^2) ran in whichever configuration stepped next. The processes take turns,
+    the others blocked on their pipe, so load from elsewhere still hits all of them alike."""
+    runner, dr = build_runner(name.split("#")[0], res, spp, tex, threads)
+    conn.send("ready")
+    i = 0
+    while True:
+        cmd = conn.recv()
+        if cmd == "step":
             dr.sync_thread()
             t0 = time.perf_counter()
             runner.step(i)
-            # a step's scheduled (not yet evaluated) work is its own: run it before the timer
-            # stops, not in the next runner's step
-            dr.eval()
+            dr.eval()  # whatever the step scheduled is its own work
             dr.sync_thread()
-            if i >= warmup:
-                times[name].append(1000 * (time.perf_counter() - t0))
-    return {k: float(np.median(v)) for k, v in times.items()}
+            conn.send(1000 * (time.perf_counter() - t0))
+            i += 1
+        elif cmd == "phases":
+            conn.send(runner.phases() if hasattr(runner, "phases") else {})
+        elif cmd == "rss":
+            conn.send(peak_rss_mb())
+        else:
+            conn.close()
+            return
+
+
+def time_interleaved(names, size, warmup: int, steps: int, threads: int, profile: bool):
+    """Median ms per step of each configuration (each in its own process), stepping them in
+    turn, one step each per round; returns (ms by name, phases by name, largest peak RSS)."""
+    import multiprocessing as mp
+
+    ctx = mp.get_context("spawn")
+    procs, conns = {}, {}
+    for name in names:
+        parent, child = ctx.Pipe()
+        procs[name] = ctx.Process(target=serve, args=(child, name, *size, threads), daemon=True)
+        procs[name].start()
+        conns[name] = parent
+    try:
+        for name in names:
+            if conns[name].recv() != "ready":
+                raise RuntimeError(f"{name} did not start")
+        times = {k: [] for k in names}
+        for i in range(warmup + steps):
+            # every other round in reverse order: a drift of the machine's speed within a
+            # round then favours no configuration
+            for name in names if i % 2 == 0 else names[::-1]:
+                conns[name].send("step")
+                ms = conns[name].recv()
+                if i >= warmup:
+                    times[name].append(ms)
+        phases = {}
+        if profile:
+            for name in names:
+                conns[name].send("phases")
+                phases[name] = conns[name].recv()
+        rss = 0.0
+        for name in names:
+            conns[name].send("rss")
+            rss = max(rss, conns[name].recv())
+        for name in names:
+            conns[name].send("quit")
+    finally:
+        for name in names:
+            procs[name].join(timeout=30)
+            if procs[name].is_alive():
+                procs[name].kill()
+    return times, phases, rss
+
+
+def ratio(times: dict, name: str) -> float:
+    """Median over rounds of ``name``'s step time over bare's in the same round (the mean of
+    bare's processes): the machine's speed drifts by tens of percent within minutes, a round
+    by little."""
+    bare = np.mean([times[k] for k in times if k.split("#")[0] == "bare"], axis=0)
+    return float(np.median(np.asarray(times[name]) / bare))
 
 
 def main(argv=None) -> int:
@@ -215,12 +319,7 @@ def main(argv=None) -> int:
         print("skipped: shared data missing: " + ", ".join(map(str, missing)))
         return 0
 
-    import torch
-
-    from mitexture.render.bridge import Renderer
-    from mitexture.render.camera import framing_distance, orbit_camera
-
-    steps = args.steps or (3 if args.quick else 5)
+    steps = args.steps or (3 if args.quick else 9)
     if args.only:
         grid = [tuple(int(v) for v in args.only.split(","))]
     elif args.quick:
@@ -228,17 +327,10 @@ def main(argv=None) -> int:
     else:
         grid = list(itertools.product((256, 512), (4, 16), (1024, 2048)))
 
-    from mitexture.render import init
-
-    mi = init("llvm_ad_rgb", args.threads)
-    mesh = load_spot()
-    env = np.array(mi.Bitmap(str(HDRI)), np.float32)[..., :3]
-    renderer = Renderer(mesh, env, texture_res=grid[0][2])
-    dr = renderer.dr
     rows = []
     print(
-        f"spot ({len(mesh.faces)} faces), {HDRI.name}, prb max_depth 2; "
-        f"{args.warmup} warm-up + {steps} timed steps; torch threads {torch.get_num_threads()}"
+        f"spot, {HDRI.name}, prb max_depth 2; {args.warmup} warm-up + {steps} timed steps; "
+        "each configuration in its own process, stepped in turn"
     )
     header = (
         f"{'px':>4} {'spp':>4} {'tex':>5} | {'core L1':>8} {'core L5':>8} {'fit L5':>8} "
@@ -248,41 +340,31 @@ def main(argv=None) -> int:
     print(header)
     print("-" * len(header))
     names = ("core L1", "core L5", "fit L5", "torch L5")
+    peak = 0.0
     for res, spp, tex in grid:
-        cam = orbit_camera(30.0, 15.0, framing_distance(1.0, 40.0), width=res)
-        ref_maps = {
-            "albedo": np.full((tex, tex, 3), 0.7, np.float32),
-            "roughness": np.full((tex, tex, 1), 0.3, np.float32),
-            "metallic": np.full((tex, tex, 1), 0.1, np.float32),
-        }
-        ref = renderer.render(ref_maps, cam, spp=16, seed=12345).detach()
-        runners = {
-            "core L1": Fit(renderer, cam, ref, tex, 1, spp, core=True),
-            "core L5": Fit(renderer, cam, ref, tex, 5, spp, core=True),
-            "fit L5": Fit(renderer, cam, ref, tex, 5, spp),
-            "torch L5": Fit(renderer, cam, ref, tex, 5, spp, backend="torch"),
-            "bare": Bare(mi, dr, mesh, HDRI, cam, ref, tex, spp),
-        }
-        ms = time_interleaved(runners, args.warmup, steps, dr)
-        if args.profile:
-            for name in names:
-                ph = runners[name].phases()
-                print(f"   {name} (ms/step): " + ", ".join(f"{k} {v:.1f}" for k, v in ph.items()))
-        del runners
-        b = ms["bare"]
-        rows.append((res, spp, tex, *(ms[n] / b for n in names)))
+        times, phases, rss = time_interleaved(
+            (*names, *BARE), (res, spp, tex), args.warmup, steps, args.threads, args.profile
+        )
+        peak = max(peak, rss)
+        for name in names if args.profile else ():
+            ph = phases[name]
+            print(f"   {name} (ms/step): " + ", ".join(f"{k} {v:.1f}" for k, v in ph.items()))
+        ms = {k: float(np.median(v)) for k, v in times.items()}
+        ms["bare"] = float(np.median(np.mean([times[k] for k in BARE], axis=0)))
+        r = {n: ratio(times, n) for n in names}
+        rows.append((res, spp, tex, *(r[n] for n in names)))
         print(
             f"{res:>4} {spp:>4} {tex:>5} | "
             + " ".join(f"{ms[n]:>8.1f}" for n in names)
-            + f" {b:>8.1f} | {ms['core L1'] / b:>7.2f} {ms['core L5'] / b:>7.2f} "
-            f"{ms['fit L5'] / b:>8.2f} {ms['torch L5'] / b:>10.2f} | {peak_rss_mb():>6.0f}MB",
+            + f" {ms['bare']:>8.1f} | {r['core L1']:>7.2f} {r['core L5']:>7.2f} "
+            f"{r['fit L5']:>8.2f} {r['torch L5']:>10.2f} | {rss:>6.0f}MB",
             flush=True,
         )
     worst_core = max(max(r[3], r[4]) for r in rows)
     worst_fit = max(r[5] for r in rows)
     print(
         f"worst ratio to bare: core {worst_core:.2f} (bar <= 1.10), fit defaults {worst_fit:.2f}; "
-        f"peak RSS {peak_rss_mb():.0f} MB"
+        f"largest peak RSS of a configuration {peak:.0f} MB"
     )
     return 0
 

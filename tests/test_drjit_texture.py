@@ -93,7 +93,13 @@ def test_maps_and_gradients_equal_the_torch_pyramid(res, levels, material_skip, 
 
 @pytest.mark.parametrize(
     "src, dst, c",
-    [((4, 4), (8, 8), 3), ((1, 1), (2, 2), 1), ((3, 5), (6, 10), 2), ((2, 3), (5, 7), 1)],
+    [
+        ((4, 4), (8, 8), 3),
+        ((3, 8), (6, 16), 1),
+        ((1, 1), (2, 2), 1),
+        ((3, 5), (6, 10), 2),
+        ((2, 3), (5, 7), 1),
+    ],
 )
 def test_resize_adjoint_is_the_transpose(src, dst, c):
     """<resize(x), g> == <x, resize_adjoint(g)> for random x, g: the hand-written backward
@@ -365,3 +371,14 @@ def test_packet_upsampling_equals_the_per_element_one(h, w, c):
     np.testing.assert_allclose(
         packets.reshape(2 * h, 2 * w, c), ref[0].permute(1, 2, 0).numpy(), atol=1e-6
     )
+
+
+@pytest.mark.parametrize("h, w, c", [(1, 4, 3), (3, 8, 1), (8, 4, 2), (5, 12, 4), (16, 16, 3)])
+def test_packet_adjoint_equals_the_per_element_one(h, w, c):
+    """The doubling's backward pass on packets gives bit for bit the per-element one, edges
+    included (the transpose property itself: test_resize_adjoint_is_the_transpose)."""
+    rng = np.random.default_rng(h * 100 + w * 10 + c + 1)
+    g = mi.Float(rng.normal(size=4 * h * w * c).astype(np.float32))
+    packets = np.array(drjit_ops._upsample2_adjoint_packets(g, h, w, c))
+    elements = np.array(drjit_ops._upsample2_adjoint_elements(g, h, w, c))
+    assert np.array_equal(packets, elements)

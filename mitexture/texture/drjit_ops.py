@@ -109,6 +109,65 @@ _ADJOINT_TAPS = ((-1, 0.25), (0, 0.75), (1, 0.75), (2, 0.25))
 
 
 def _upsample2_adjoint(g, h: int, w: int, c: int):
+    if w % 4 == 0 and c <= 4:
+        return _upsample2_adjoint_packets(g, h, w, c)
+    return _upsample2_adjoint_elements(g, h, w, c)
+
+
+def _upsample2_adjoint_packets(g, h: int, w: int, c: int):
+    """:func:`_upsample2_adjoint_elements` with packet loads and stores (``w % 4 == 0``,
+    ``c <= 4``), bit for bit: the same taps, clamped the same way, accumulated in the same
+    order. Columns: one lane per fine row and block of 4 coarse texels reads fine texels
+    8m-1 .. 8m+8 as 2c+2 aligned packets; rows: one lane per coarse row and packet of 4
+    floats reads the 4 fine rows' packets."""
+    nb = w // 4
+    fine_row = 2 * w * c  # floats per fine row: a whole number of packets
+    packets = 2 * h * fine_row // 4
+    # columns: (2h, 2w, c) -> (2h, w, c)
+    lane = dr.arange(mi.UInt32, 2 * h * nb)
+    y = lane // nb
+    m = lane - y * nb
+    first, last = m == 0, m == nb - 1
+    base = mi.Int32(y * (fine_row // 4) + m * (2 * c))  # packet of float 8cm of row y
+    vals = []
+    for k in range(-1, 2 * c + 1):
+        pk = mi.UInt32(dr.clip(base + k, 0, packets - 1))
+        vals.extend(dr.gather(mi.Array4f, g, pk))
+
+    def fine(t, ch):  # fine texel 8m + t (t = -1 .. 8) of the lane's row, clamped at the edges
+        v = vals[4 + t * c + ch]
+        if t == -1:
+            v = dr.select(first, vals[4 + ch], v)
+        if t == 8:
+            v = dr.select(last, vals[4 + 7 * c + ch], v)
+        return v
+
+    outs = []
+    for j in range(4):  # coarse texel 4m + j gathers fine texels 2j-1 .. 2j+2
+        for ch in range(c):
+            s = mi.Float(0.0)
+            for off, wt in _ADJOINT_TAPS:
+                s = dr.fma(wt, fine(2 * j + off, ch), s)
+            outs.append(s)
+    cols = dr.empty(mi.Float, 2 * h * w * c)
+    dr.scatter(cols, mi.ArrayXf(outs), lane)
+    # rows: (2h, w, c) -> (h, w, c)
+    row = w * c // 4  # packets per coarse row
+    lane = dr.arange(mi.UInt32, h * row)
+    k = lane // row
+    r = lane - k * row
+    acc = [mi.Float(0.0)] * 4
+    for off, wt in _ADJOINT_TAPS:
+        src = mi.UInt32(dr.clip(2 * mi.Int32(k) + off, 0, 2 * h - 1))
+        for i, v in enumerate(dr.gather(mi.Array4f, cols, src * row + r)):
+            acc[i] = dr.fma(wt, v, acc[i])
+    out = dr.empty(mi.Float, h * w * c)
+    dr.scatter(out, mi.Array4f(*acc), lane)
+    return out
+
+
+def _upsample2_adjoint_elements(g, h: int, w: int, c: int):
+    """The transpose of the 2x upsampling, one lane per output element (any ``w``, ``c``)."""
     # columns: (2h, 2w, c) -> (2h, w, c)
     idx = dr.arange(mi.UInt32, 2 * h * w * c)
     ch = idx % c
