@@ -189,30 +189,52 @@ class Bare:
         self.params.update(self.opt)
 
 
-def build_runner(name: str, res: int, spp: int, tex: int, threads: int):
-    """One configuration of the table, in the calling process: its renderer and reference
-    view (spot under the shared envmap, 16 spp of constant maps) and its runner."""
+def reference_view(res: int, tex: int, threads: int) -> np.ndarray:
+    """The table's target image: spot under the shared envmap at ``res`` px, 16 spp of
+    constant maps (albedo 0.7, roughness 0.3, metallic 0.1), premultiplied RGBA."""
     from mitexture.render import init
     from mitexture.render.bridge import Renderer
-    from mitexture.render.camera import framing_distance, orbit_camera
 
     mi = init("llvm_ad_rgb", threads)
-    mesh = load_spot()
     env = np.array(mi.Bitmap(str(HDRI)), np.float32)[..., :3]
-    renderer = Renderer(mesh, env, texture_res=tex)
-    dr = renderer.dr
-    cam = orbit_camera(30.0, 15.0, framing_distance(1.0, 40.0), width=res)
+    renderer = Renderer(load_spot(), env, texture_res=tex)
     ref_maps = {
         "albedo": np.full((tex, tex, 3), 0.7, np.float32),
         "roughness": np.full((tex, tex, 1), 0.3, np.float32),
         "metallic": np.full((tex, tex, 1), 0.1, np.float32),
     }
-    ref = renderer.render(ref_maps, cam, spp=16, seed=12345).detach()
+    return renderer.render_image(ref_maps, camera(res), spp=16, seed=12345)
+
+
+def camera(res: int):
+    from mitexture.render.camera import framing_distance, orbit_camera
+
+    return orbit_camera(30.0, 15.0, framing_distance(1.0, 40.0), width=res)
+
+
+def build_runner(name: str, res: int, spp: int, tex: int, threads: int, ref: np.ndarray):
+    """One configuration of the table in the calling process, with one Mitsuba scene (its
+    own: a second scene in a process made the first one's renders 1.6-2x faster at 512 px /
+    16 spp, the same kernels, measured; so no process here holds two)."""
+    import torch
+
+    from mitexture.render import init
+    from mitexture.render.bridge import Renderer
+
+    mi = init("llvm_ad_rgb", threads)
+    mesh = load_spot()
+    cam = camera(res)
+    ref = torch.from_numpy(ref)
     if name == "bare":
+        import drjit as dr
+
         return Bare(mi, dr, mesh, HDRI, cam, ref, tex, spp), dr
+    env = np.array(mi.Bitmap(str(HDRI)), np.float32)[..., :3]
+    renderer = Renderer(mesh, env, texture_res=tex)
     levels = 1 if name == "core L1" else 5
     backend = "torch" if name.startswith("torch") else "drjit"
-    return Fit(renderer, cam, ref, tex, levels, spp, backend, core=name.startswith("core")), dr
+    fit = Fit(renderer, cam, ref, tex, levels, spp, backend, core=name.startswith("core"))
+    return fit, renderer.dr
 
 
 # bare runs in two processes, its step the mean of theirs: two processes of one configuration
@@ -220,7 +242,7 @@ def build_runner(name: str, res: int, spp: int, tex: int, threads: int):
 BARE = ("bare", "bare#2")
 
 
-def serve(conn, name: str, res: int, spp: int, tex: int, threads: int) -> None:
+def serve(conn, name: str, res: int, spp: int, tex: int, threads: int, ref) -> None:
     """A configuration's own process (``name``: a configuration, ``#n`` a copy of it):
     build it, then time one step per request.
 
@@ -230,7 +252,7 @@ def serve(conn, name: str, res: int, spp: int, tex: int, threads: int) -> None:
     texture updates: bare's copy of its new albedo into the texture's padded storage (5-56
     ms at 2048^2) ran in whichever configuration stepped next. The processes take turns,
     the others blocked on their pipe, so load from elsewhere still hits all of them alike."""
-    runner, dr = build_runner(name.split("#")[0], res, spp, tex, threads)
+    runner, dr = build_runner(name.split("#")[0], res, spp, tex, threads, ref)
     conn.send("ready")
     i = 0
     while True:
@@ -258,10 +280,15 @@ def time_interleaved(names, size, warmup: int, steps: int, threads: int, profile
     import multiprocessing as mp
 
     ctx = mp.get_context("spawn")
+    # rendered in a process of its own too, so that no configuration's holds a second scene
+    with ctx.Pool(1) as pool:
+        ref = pool.apply(reference_view, (size[0], size[2], threads))
     procs, conns = {}, {}
     for name in names:
         parent, child = ctx.Pipe()
-        procs[name] = ctx.Process(target=serve, args=(child, name, *size, threads), daemon=True)
+        procs[name] = ctx.Process(
+            target=serve, args=(child, name, *size, threads, ref), daemon=True
+        )
         procs[name].start()
         conns[name] = parent
     try:
