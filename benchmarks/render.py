@@ -275,8 +275,8 @@ def serve(conn, name: str, res: int, spp: int, tex: int, threads: int, ref) -> N
 
 
 def time_interleaved(names, size, warmup: int, steps: int, threads: int, profile: bool):
-    """Median ms per step of each configuration (each in its own process), stepping them in
-    turn, one step each per round; returns (ms by name, phases by name, largest peak RSS)."""
+    """Step each configuration (each in its own process) in turn, one step each per round;
+    returns (the timed rounds' ms per step by name, phases by name, largest peak RSS)."""
     import multiprocessing as mp
 
     ctx = mp.get_context("spawn")
