@@ -6,8 +6,8 @@
     average: the work the bare loop does) for levels 1 and 5, and with fit's defaults (TV
     priors, metallic prior, EMA) for levels 5; and the same defaults on the torch texture
     through the ``dr.wrap`` bridge (``torch L5``, what fit ran before);
-(b) bare: the Mitsuba tutorial loop on the same mesh, principled bitmap textures, envmap,
-    prb integrator, max_depth 2: mi.ad.Adam over the three texture tensors,
+(b) bare: the Mitsuba tutorial loop on the same mesh, two-sided principled bitmap textures,
+    envmap, prb integrator, max_depth 2: mi.ad.Adam over the three texture tensors,
     mi.render(scene, params, spp, seed) -> dr.mean(dr.abs(img - ref)) -> dr.backward ->
     opt.step() -> params.update(opt).
 
@@ -15,9 +15,9 @@ Each runs in a process of its own (as a fit does; see ``serve`` for what one pro
 between them distorted), the processes stepped in turn, one step each per round (the machine
 may be shared), warm-up steps excluded, the step's scheduled work evaluated and
 dr.sync_thread() before each timer read (Dr.Jit launches kernels asynchronously); the median
-step time is reported, and each ratio to bare as the median over rounds of the two steps'
-ratio in that round. Prints ms/step per configuration, the ratios, and the largest peak RSS
-of a configuration.
+step time is reported, and each ratio to bare as the median over rounds of that round's
+ratio (bare's step: the mean of its two processes). Prints ms/step per configuration, the
+ratios, and the largest peak RSS of a configuration.
 
     .venv/bin/python benchmarks/render.py            # 256/512 px x 4/16 spp x 1024/2048 tex
     .venv/bin/python benchmarks/render.py --quick    # 256 px, 4 spp, 1024 tex, fewer steps
@@ -323,12 +323,10 @@ def time_interleaved(names, size, warmup: int, steps: int, threads: int, profile
     return times, phases, rss
 
 
-def ratio(times: dict, name: str) -> float:
-    """Median over rounds of ``name``'s step time over bare's in the same round (the mean of
-    bare's processes): the machine's speed drifts by tens of percent within minutes, a round
-    by little."""
-    bare = np.mean([times[k] for k in times if k.split("#")[0] == "bare"], axis=0)
-    return float(np.median(np.asarray(times[name]) / bare))
+def ratio(steps, bare) -> float:
+    """Median over rounds of a configuration's step time over bare's in the same round: the
+    machine's speed drifts by tens of percent within minutes, a round by little."""
+    return float(np.median(np.asarray(steps) / bare))
 
 
 def main(argv=None) -> int:
@@ -376,9 +374,9 @@ def main(argv=None) -> int:
         for name in names if args.profile else ():
             ph = phases[name]
             print(f"   {name} (ms/step): " + ", ".join(f"{k} {v:.1f}" for k, v in ph.items()))
-        ms = {k: float(np.median(v)) for k, v in times.items()}
-        ms["bare"] = float(np.median(np.mean([times[k] for k in BARE], axis=0)))
-        r = {n: ratio(times, n) for n in names}
+        bare = np.mean([times[k] for k in BARE], axis=0)  # per round
+        ms = {k: float(np.median(times[k])) for k in names} | {"bare": float(np.median(bare))}
+        r = {n: ratio(times[n], bare) for n in names}
         rows.append((res, spp, tex, *(r[n] for n in names)))
         print(
             f"{res:>4} {spp:>4} {tex:>5} | "

@@ -53,6 +53,17 @@ def _upsample2_elements(x, h: int, w: int, c: int):
     return _bilinear(x, w, c, idx % c, _taps(t // (2 * w), h), _taps(t % (2 * w), w))
 
 
+def _packet_span(x, base, n: int):
+    """Per lane, the floats of packets ``base - 1 .. base + n`` of ``x`` (packets of 4
+    floats, aligned), indices clamped into the array: the caller replaces what a clamped
+    read or a read across a row's end brings by its edge texel."""
+    last = dr.width(x) // 4 - 1
+    vals = []
+    for k in range(-1, n + 1):
+        vals.extend(dr.gather(mi.Array4f, x, mi.UInt32(dr.clip(base + k, 0, last))))
+    return vals
+
+
 def _upsample2_packets(x, h: int, w: int, c: int):
     """:func:`_upsample2_primal` with packet loads and stores (``w % 4 == 0``, ``c <= 4``).
 
@@ -62,25 +73,15 @@ def _upsample2_packets(x, h: int, w: int, c: int):
     (most of its time: 23 ms against 5.4 ms for a 1024^2 x 3 source on 2 cores, measured).
     The same taps, weights and order of operations: the result is bit for bit the same."""
     nb = w // 4
-    row = w * c  # floats per source row: a whole number of packets
-    packets = h * row // 4
+    row = w * c // 4  # packets per source row
     lane = dr.arange(mi.UInt32, 2 * h * nb)
     fine_row = lane // nb
     m = lane - fine_row * nb
     y0, y1, fy = _taps(fine_row, h)
     first, last = m == 0, m == nb - 1
-
-    def source_row(y):
-        # floats 4cm-4 .. 4cm+4c+3 of source row y; reads past either end of the row are
-        # replaced below by the edge texel (clamped edges, as _taps clamps)
-        base = mi.Int32(y * (row // 4) + m * c)
-        vals = []
-        for k in range(-1, c + 1):
-            pk = mi.UInt32(dr.clip(base + k, 0, packets - 1))
-            vals.extend(dr.gather(mi.Array4f, x, pk))
-        return vals
-
-    rows = source_row(y0), source_row(y1)
+    # floats 4cm-4 .. 4cm+4c+3 of both source rows; texels -1 and 4 of the block are replaced
+    # below by the edge texel where they lie past the row (clamped edges, as _taps clamps)
+    rows = [_packet_span(x, mi.Int32(y * row + m * c), c) for y in (y0, y1)]
     outs = []
     for fine in range(8):  # fine texel 8m + fine reads block texels t0, t1 (-1 .. 4)
         j = fine >> 1
@@ -121,18 +122,13 @@ def _upsample2_adjoint_packets(g, h: int, w: int, c: int):
     8m-1 .. 8m+8 as 2c+2 aligned packets; rows: one lane per coarse row and packet of 4
     floats reads the 4 fine rows' packets."""
     nb = w // 4
-    fine_row = 2 * w * c  # floats per fine row: a whole number of packets
-    packets = 2 * h * fine_row // 4
     # columns: (2h, 2w, c) -> (2h, w, c)
     lane = dr.arange(mi.UInt32, 2 * h * nb)
     y = lane // nb
     m = lane - y * nb
     first, last = m == 0, m == nb - 1
-    base = mi.Int32(y * (fine_row // 4) + m * (2 * c))  # packet of float 8cm of row y
-    vals = []
-    for k in range(-1, 2 * c + 1):
-        pk = mi.UInt32(dr.clip(base + k, 0, packets - 1))
-        vals.extend(dr.gather(mi.Array4f, g, pk))
+    # floats 8cm-4 .. 8cm+8c+3 of fine row y (2wc / 4 packets a row)
+    vals = _packet_span(g, mi.Int32(y * (2 * w * c // 4) + m * (2 * c)), 2 * c)
 
     def fine(t, ch):  # fine texel 8m + t (t = -1 .. 8) of the lane's row, clamped at the edges
         v = vals[4 + t * c + ch]
