@@ -23,7 +23,27 @@ class DrJitAdam:
     """Adam over the levels of a Dr.Jit bitmap texture.
 
     ``groups``: ``[{"levels": [level indices], "lr": rate, "base_lr": rate}, ...]``; like a
-    torch optimiser's ``param_groups``, ``lr`` may be changed between steps."""
+    torch optimiser's ``param_groups``, ``lr`` may be changed between steps.
+
+    Not ``drjit.opt.Adam`` (``mi.ad.Adam``), measured against it on fit's pyramid in one
+    process (``benchmarks/adam.py``; numbers in benchmarks/README.md), for three reasons:
+
+    - *Its update is not torch's at a fit's gradients.* It adds epsilon to the uncorrected
+      sqrt(v) (as m * rsqrt(v + eps^2)), torch to the bias-corrected one. A fit's texel
+      gradients are the size of epsilon (finest level: median 9e-8, 10 % under 5e-9), so
+      such texels moved up to 0.034 apart in 20 steps (levels moved 0.36; ours: 1.5e-7
+      from torch), and a checkpoint's moments would not continue the same in torch's Adam.
+      Its epsilon is baked into its kernels: a per-step one would recompile them.
+    - *Its deferred step loses the fusion.* ``step(eval=False)`` schedules every update,
+      and the first ``dr.eval`` in the texture's ``maps()`` (the upsampling's) evaluates
+      them as passes of their own; :meth:`step` here hands each map's native level to
+      ``defer()`` instead, so its update, moments and map are one kernel: 21 kernels a step with
+      ``maps()`` against its 23, the two extra being full passes over the finest albedo and
+      the material level (1.05-1.10x our step + maps at 2048^2 over three runs, 1.00-1.08x
+      at 1024^2, on a shared 2-core machine).
+    - It steps AD leaves (``dr.set_grad`` on each level every step) where the texture
+      carries its gradients by hand, and keeps no ``state_dict`` in torch's layout.
+    """
 
     def __init__(self, texture, groups: list[dict], betas=(0.9, 0.99), eps: float = 1e-8):
         self.texture = texture
