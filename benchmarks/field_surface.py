@@ -360,7 +360,8 @@ def build_field_scene(
     ``slots`` chooses which principled parameters read the field (the others get
     ``constants[name]`` or 0.5), used to measure the cost of 1 vs 3 field slots.
     """
-    from mitexture.render.scene import BSDF_PARAM, build_scene
+    from mitexture.material import BSDF_PARAM
+    from mitexture.render.scene import build_scene
 
     constants = {"albedo": 0.5, "roughness": 0.5, "metallic": 0.0, **(constants or {})}
     bsdf_props = {"type": "principled"}

@@ -15,11 +15,11 @@ from mitexture.render import init
 mi = init("llvm_ad_rgb")
 import drjit as dr  # noqa: E402
 
+from mitexture.material import CHANNELS, MAPS  # noqa: E402
 from mitexture.pipeline import fit as torch_fit  # noqa: E402
 from mitexture.pipeline.drjit_optim import DrJitAdam, DrJitEMA  # noqa: E402
 from mitexture.pipeline.fit_drjit import PhotometricTarget, photometric_loss  # noqa: E402
 from mitexture.pipeline.trainer import ParamEMA  # noqa: E402
-from mitexture.render.scene import CHANNELS, MAPS  # noqa: E402
 from mitexture.texture import drjit_ops  # noqa: E402
 from mitexture.texture.bitmap import BitmapTexture, total_variation  # noqa: E402
 from mitexture.texture.drjit_bitmap import DrJitBitmapTexture  # noqa: E402

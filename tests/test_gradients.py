@@ -16,9 +16,10 @@ import pytest
 import torch
 from conftest import gradient_envmap
 
+from mitexture.material import SLICES
 from mitexture.render.bridge import Renderer
 from mitexture.render.camera import orbit_camera
-from mitexture.texture.bitmap import SLICES, BitmapTexture
+from mitexture.texture.bitmap import BitmapTexture
 
 T = 16
 RES = 32

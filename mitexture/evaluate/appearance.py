@@ -43,6 +43,7 @@ import numpy as np
 from ..assets import MeshData
 from ..assets.images import REC709_LUMINANCE
 from ..errors import MitextureError
+from ..material import MAPS
 
 LONGEST = 128
 """Side (px) that every foreground's longest side is resized to."""
@@ -55,7 +56,6 @@ DETAIL_ERODE = 3
 """Pixels of foreground a detail measurement keeps away from the background."""
 BASELINE_ROUGHNESS = 0.6
 BASELINE_METALLIC = 0.0
-MAPS = ("albedo", "roughness", "metallic")
 
 Pair = tuple[np.ndarray, np.ndarray]
 """(image (H, W, 3) sRGB over white in [0, 1], mask (H, W) in [0, 1], > 0.5 = foreground)."""

@@ -15,6 +15,7 @@ import numpy as np
 
 from ..assets import MeshData
 from ..errors import MitextureError
+from ..material import MAPS
 from .gltf import write_glb
 from .mitsuba_xml import default_camera, write_ply, write_scene_xml
 from .obj import TEXTURE_DIR, write_obj
@@ -82,9 +83,7 @@ def export_all(
         written += write_obj(folder, mesh, None, stem="model")
     if "mitsuba" in formats:
         written.append(write_ply(folder / "mesh.ply", mesh))
-        textures = {
-            k: f"{TEXTURE_DIR}/{k}.exr" for k in ("albedo", "roughness", "metallic") if k in arrays
-        }
+        textures = {k: f"{TEXTURE_DIR}/{k}.exr" for k in MAPS if k in arrays}
         written.append(
             write_scene_xml(
                 folder / "scene.xml",

@@ -27,6 +27,7 @@ import numpy as np
 
 from ..assets import MeshData
 from ..files import write_bytes
+from ..material import BSDF_PARAM, MAPS, SRGB_MAPS
 
 
 def write_ply(path: str | os.PathLike, mesh: MeshData) -> Path:
@@ -128,13 +129,11 @@ def _add_shape(
     # two-sided, as the renderer that made the maps: open meshes show their inner side
     two = _add(shape, "bsdf", type="twosided", id="bsdf")
     bsdf = _add(two, "bsdf", type="principled")
-    for key, param, raw in (
-        ("albedo", "base_color", False),
-        ("roughness", "roughness", True),
-        ("metallic", "metallic", True),
-    ):
+    for key in MAPS:
         if key not in textures:
             continue
+        param = BSDF_PARAM[key]
+        raw = key not in SRGB_MAPS  # raw: Mitsuba must not sRGB-decode a linear map's 8-bit file
         value = textures[key]
         if not isinstance(value, (str, os.PathLike)):  # a constant: linear RGB or a scalar
             v = np.atleast_1d(np.asarray(value, np.float64))

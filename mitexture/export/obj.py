@@ -33,9 +33,12 @@ import numpy as np
 
 from ..assets import MeshData
 from ..files import write_text
+from ..material import MAPS
 from .textures import write_textures
 
 TEXTURE_DIR = "textures"
+MTL_TAG = {"albedo": "map_Kd", "roughness": "map_Pr", "metallic": "map_Pm"}
+"""The MTL statement that references each map."""
 
 
 def _rows(fmt: str, arr: np.ndarray) -> str:
@@ -118,9 +121,9 @@ def mtl_text(
         "Pr 1",
         "Pm 1",
     ]
-    for key, tag in (("albedo", "map_Kd"), ("roughness", "map_Pr"), ("metallic", "map_Pm")):
+    for key in MAPS:
         if key in texture_names:
-            lines.append(f"{tag} {texture_names[key]}")
+            lines.append(f"{MTL_TAG[key]} {texture_names[key]}")
     return "\n".join(lines) + "\n"
 
 
@@ -156,11 +159,7 @@ def write_obj(
     written: list[Path] = []
     if maps is not None:
         written += [p for k, p in write_textures(tex_dir, maps).items()]
-    names = {
-        key: f"{TEXTURE_DIR}/{key}.png"
-        for key in ("albedo", "roughness", "metallic")
-        if (tex_dir / f"{key}.png").exists()
-    }
+    names = {key: f"{TEXTURE_DIR}/{key}.png" for key in MAPS if (tex_dir / f"{key}.png").exists()}
     mtl = folder / f"{stem}.mtl"
     obj = folder / f"{stem}.obj"
     written.append(write_text(mtl, mtl_text(names, roughness=_mean_roughness(maps, tex_dir))))

@@ -4,8 +4,9 @@ Maps in memory are float32 (H, W, C) arrays, row 0 = top, all LINEAR. On disk (D
 8-bit PNGs hold albedo sRGB-encoded and roughness/metallic linear (grayscale); EXRs hold the
 same maps linear float32 and are the lossless copy every reader should prefer.
 
-Only the maps' semantics live here (which map is sRGB, shapes, EXR before PNG); the files are
-encoded and decoded by :mod:`mitexture.assets.images`, written through :mod:`mitexture.files`.
+Only the maps' file semantics live here (shapes, EXR before PNG); which map is sRGB is the
+material schema's (:mod:`mitexture.material`), the files are encoded and decoded by
+:mod:`mitexture.assets.images`, written through :mod:`mitexture.files`.
 """
 
 from __future__ import annotations
@@ -19,11 +20,8 @@ import numpy as np
 from ..assets.images import encode_png, load_pixels, save_exr
 from ..errors import MitextureError
 from ..files import write_bytes
+from ..material import SRGB_MAPS
 from ..tensors import to_numpy
-
-SRGB_MAPS = frozenset({"albedo"})
-"""Maps whose 8-bit files are sRGB-encoded (colours); every other map is stored linear."""
-STANDARD_MAPS = ("albedo", "roughness", "metallic")
 
 
 def as_map(value: np.ndarray, name: str = "map") -> np.ndarray:
@@ -48,7 +46,7 @@ def png_bytes(value: np.ndarray, srgb: bool) -> bytes:
 
 def read_map(path: str | os.PathLike) -> np.ndarray:
     """Read one map file (EXR linear; 8/16-bit PNG sRGB-decoded when its name is in
-    :data:`SRGB_MAPS`) as linear float32 (H, W, 1|3): alpha is dropped, grey stays one channel."""
+    :data:`~mitexture.material.SRGB_MAPS`) as linear float32 (H, W, 1|3): alpha is dropped, grey stays one channel."""
     path = Path(path)
     a = load_pixels(path, srgb=path.stem in SRGB_MAPS)
     return as_map(a[:, :, : 1 if a.shape[2] <= 2 else 3], path.stem)

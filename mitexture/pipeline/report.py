@@ -11,6 +11,8 @@ from pathlib import Path
 
 import numpy as np
 
+from ..material import MAPS
+
 VIEWS = ("left_front", "right_front", "left_back", "right_back")
 
 
@@ -132,7 +134,7 @@ def write_report(
             if (result / "renders" / f"{v}.png").is_file()
         )
     )
-    maps = [result / "textures" / f"{k}.png" for k in ("albedo", "roughness", "metallic")]
+    maps = [result / "textures" / f"{k}.png" for k in MAPS]
     if any(m.is_file() for m in maps):
         parts += [
             "<h3>Texture maps</h3>",

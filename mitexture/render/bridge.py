@@ -12,12 +12,10 @@ import numpy as np
 
 from ..assets import MeshData
 from ..errors import MitextureError
+from ..material import BSDF_PARAM, CHANNELS, MAPS
 from . import init
 from .camera import Camera
 from .scene import (
-    BSDF_PARAM,
-    CHANNELS,
-    MAPS,
     build_scene,
     pad_envmap,
     rotation_y,

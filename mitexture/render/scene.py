@@ -5,11 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..assets import MeshData
-
-MAPS = ("albedo", "roughness", "metallic")
-CHANNELS = {"albedo": 3, "roughness": 1, "metallic": 1}
-# principled BSDF parameter that each of our maps drives
-BSDF_PARAM = {"albedo": "base_color", "roughness": "roughness", "metallic": "metallic"}
+from ..material import BSDF_PARAM, MAPS
 
 
 def pad_envmap(env: np.ndarray) -> np.ndarray:

@@ -25,11 +25,8 @@ import torch
 import torch.nn.functional as F
 
 from ..assets.images import REC709_LUMINANCE
-from ..render.scene import MAPS
+from ..material import MAPS, PACKED_CHANNELS, SLICES
 from ..tensors import to_numpy
-
-# channel slices of the packed (5, H, W) tensor
-SLICES = {"albedo": slice(0, 3), "roughness": slice(3, 4), "metallic": slice(4, 5)}
 
 
 class _ClampST(torch.autograd.Function):
@@ -167,7 +164,7 @@ class BitmapTexture(PackedTexture):
         With ``chroma_skip`` only as near as the pyramid can: the colour area-averaged to
         level ``chroma_skip``, the finest level the luminance its upsampling misses."""
         r0 = self.res >> self.detail_skip
-        full = torch.zeros(5, r0, r0)
+        full = torch.zeros(PACKED_CHANNELS, r0, r0)
         for k in MAPS:
             arr = np.asarray(maps[k], np.float32)
             arr = arr[..., None] if arr.ndim == 2 else arr

@@ -17,8 +17,8 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from ..render.scene import CHANNELS, MAPS
-from .bitmap import SLICES, resample_packed
+from ..material import CHANNELS, MAPS, SLICES
+from .bitmap import resample_packed
 from .drjit_ops import resize_adjoint, resize_bilinear
 
 

@@ -28,9 +28,9 @@ import torch
 
 from ..assets import MeshData
 from ..errors import MitextureError
-from ..render.scene import MAPS
+from ..material import MAPS, PACKED_CHANNELS, SLICES
 from ..tensors import to_numpy
-from .bitmap import SLICES, PackedTexture
+from .bitmap import PackedTexture
 
 _PRIMES = (1, 2654435761, 805459861)
 # corner offsets of a grid cell, corner c = (c & 1, c >> 1 & 1, c >> 2 & 1)
@@ -278,7 +278,7 @@ class HashGridTexture(PackedTexture):
         self.table = torch.nn.Parameter(
             (torch.rand(self.layout.n_entries, features, generator=gen) * 2 - 1) * 1e-4
         )
-        dims = [self.layout.n_outputs] + [int(hidden)] * int(hidden_layers) + [5]
+        dims = [self.layout.n_outputs] + [int(hidden)] * int(hidden_layers) + [PACKED_CHANNELS]
         layers: list[torch.nn.Module] = []
         for i in range(len(dims) - 1):
             lin = torch.nn.Linear(dims[i], dims[i + 1])
@@ -324,7 +324,7 @@ class HashGridTexture(PackedTexture):
             g = self.table[rows.reshape(-1)].view(*rows.shape, -1)
             enc = (g * w[..., None]).sum(2).flatten(1)
             out.append(self._decode(enc))
-        return torch.cat(out) if out else torch.zeros(0, 5, device=self.table.device)
+        return torch.cat(out) if out else torch.zeros(0, PACKED_CHANNELS, device=self.table.device)
 
     def _sparse_map(self):
         """The texels the renderer can read and the encoding's sparse map at their points."""
@@ -345,9 +345,9 @@ class HashGridTexture(PackedTexture):
         texels, a, at = self._sparse_map()
         enc = _SparseEncode.apply(self.table, a, at).view(self.layout.levels, len(texels), -1)
         vals = self._decode(enc)
-        full = self.background[:, None].expand(5, self.res * self.res)
-        full = full.index_put((torch.arange(5)[:, None], texels[None]), vals.t())
-        return full.view(5, self.res, self.res)
+        full = self.background[:, None].expand(PACKED_CHANNELS, self.res * self.res)
+        full = full.index_put((torch.arange(PACKED_CHANNELS)[:, None], texels[None]), vals.t())
+        return full.view(PACKED_CHANNELS, self.res, self.res)
 
     @torch.no_grad()
     def bake(self, res: int | None = None) -> dict[str, np.ndarray]:
@@ -365,10 +365,12 @@ class HashGridTexture(PackedTexture):
             # of its nearest covered texel, whose value it takes
             cov = bake_texels(self._mesh, res).coverage
             index = torch.from_numpy(nearest_covered_index(cov)).to(self.table.device)
-            vals = to_numpy(self.packed().reshape(5, -1)[:, index].permute(1, 2, 0))
+            vals = to_numpy(self.packed().reshape(PACKED_CHANNELS, -1)[:, index].permute(1, 2, 0))
         else:
             tb = bake_texels(self._mesh, res)
-            vals = to_numpy(self.field(tb.position.reshape(-1, 3))).reshape(res, res, 5)
+            vals = to_numpy(self.field(tb.position.reshape(-1, 3))).reshape(
+                res, res, PACKED_CHANNELS
+            )
         return {k: np.ascontiguousarray(vals[..., SLICES[k]], np.float32) for k in MAPS}
 
 
