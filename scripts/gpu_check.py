@@ -67,8 +67,8 @@ def check_environment(device: str) -> str:
 
 
 def fit_both(work: Path, device: str) -> str:
-    from mitexture.demo import write_sample
     from mitexture.export.textures import read_textures
+    from mitexture.testing.procedural import write_sample
 
     sample = write_sample(work / "sample", n_views=8, res=64, texture_res=64, spp=32)
     base = [
@@ -98,7 +98,7 @@ def fit_both(work: Path, device: str) -> str:
 
 def photos_and_mesh(work: Path) -> tuple[Path, Path]:
     from mitexture.assets.images import save_png
-    from mitexture.demo import procedural_mesh, save_obj
+    from mitexture.testing.procedural import procedural_mesh, save_obj
 
     photos = work / "photos"
     photos.mkdir(parents=True, exist_ok=True)

@@ -83,7 +83,7 @@ def test_full_is_the_papers_configuration():
 
 @pytest.fixture
 def photos_and_mesh(tmp_path_factory):
-    from mitexture.demo import procedural_mesh, save_obj
+    from mitexture.testing.procedural import procedural_mesh, save_obj
 
     root = tmp_path_factory.mktemp("ablation_inputs")
     return write_photos(root / "photos"), save_obj(root / "vase.obj", procedural_mesh())

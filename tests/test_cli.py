@@ -23,7 +23,7 @@ FAST += ["--set", "render.views_res=64", "--set", "render.views_spp=4"]
 @pytest.fixture(scope="module")
 def sample(tmp_path_factory):
     """A tiny demo sample: 3 views of 32 px of the procedural vase, with its mesh and sky."""
-    from mitexture.demo import write_sample
+    from mitexture.testing.procedural import write_sample
 
     return write_sample(
         tmp_path_factory.mktemp("sample"), n_views=3, res=32, texture_res=32, spp=8, sky_width=32

@@ -8,23 +8,23 @@ import json
 import numpy as np
 import pytest
 
-from mitexture import demo
 from mitexture.assets import sky as S
+from mitexture.testing import procedural
 
 
 @pytest.fixture(scope="module")
 def vase():
-    return demo.procedural_mesh()
+    return procedural.procedural_mesh()
 
 
 @pytest.fixture(scope="module")
 def small_sample(tmp_path_factory):
     folder = tmp_path_factory.mktemp("demo_sample")
-    return demo.write_sample(folder, n_views=3, res=32, texture_res=64, spp=16, sky_width=64)
+    return procedural.write_sample(folder, n_views=3, res=32, texture_res=64, spp=16, sky_width=64)
 
 
 def test_mesh_is_a_closed_unit_sized_y_up_vase(vase):
-    md = demo.to_meshdata(vase)
+    md = procedural.to_meshdata(vase)
     assert 2000 <= len(md.faces) <= 10000
     lo, hi = md.bbox
     size = hi - lo
@@ -44,7 +44,7 @@ def test_mesh_is_a_closed_unit_sized_y_up_vase(vase):
 
 
 def test_normals_are_unit_smooth_and_outward(vase):
-    md = demo.to_meshdata(vase)
+    md = procedural.to_meshdata(vase)
     assert np.allclose(np.linalg.norm(md.normals, axis=1), 1, atol=1e-5)
     tri = md.vertices[md.faces].astype(np.float64)
     face_n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
@@ -58,7 +58,7 @@ def test_normals_are_unit_smooth_and_outward(vase):
 
 
 def test_uvs_cover_every_vertex_and_flip_v_for_meshdata(vase):
-    md = demo.to_meshdata(vase)
+    md = procedural.to_meshdata(vase)
     uv_obj = np.asarray(vase.visual.uv)
     assert uv_obj.shape == (len(vase.vertices), 2) and np.all(np.isfinite(uv_obj))
     assert uv_obj.min() >= 0 and uv_obj.max() <= 1
@@ -80,7 +80,7 @@ def test_uvs_cover_every_vertex_and_flip_v_for_meshdata(vase):
 
 
 def test_maps_are_a_recognisable_pbr_pattern():
-    maps = demo.procedural_maps(128)
+    maps = procedural.procedural_maps(128)
     assert maps["albedo"].shape == (128, 128, 3)
     assert maps["roughness"].shape == maps["metallic"].shape == (128, 128, 1)
     for name, m in maps.items():
@@ -157,7 +157,7 @@ def test_write_sample_files_and_views(small_sample):
     assert (mean.max() - mean.min()) / mean.max() > 0.2
     assert fg.std(0).mean() > 0.03  # and varies (bands, dots), not one flat colour
 
-    md = demo.to_meshdata(demo.procedural_mesh())
+    md = procedural.to_meshdata(procedural.procedural_mesh())
     tm = trimesh.load(str(s["mesh"]), process=False)
     assert len(tm.vertices) == len(md.vertices) and len(tm.faces) == len(md.faces)
     uv = np.asarray(tm.visual.uv)
@@ -195,7 +195,7 @@ def test_transfer_demo_sample_and_report(tmp_path, monkeypatch):
     from mitexture.pipeline.transfer import run_transfer
 
     monkeypatch.setenv("MITEXTURE_CACHE", str(tmp_path / "cache"))
-    sample = demo.write_transfer_sample(
+    sample = procedural.write_transfer_sample(
         tmp_path / "inputs", n_photos=3, res=64, texture_res=64, spp=8, sky_width=32
     )
     assert len(list(sample["photos"].glob("*.png"))) == 3

@@ -330,7 +330,7 @@ def test_true_texture_beats_the_mean_colour(sphere, grad_env, sphere_photos):
 def fitted(tmp_path_factory):
     """A tiny fitted demo result and its views (RGBA PNGs: the photos, alpha = mask)."""
     from mitexture.cli import main
-    from mitexture.demo import write_sample
+    from mitexture.testing.procedural import write_sample
 
     root = tmp_path_factory.mktemp("evaluate")
     sample = write_sample(root / "sample", n_views=3, res=32, texture_res=32, spp=8, sky_width=32)

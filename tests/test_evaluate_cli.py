@@ -28,7 +28,7 @@ def fitted(tmp_path_factory):
     """A tiny fitted demo result, its views (RGBA PNGs: the photos), a dim and a bright copy
     of its envmap and a tiny random CLIP folder."""
     from mitexture.assets.envmap import load_envmap, save_envmap_exr
-    from mitexture.demo import write_sample
+    from mitexture.testing.procedural import write_sample
     from mitexture.testing.random_clip import save_random_clip
 
     root = tmp_path_factory.mktemp("evaluate_cli")

@@ -19,7 +19,7 @@ PACKAGE = Path(__file__).resolve().parents[1] / "mitexture"
 
 @pytest.fixture(scope="module")
 def sample(tmp_path_factory):
-    from mitexture.demo import write_sample
+    from mitexture.testing.procedural import write_sample
 
     return write_sample(
         tmp_path_factory.mktemp("sample"), n_views=3, res=32, texture_res=32, spp=8, sky_width=32

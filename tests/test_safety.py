@@ -23,7 +23,7 @@ FAST += ["--set", "render.views_res=32", "--set", "render.views_spp=2"]
 
 @pytest.fixture(scope="module")
 def sample(tmp_path_factory):
-    from mitexture.demo import write_sample
+    from mitexture.testing.procedural import write_sample
 
     return write_sample(
         tmp_path_factory.mktemp("sample"), n_views=3, res=32, texture_res=32, spp=8, sky_width=32
@@ -98,7 +98,7 @@ def test_demo_overwrite_refuses_a_folder_that_is_not_a_demo(tmp_path, capsys):
 
 # --------------------------------------------------------------------------- --resume
 def test_resume_refuses_another_run_and_records_a_new_step_count(sample, tmp_path, capsys, kill_at):
-    from mitexture.demo import procedural_mesh, save_obj
+    from mitexture.testing.procedural import procedural_mesh, save_obj
 
     out = tmp_path / "r"
     kill_at(4)
@@ -255,7 +255,7 @@ def test_stop_workers_terminates_then_kills():
 
 # --------------------------------------------------------------------------- meshes at any scale
 def _vase(tmp_path, name, transform):
-    from mitexture.demo import procedural_mesh
+    from mitexture.testing.procedural import procedural_mesh
 
     tm = procedural_mesh()
     tm.vertices = transform(np.asarray(tm.vertices, np.float64))
@@ -453,7 +453,7 @@ def test_an_inverted_mask_is_named_in_one_line(tmp_path, capsys):
     from conftest import write_photos
 
     from mitexture.assets.images import load_image, save_png
-    from mitexture.demo import procedural_mesh, save_obj
+    from mitexture.testing.procedural import procedural_mesh, save_obj
 
     photos = write_photos(tmp_path / "photos", size=(72, 80))
     masks = tmp_path / "masks"

@@ -38,7 +38,7 @@ TINY = [
 @pytest.fixture(scope="module")
 def data(tmp_path_factory):
     """Two photo sets, a broken one (an unreadable JPEG), and a vase mesh."""
-    from mitexture.demo import procedural_mesh, save_obj
+    from mitexture.testing.procedural import procedural_mesh, save_obj
 
     d = tmp_path_factory.mktemp("sweep_data")
     write_photos(d / "discs", size=(56, 64), seed=0)

@@ -13,10 +13,10 @@ from conftest import write_photos
 from mitexture.assets.photos import Photos, load_photos
 from mitexture.cli import main
 from mitexture.config import GuidanceConfig, TinyConfig
-from mitexture.demo import procedural_mesh, save_obj
 from mitexture.guidance import tiny
 from mitexture.guidance.pgsd import PGSD
 from mitexture.pipeline.run_folder import load_state
+from mitexture.testing.procedural import procedural_mesh, save_obj
 
 SMALL = TinyConfig(size=16, channels=[8, 16], steps=40, batch=8, lr=3e-3, photo_res=48)
 

@@ -27,7 +27,7 @@ FAST_SET = [
 
 @pytest.fixture(scope="module")
 def inputs(tmp_path_factory):
-    from mitexture.demo import procedural_mesh, save_obj
+    from mitexture.testing.procedural import procedural_mesh, save_obj
 
     root = tmp_path_factory.mktemp("transfer_inputs")
     return {

@@ -1,7 +1,8 @@
 """Known-answer data made by the project's own renderer: calibrated views of a textured mesh.
 
-Used by ``mitexture demo``, the tests and the benchmarks: render N views of a mesh with
-ground-truth maps under an envmap, save them as a ``transforms.json`` folder.
+Used by the bundled sample's fit views (:mod:`mitexture.scenes`), the procedural sample
+(:mod:`mitexture.testing.procedural`), the tests and the benchmarks: render N views of a mesh
+with ground-truth maps under an envmap, save them as a ``transforms.json`` folder.
 """
 
 from __future__ import annotations
