@@ -217,7 +217,7 @@ def cmd_relight(args) -> int:
 
 
 def cmd_export(args) -> int:
-    from .pipeline.relight import export_result
+    from .pipeline.export import export_result
 
     _positive_flag("--texture-res", args.texture_res)
     written = export_result(args.result, fmt=args.format, texture_res=args.texture_res)
