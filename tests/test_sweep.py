@@ -197,7 +197,7 @@ def test_cache_lock_trains_a_shared_prior_once(tmp_path, monkeypatch):
     """Two runs with the same photos at once: one trains, the other waits and loads it."""
     from mitexture.assets.photos import load_photos
     from mitexture.config import TinyConfig
-    from mitexture.guidance import dreambooth, tiny
+    from mitexture.guidance import tiny
 
     photos = load_photos(write_photos(tmp_path / "p", size=(40, 48)))
     cfg = TinyConfig(size=16, channels=[8, 16], steps=2, batch=2, photo_res=32)
@@ -213,9 +213,7 @@ def test_cache_lock_trains_a_shared_prior_once(tmp_path, monkeypatch):
     results = []
 
     def go():
-        results.append(
-            dreambooth.personalize_tiny(photos, cfg, progress=False, cache=tmp_path / "cache")
-        )
+        results.append(tiny.personalize_tiny(photos, cfg, progress=False, cache=tmp_path / "cache"))
 
     threads = [threading.Thread(target=go) for _ in range(2)]
     for t in threads:

@@ -6,11 +6,12 @@ encoder frozen. The rest is diffusers' ``examples/dreambooth/train_dreambooth.py
 gives no more): horizontal flips, the VAE frozen, AdamW (lr 5e-6, betas 0.9/0.999, weight
 decay 1e-2, eps 1e-8, grad-norm clip 1).
 
-The result is cached on disk in the diffusers layout (``<cache>/dreambooth/<key>/unet/`` with
-safetensors weights), keyed by a hash of the photos and masks, every component of the base
-model that shapes the training (``DiffusionModels.model_key``: UNet, VAE or tiny VAE, text
-encoder, tokenizer, scheduler, dtype) and every setting that changes the weights: a second
-transfer with the same photos loads it instead of training again.
+The result is cached on disk (:mod:`mitexture.guidance.cache`) in the diffusers layout
+(``<cache>/dreambooth/<key>/unet/`` with safetensors weights), keyed by a hash of the photos
+and masks, every component of the base model that shapes the training
+(``DiffusionModels.model_key``: UNet, VAE or tiny VAE, text encoder, tokenizer, scheduler,
+dtype) and every setting that changes the weights: a second transfer with the same photos
+loads it instead of training again.
 """
 
 from __future__ import annotations
@@ -18,53 +19,18 @@ from __future__ import annotations
 import copy
 import hashlib
 import json
-import os
-import shutil
-import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
 
 from ..config import PersonalizeConfig
 from ..errors import MitextureError
-from ..hub import unreadable_message
+from .cache import PersonalizeResult, cache_root, cached_or_trained, load_cached
 from .prompts import instance_prompt
 
 CACHE_VERSION = 1
 """Bumped whenever the training procedure changes what a key's weights would be."""
-
-
-@dataclass
-class PersonalizeResult:
-    """The personalised UNet and how it was obtained."""
-
-    unet: object
-    key: str
-    path: Path | None
-    cached: bool
-    prompt: str
-    losses: list[float] = field(default_factory=list)
-    seconds: float = 0.0
-
-    def info(self) -> dict:
-        return {
-            "cache_key": self.key,
-            "path": str(self.path) if self.path else None,
-            "cached": self.cached,
-            "prompt": self.prompt,
-            "steps_trained": len(self.losses),
-            "loss_first": float(np.mean(self.losses[:10])) if self.losses else None,
-            "loss_last": float(np.mean(self.losses[-10:])) if self.losses else None,
-            "seconds": self.seconds,
-        }
-
-
-def cache_root(cfg: PersonalizeConfig) -> Path:
-    """``personalize.cache_dir``, else ``$MITEXTURE_CACHE`` or ``~/.cache/mitexture``."""
-    from ..assets.mesh import default_cache_dir
-
-    return Path(cfg.cache_dir).expanduser() if cfg.cache_dir else default_cache_dir()
 
 
 def cache_key(photos_digest: str, model_key: str, cfg: PersonalizeConfig, seed: int) -> str:
@@ -122,16 +88,6 @@ def augment(photos: list, size: int, cfg: PersonalizeConfig, gen, batch: int):
     return torch.stack(out) * 2.0 - 1.0
 
 
-def cache_lock(path: Path):
-    """Hold an exclusive lock on the cache entry ``path`` (a ``.lock`` file beside it) while
-    it is looked up and, on a miss, trained and saved. Runs of a sweep that share photos then
-    train the model once: the second waits, then finds it cached."""
-    from ..files import lock
-
-    path = Path(path)
-    return lock(path.parent / f"{path.name}.lock")
-
-
 def personalize(
     models,
     photos,
@@ -151,47 +107,14 @@ def personalize(
     if cfg.steps == 0:  # no personalisation: eps_psi is the base model itself
         return PersonalizeResult(models.unet, key, None, cached=False, prompt=prompt)
     path = cache_root(cfg) / "dreambooth" / key
-    t0 = time.perf_counter()
-    with cache_lock(path):
-        if not force and (path / "done.json").is_file():
-            unet = load_personalized(models, path)
-            return PersonalizeResult(
-                unet, key, path, cached=True, prompt=prompt, seconds=time.perf_counter() - t0
-            )
-        unet, losses = train_dreambooth(models, photos, cfg, prompt, seed=seed, progress=progress)
-        _save(unet, path, {"prompt": prompt, "steps": cfg.steps, "losses": losses, "key": key})
-        # the run goes on with the UNet as cached, not as trained: the two differ in their
-        # last bits (measured with diffusers 0.43), and a run that trained must be the run
-        # its --resume, which loads, continues (tests/test_transfer.py)
-        del unet
-        unet = load_personalized(models, path)
-    return PersonalizeResult(
-        unet, key, path, cached=False, prompt=prompt, losses=losses,
-        seconds=time.perf_counter() - t0,
-    )  # fmt: skip
-
-
-def personalize_tiny(
-    photos, tiny_cfg, *, seed: int = 0, progress: bool = True, cache: Path, force: bool = False
-) -> PersonalizeResult:
-    """The tiny backend's personalisation: a pixel-space prior trained from scratch on the
-    photos (:mod:`mitexture.guidance.tiny`), cached like a DreamBooth UNet."""
-    from . import tiny
-
-    key = tiny.tiny_cache_key(photos.digest(), tiny_cfg, seed)
-    path = Path(cache) / "tiny" / key
-    t0 = time.perf_counter()
-    with cache_lock(path):
-        if not force and (path / "done.json").is_file():
-            unet = _load_cached(path, lambda: tiny.load_tiny(path))
-            return PersonalizeResult(
-                unet, key, path, cached=True, prompt="", seconds=time.perf_counter() - t0
-            )
-        unet, losses = tiny.train_tiny_prior(photos, tiny_cfg, seed=seed, progress=progress)
-        _save(unet, path, {"steps": tiny_cfg.steps, "losses": losses, "key": key})
-        unet = _load_cached(path, lambda: tiny.load_tiny(path))  # as cached (see above)
-    return PersonalizeResult(
-        unet, key, path, cached=False, prompt="", losses=losses, seconds=time.perf_counter() - t0
+    return cached_or_trained(
+        path,
+        key,
+        load=lambda: load_personalized(models, path),
+        train=lambda: train_dreambooth(models, photos, cfg, prompt, seed=seed, progress=progress),
+        info={"prompt": prompt, "steps": cfg.steps},
+        prompt=prompt,
+        force=force,
     )
 
 
@@ -283,7 +206,7 @@ def load_personalized(models, path: Path):
         with quiet_libraries():
             return UNet2DConditionModel.from_pretrained(path / "unet", low_cpu_mem_usage=False)
 
-    unet = _load_cached(path, load)
+    unet = load_cached(path, load)
     with quiet_libraries():  # diffusers warns on any dtype cast after loading
         unet.to(models.device, models.dtype).eval().requires_grad_(False)
     if getattr(models, "channels_last", False):
@@ -291,33 +214,3 @@ def load_personalized(models, path: Path):
 
         unet.to(memory_format=torch.channels_last)
     return unet
-
-
-def _load_cached(path: Path, load):
-    """``load()`` of the cache entry ``path``; a damaged entry (truncated weights, a missing
-    file, a bad config) is one line that names it and says how to recover."""
-    try:
-        return load()
-    except Exception as exc:
-        raise MitextureError(
-            unreadable_message(
-                "the cached personalised model", path, exc, "delete that folder to retrain"
-            )
-        ) from None
-
-
-def _save(unet, path: Path, info: dict) -> None:
-    """Write the UNet (safetensors) and ``done.json`` into ``path`` atomically: a folder that
-    is there is complete."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.parent / f".{path.name}.tmp{os.getpid()}"
-    shutil.rmtree(tmp, ignore_errors=True)
-    from .models import quiet_libraries
-
-    with quiet_libraries():
-        unet.save_pretrained(tmp / "unet", safe_serialization=True)
-    (tmp / "done.json").write_text(json.dumps(info))
-    if path.exists():  # a concurrent run finished first: theirs is as good as ours
-        shutil.rmtree(tmp, ignore_errors=True)
-        return
-    os.replace(tmp, path)

@@ -281,3 +281,24 @@ def load_tiny(path: Path, device="cpu") -> PixelUNet:
     with quiet_libraries():
         unet = PixelUNet.from_pretrained(path / "unet", low_cpu_mem_usage=False)
     return unet.to(device).eval().requires_grad_(False)
+
+
+def personalize_tiny(
+    photos, tiny_cfg, *, seed: int = 0, progress: bool = True, cache: Path, force: bool = False
+):
+    """The tiny backend's personalisation (a
+    :class:`~mitexture.guidance.cache.PersonalizeResult`): the prior trained from scratch on
+    ``photos``, or loaded from ``cache/tiny/<key>`` when this exact training was done before,
+    cached as DreamBooth's UNet is (:mod:`mitexture.guidance.cache`)."""
+    from .cache import cached_or_trained, load_cached
+
+    key = tiny_cache_key(photos.digest(), tiny_cfg, seed)
+    path = Path(cache) / "tiny" / key
+    return cached_or_trained(
+        path,
+        key,
+        load=lambda: load_cached(path, lambda: load_tiny(path)),
+        train=lambda: train_tiny_prior(photos, tiny_cfg, seed=seed, progress=progress),
+        info={"steps": tiny_cfg.steps},
+        force=force,
+    )

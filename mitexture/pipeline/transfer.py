@@ -315,18 +315,19 @@ def personalize_stage(cfg: TransferConfig, photos, models, *, progress: bool = T
     """(PersonalizeResult, models): DreamBooth on ``models`` (diffusers), or the tiny prior
     trained from scratch, whose models are then built around it."""
     from ..guidance import dreambooth, tiny
+    from ..guidance.cache import cache_root
 
     if cfg.model.resolved_backend == "diffusers":
         psi = dreambooth.personalize(
             models, photos, cfg.personalize, seed=cfg.seed, progress=progress
         )
         return psi, models
-    psi = dreambooth.personalize_tiny(
+    psi = tiny.personalize_tiny(
         photos,
         cfg.tiny,
         seed=cfg.seed,
         progress=progress,
-        cache=dreambooth.cache_root(cfg.personalize),
+        cache=cache_root(cfg.personalize),
     )
     return psi, tiny.tiny_models(psi.unet, cfg.model.device)
 
