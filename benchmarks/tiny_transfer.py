@@ -3,7 +3,7 @@
 For every photo set in ``shared/data/photos`` and each of two shared meshes, runs
 ``mitexture transfer`` with the defaults (the tiny backend, the studio envmap; the prior is
 trained once per photo set and cached), then scores the result with
-``mitexture.evaluate.evaluate_result`` as ``mitexture evaluate`` does (256 px, 64 spp): colour
+``mitexture.evaluate.suite.evaluate_run`` as ``mitexture evaluate`` does (256 px, 64 spp): colour
 and patch SWD as ratios to the mean-colour texture (< 1 is better), next to the naive
 block-copy baseline, and the luminance / chroma detail ratios to the photos (1 = the photos'
 own fine detail; chroma far above luminance = colour grain). Writes a markdown table and a
@@ -45,7 +45,7 @@ def main() -> int:
     from PIL import Image
 
     from mitexture.config import load_transfer_config
-    from mitexture.evaluate.appearance import evaluate_result
+    from mitexture.evaluate.suite import evaluate_run
     from mitexture.pipeline.transfer import run_transfer
 
     root = DATA / "photos"
@@ -68,7 +68,7 @@ def main() -> int:
                 root / s, MESHES[m], None, out, cfg, overwrite=True, progress=False
             )
             wall = time.perf_counter() - t0
-            ev = evaluate_result(out, root / s, res=256, spp=64)
+            ev = evaluate_run(out, root / s, clip=None, res=256, spp=64)["appearance"]
             bc = ev["baseline_block_copy"]
             rows.append(
                 {

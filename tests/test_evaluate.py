@@ -22,13 +22,13 @@ from mitexture.evaluate import (
     detail_sums,
     erode,
     evaluate_appearance,
-    evaluate_result,
     extract_patches,
     foreground_crop,
     mean_colour_maps,
     patch_swd,
     sliced_wasserstein,
 )
+from mitexture.evaluate.suite import evaluate_run
 
 
 def mean_abs_projection(d: int) -> float:
@@ -345,7 +345,7 @@ def fitted(tmp_path_factory):
 
 def test_evaluate_result_folder(fitted, tmp_path):
     out, views = fitted
-    scores = evaluate_result(out, views, res=64, spp=4)
+    scores = evaluate_run(out, views, clip=None, res=64, spp=4)["appearance"]
     assert scores["envmap"].endswith(("envmap.exr", "envmap.hdr"))
     assert scores["n_photos"] == 3
     for key in ("colour_swd", "patch_swd", "colour_ratio", "patch_ratio"):
@@ -354,10 +354,10 @@ def test_evaluate_result_folder(fitted, tmp_path):
         assert scores[key] >= 0 or math.isnan(scores[key]), key  # 32 px views: maybe no inside
 
     with pytest.raises(MitextureError, match="not found"):
-        evaluate_result(tmp_path / "nowhere", views)
+        evaluate_run(tmp_path / "nowhere", views, clip=None)
     bare = tmp_path / "bare"
     shutil.copytree(out, bare)
     for p in bare.glob("envmap.*"):
         p.unlink()
     with pytest.raises(MitextureError, match="no envmap"):
-        evaluate_result(bare, views, res=32, spp=1)
+        evaluate_run(bare, views, clip=None, res=32, spp=1)

@@ -4,10 +4,11 @@
 Wasserstein distances between their foreground colours and between their 7x7 patches, each
 reported as a ratio to a flat mean-colour texture on the same mesh, and the renders' fine
 detail (mean |Laplacian| of luminance and of opponent chroma) as a ratio to the photos'
-(offline, no learned weights). ``clip`` is the paper's CLIP image-feature similarity (when CLIP weights exist);
-``suite.evaluate_run`` runs both, under the run's envmap and any relighting envmaps, for
-``mitexture evaluate`` and the sweep. Importing this package is cheap; torch, transformers
-and mitsuba load only when something is rendered or embedded.
+(offline, no learned weights). ``clip`` is the paper's CLIP image-feature similarity (when CLIP
+weights exist). ``suite.evaluate_run``, the one evaluation of a result folder, runs both
+through the result's own renderer, under the run's envmap and any relighting envmaps, for
+``mitexture evaluate``, the sweep and the demo. Importing this package is cheap; torch,
+transformers and mitsuba load only when something is rendered or embedded.
 """
 
 from __future__ import annotations
@@ -19,7 +20,6 @@ from .appearance import (
     detail_sums,
     erode,
     evaluate_appearance,
-    evaluate_result,
     extract_patches,
     foreground_crop,
     mean_colour_maps,
@@ -35,7 +35,6 @@ __all__ = [
     "detail_sums",
     "erode",
     "evaluate_appearance",
-    "evaluate_result",
     "extract_patches",
     "foreground_crop",
     "mean_colour_maps",

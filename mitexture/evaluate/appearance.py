@@ -36,7 +36,6 @@ from __future__ import annotations
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 
@@ -654,56 +653,3 @@ def evaluate_appearance(
     out = scorer.score(maps, res=res, spp=spp, views=views, baselines=baselines)
     out["seconds"] = time.perf_counter() - t0  # with the scene build and the photos' features
     return out
-
-
-def evaluate_result(
-    result_dir,
-    images_dir,
-    masks_dir=None,
-    *,
-    envmap=None,
-    envmap_scale: float | None = None,
-    envmap_rotation_deg: float | None = None,
-    res: int = 256,
-    spp: int = 64,
-    variant: str = "llvm_ad_rgb",
-    baselines: bool = True,
-    n_proj: int = 256,
-    seed: int = 0,
-) -> dict:
-    """``evaluate_appearance`` of a result folder against a folder of photos.
-
-    Photos load with ``load_photos`` (alpha, else ``masks_dir``). The envmap defaults to the
-    result's own copy (``envmap.hdr`` / ``envmap.exr``); scale, rotation and the render depth
-    default to the run's ``config.yaml``. Adds ``result``, ``images`` and ``envmap`` (paths)
-    to the returned dict.
-    """
-    from ..assets.envmap import load_envmap
-    from ..assets.photos import load_photos
-    from ..pipeline.result import load_result
-
-    result_dir = Path(result_dir)
-    result = load_result(result_dir)
-    photos = load_photos(images_dir, masks_dir)
-    if envmap is None:
-        envmap = result.envmap_path
-    lighting = result.config.envmap
-    scores = evaluate_appearance(
-        result.mesh,
-        result.maps(),
-        photos,
-        load_envmap(envmap),
-        res=res,
-        spp=spp,
-        variant=variant,
-        baselines=baselines,
-        n_proj=n_proj,
-        seed=seed,
-        envmap_scale=lighting.scale if envmap_scale is None else float(envmap_scale),
-        envmap_rotation_deg=(
-            lighting.rotation_deg if envmap_rotation_deg is None else float(envmap_rotation_deg)
-        ),
-        max_depth=result.config.render.max_depth,
-    )
-    scores.update(result=str(result_dir), images=str(images_dir), envmap=str(envmap))
-    return scores

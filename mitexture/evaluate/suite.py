@@ -1,6 +1,9 @@
 """The whole evaluation of one result: appearance, CLIP similarity and relighting.
 
-``evaluate_run`` is what ``mitexture evaluate`` and the sweep call. For the run's own envmap
+``evaluate_run`` is the one evaluation of a result folder: ``mitexture evaluate``, the sweep
+and the demo call it. It renders through the result's own renderer
+(:meth:`~mitexture.pipeline.result.Result.renderer`: the run's path depth, filter, variant,
+envmap scale and rotation), so a result is scored as it was made. For the run's own envmap
 and for every extra envmap it renders the 4 standard views once, and scores those same
 renders with the offline appearance metric (``appearance``) and, when a CLIP model is at hand,
 with the paper's CLIP image-feature similarity (``clip``). Under an extra envmap the photos
@@ -114,7 +117,8 @@ def evaluate_run(
     "none" skips it; any other string (hub id or folder) is required, and missing weights
     raise MitextureError. ``res`` / ``spp``: the standard views' size and samples.
 
-    Returns ``{"appearance": evaluate_result's dict under the own envmap, "clip": {"model",
+    Returns ``{"appearance": the appearance scores under the own envmap (the keys of
+    ``evaluate_appearance``, plus ``result``, ``images`` and ``envmap`` paths), "clip": {"model",
     "similarity", "per_view": {view: cos}, ...} or None, "notes": [str], "relight":
     {envmap stem: {"envmap": path, "appearance": {...}, "clip": {...} or None}}}``.
     """

@@ -121,11 +121,16 @@ def run_demo(
     t2 = time.perf_counter()
     scores = None
     try:
-        from ..evaluate.appearance import evaluate_result
+        from ..evaluate.suite import evaluate_run
 
-        scores = evaluate_result(
-            res, photos, res / "inputs" / "masks", res=settings.eval_res, spp=settings.eval_spp
-        )
+        scores = evaluate_run(
+            res,
+            photos,
+            masks_dir=res / "inputs" / "masks",
+            clip=None,  # the report shows the offline metric only
+            res=settings.eval_res,
+            spp=settings.eval_spp,
+        )["appearance"]
     except MitextureError as exc:  # the report is still useful without the metric
         print(f"(appearance metric skipped: {exc})")
     t3 = time.perf_counter()
