@@ -65,8 +65,7 @@ class FitRenderConfig(RenderConfig):
 
     def validate(self) -> None:
         super().validate()
-        if self.spp_grad < 0:
-            raise MitextureError("render.spp_grad must be >= 0 (0 = render.spp)")
+        _nonnegative(self, "spp_grad")  # 0 = render.spp
 
     @property
     def adjoint_spp(self) -> int:
@@ -88,8 +87,7 @@ class TransferRenderConfig(RenderConfig):
 
     def validate(self) -> None:
         super().validate()
-        if self.forward_spp < 0:
-            raise MitextureError("render.forward_spp must be >= 0 (0 = render.spp)")
+        _nonnegative(self, "forward_spp")  # 0 = render.spp
 
 
 @dataclass
@@ -135,10 +133,7 @@ class TextureConfig:
 
     def validate(self) -> None:
         _positive(self, "res", "levels")
-        if self.material_skip < 0:
-            raise MitextureError("texture.material_skip must be >= 0")
-        if self.chroma_skip < 0:
-            raise MitextureError("texture.chroma_skip must be >= 0")
+        _nonnegative(self, "material_skip", "chroma_skip")
         if self.detail_skip != "auto" and self.detail_skip < 0:
             raise MitextureError("texture.detail_skip must be 'auto' or >= 0")
         if not 0.0 <= self.roughness_min < self.roughness_max <= 1.0:
@@ -179,8 +174,7 @@ class HashGridConfig:
             raise MitextureError("hashgrid.log2_table must be in [4, 24]")
         if not self.per_level_scale >= 1.0:
             raise MitextureError("hashgrid.per_level_scale must be >= 1")
-        if self.hidden_layers < 0:
-            raise MitextureError("hashgrid.hidden_layers must be >= 0")
+        _nonnegative(self, "hidden_layers")
 
 
 @dataclass
@@ -230,8 +224,7 @@ class OptimBase:
             raise MitextureError("optim.ema must be in [0, 1)")
         if not 0.0 < self.level_lr <= 1.0:
             raise MitextureError("optim.level_lr must be in (0, 1]")
-        if min(self.tv_roughness, self.tv_metallic) < 0:
-            raise MitextureError("optim.tv_* weights must be >= 0")
+        _nonnegative(self, "tv_roughness", "tv_metallic")
 
 
 @dataclass
@@ -250,8 +243,7 @@ class OptimConfig(OptimBase):
     def validate(self) -> None:
         super().validate()
         _positive(self, "batch")
-        if self.metallic_prior < 0:
-            raise MitextureError("optim.metallic_prior must be >= 0")
+        _nonnegative(self, "metallic_prior")
 
 
 @dataclass
@@ -313,8 +305,7 @@ class ModelConfig:
             raise MitextureError(f"model.device must be cpu or cuda, not {self.device!r}")
         if self.dtype == "float16" and self.device == "cpu":
             raise MitextureError("model.dtype float16 needs model.device cuda (use bfloat16)")
-        if self.controlnet_scale < 0:
-            raise MitextureError("model.controlnet_scale must be >= 0")
+        _nonnegative(self, "controlnet_scale")
 
     @property
     def resolved_backend(self) -> str:
@@ -415,8 +406,7 @@ class PersonalizeConfig:
 
     def validate(self) -> None:
         _positive(self, "lr", "batch", "crop_scale", "max_grad_norm")
-        if self.steps < 0 or self.warmup < 0 or self.resolution < 0:
-            raise MitextureError("personalize.steps, warmup and resolution must be >= 0")
+        _nonnegative(self, "steps", "warmup", "resolution")
         if not self.token.strip():
             raise MitextureError("personalize.token must not be empty")
         if self.crop_scale > 1:
@@ -485,16 +475,12 @@ class GuidanceConfig:
 
     def validate(self) -> None:
         _positive(self, "camera_lr", "lora_rank", "phi_updates", "cfg", "cfg_phi")
-        if self.phi_lr <= 0 or self.patches < 0:
-            raise MitextureError("guidance.phi_lr must be > 0 and guidance.patches >= 0")
+        _positive(self, "phi_lr")
+        _nonnegative(self, "patches", "grad_clip", "encode_res", "camera_hidden")
         if not 0.0 < self.t_min < self.t_max <= 1.0:
             raise MitextureError("guidance.t_min/t_max must satisfy 0 < t_min < t_max <= 1")
         if self.t_max_final and not self.t_min < self.t_max_final <= 1.0:
             raise MitextureError("guidance.t_max_final must be in (t_min, 1] (or 0 = off)")
-        if self.grad_clip < 0 or self.encode_res < 0:
-            raise MitextureError("guidance.grad_clip and encode_res must be >= 0")
-        if self.camera_hidden < 0:
-            raise MitextureError("guidance.camera_hidden must be >= 0")
 
 
 @dataclass
@@ -547,8 +533,7 @@ class TransferOptimConfig(OptimBase):
 
     def validate(self) -> None:
         super().validate()
-        if self.colour_anchor < 0:
-            raise MitextureError("optim.colour_anchor must be >= 0")
+        _nonnegative(self, "colour_anchor")
 
 
 @dataclass
@@ -640,27 +625,27 @@ def _validate_sections(cfg) -> None:
 
 
 def _positive(obj, *names: str) -> None:
-    section = _SECTION.get(type(obj), type(obj).__name__)
+    _bounded(obj, names, lambda v: v > 0, "> 0")
+
+
+def _nonnegative(obj, *names: str) -> None:
+    _bounded(obj, names, lambda v: v >= 0, ">= 0")
+
+
+def _bounded(obj, names, ok, words: str) -> None:
+    section = next((_SECTION[c] for c in type(obj).__mro__ if c in _SECTION), "")
     for n in names:
-        if getattr(obj, n) <= 0:
-            raise MitextureError(f"{section}.{n} must be > 0, got {getattr(obj, n)}")
+        if not ok(getattr(obj, n)):
+            raise MitextureError(f"{section}.{n} must be {words}, got {getattr(obj, n)}")
 
 
-_SECTION = {
-    RenderConfig: "render",
-    FitRenderConfig: "render",
-    TransferRenderConfig: "render",
-    TextureConfig: "texture",
-    HashGridConfig: "hashgrid",
-    EnvmapConfig: "envmap",
-    OptimBase: "optim",
-    OptimConfig: "optim",
-    ModelConfig: "model",
-    TinyConfig: "tiny",
-    PersonalizeConfig: "personalize",
-    GuidanceConfig: "guidance",
-    CameraSamplingConfig: "cameras",
-    TransferOptimConfig: "optim",
+_SECTION = {  # each section's class (and its dataclass bases) -> its key in the configs
+    base: name
+    for root in (FitConfig, TransferConfig)
+    for name, tp in typing.get_type_hints(root).items()
+    if dataclasses.is_dataclass(tp)
+    for base in tp.__mro__
+    if dataclasses.is_dataclass(base)
 }
 
 
@@ -670,116 +655,174 @@ def to_dict(cfg: Any) -> dict:
     return dataclasses.asdict(cfg)
 
 
-def from_dict(cls: type[T], data: dict, prefix: str = "") -> T:
-    """Build ``cls`` from a nested dict; unknown keys and wrong types are errors."""
+def keys(cls: type, prefix: str = "") -> list[str]:
+    """Every leaf key of ``cls``, dotted (``optim.steps``)."""
+    out = []
+    for name, tp in typing.get_type_hints(cls).items():
+        out += keys(tp, f"{prefix}{name}.") if dataclasses.is_dataclass(tp) else [prefix + name]
+    return out
+
+
+def key_type(cls: type, key: str, *, what: str = "config key") -> Any:
+    """The declared type of the dotted ``key`` of ``cls`` (an unknown key is an error)."""
+    tp = cls
+    for part in key.split("."):
+        hints = typing.get_type_hints(tp) if dataclasses.is_dataclass(tp) else {}
+        if part not in hints:
+            raise unknown_key(key, cls, what)
+        tp = hints[part]
+    return tp
+
+
+def unknown_key(key: str, cls: type, what: str = "config key") -> MitextureError:
+    """One line naming an unknown key, with the closest known one and where the rest are."""
+    import difflib
+
+    known = keys(cls)
+    close = difflib.get_close_matches(key, known, n=1)
+    hint = f"did you mean {close[0]}? " if close else ""
+    where = (
+        "--help-config lists every key" if what == "config key" else "known: " + ", ".join(known)
+    )
+    return MitextureError(f"unknown {what} {key!r} ({hint}{where})")
+
+
+def from_dict(
+    cls: type[T], data: dict | None, prefix: str = "", *, what: str = "config key", root=None
+) -> T:
+    """Build ``cls`` from a nested dict (None: its defaults); unknown keys and wrong types are
+    one-line errors naming the dotted key (``what`` says what kind of key)."""
+    if data is None:
+        data = {}
     if not isinstance(data, dict):
-        raise MitextureError(f"config section {prefix or '<root>'!r} must be a mapping")
+        raise MitextureError(f"{what} {prefix[:-1] or '<root>'!r} must be a mapping, got {data!r}")
+    root = root or cls
     hints = typing.get_type_hints(cls)
-    names = {f.name for f in dataclasses.fields(cls)}
-    for key in data:
-        if key not in names:
-            raise MitextureError(f"unknown config key {prefix + str(key)!r}")
     kwargs = {}
-    for f in dataclasses.fields(cls):
-        if f.name not in data:
-            continue
-        tp = hints[f.name]
-        if dataclasses.is_dataclass(tp):
-            kwargs[f.name] = from_dict(tp, data[f.name], prefix + f.name + ".")
-        else:
-            kwargs[f.name] = _coerce(data[f.name], tp, prefix + f.name)
+    for k, v in data.items():
+        if k not in hints:
+            raise unknown_key(prefix + str(k), root, what)
+        tp, key = hints[k], prefix + k
+        sub = dataclasses.is_dataclass(tp)
+        kwargs[k] = (
+            from_dict(tp, v, key + ".", what=what, root=root)
+            if sub
+            else coerce(v, tp, key, what=what)
+        )
     return cls(**kwargs)
 
 
-def _coerce(value: Any, tp: Any, key: str) -> Any:
-    origin = typing.get_origin(tp)
-    if origin is Literal:  # a choice: validated here, for every choice field at once
-        choices = typing.get_args(tp)
-        if value not in choices:
-            raise MitextureError(
-                f"config key {key!r} must be one of {', '.join(map(str, choices))}, not {value!r}"
-            )
-        return value
+_NAMES = {
+    int: ("an integer", "integers"),
+    float: ("a number", "numbers"),
+    str: ("a string", "strings"),
+}
+_NAMES |= {bool: ("true or false", "booleans"), type(None): ("null", "nulls")}
+_BOOLS = {"true": True, "yes": True, "1": True, "false": False, "no": False, "0": False}
+
+
+def _describe(tp: Any) -> str:
+    origin, args = typing.get_origin(tp), typing.get_args(tp)
+    if origin is Literal:
+        return "one of " + ", ".join(map(str, args))
     if origin in (typing.Union, types.UnionType):
-        args = typing.get_args(tp)
+        return " or ".join(map(_describe, args))
+    if origin in (list, tuple):
+        return f"a list of {_NAMES[args[0]][1]}" if args and args[0] in _NAMES else "a list"
+    if origin is dict:
+        return "a mapping"
+    return _NAMES.get(tp, (str(tp),))[0]
+
+
+def coerce(value: Any, tp: Any, key: str, *, what: str = "config key", text: bool = False) -> Any:
+    """``value`` as the declared type ``tp`` of ``key``: the one conversion of YAML presets,
+    ``--set``, flags, saved runs and sweep grids (Literal choices, unions, lists and tuples,
+    mappings, bool, int, float, str). ``text``: ``value`` is typed text (``--set k=v``), read
+    as YAML unless the field is a string, which takes the text as it is."""
+    if text and tp is not str:
+        value = _read_text(value)
+    origin, args = typing.get_origin(tp), typing.get_args(tp)
+    if origin is Literal:
+        if value in args:
+            return value
+    elif origin in (typing.Union, types.UnionType):
         if value is None and type(None) in args:
             return None
         for a in args:
-            if a is type(None):
-                continue
             try:
-                return _coerce(value, a, key)
+                return coerce(value, a, key, what=what)
             except MitextureError:
                 pass
-        raise MitextureError(f"config key {key!r}: cannot use {value!r} as {tp}")
-    if origin in (list, tuple):
-        (inner, *_) = typing.get_args(tp) or (Any,)
-        if not isinstance(value, (list, tuple)):
-            raise MitextureError(f"config key {key!r} must be a list, got {value!r}")
-        items = [_coerce(v, inner, key) for v in value]
-        return tuple(items) if origin is tuple else items
-    if tp is bool:
-        if isinstance(value, bool):
+    elif origin in (list, tuple):
+        if isinstance(value, (list, tuple)):
+            items = [coerce(v, args[0] if args else Any, key, what=what) for v in value]
+            return tuple(items) if origin is tuple else items
+    elif origin is dict:
+        if isinstance(value, dict):
+            return {
+                k: coerce(v, args[1] if args else Any, key, what=what) for k, v in value.items()
+            }
+    elif tp is bool:
+        if isinstance(value, bool) or (isinstance(value, str) and value.lower() in _BOOLS):
+            return value if isinstance(value, bool) else _BOOLS[value.lower()]
+    elif tp is int:
+        if isinstance(value, float) and value.is_integer():
+            return int(value)
+        if isinstance(value, int) and not isinstance(value, bool):
             return value
-        if isinstance(value, str) and value.lower() in ("true", "false", "yes", "no", "1", "0"):
-            return value.lower() in ("true", "yes", "1")
-        raise MitextureError(f"config key {key!r} must be true or false, got {value!r}")
-    if tp is int:
-        if isinstance(value, bool) or not isinstance(value, int):
-            if isinstance(value, float) and value.is_integer():
-                return int(value)
-            raise MitextureError(f"config key {key!r} must be an integer, got {value!r}")
-        return value
-    if tp is float:
+    elif tp is float:
         if isinstance(value, str):  # YAML 1.1 reads '1e-2' (no dot) as a string
             try:
                 return float(value)
             except ValueError:
                 pass
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise MitextureError(f"config key {key!r} must be a number, got {value!r}")
-        return float(value)
-    if tp is str:
-        if not isinstance(value, str):
-            raise MitextureError(f"config key {key!r} must be a string, got {value!r}")
-        return value
-    return value
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
+            return float(value)
+    elif tp is str:
+        if isinstance(value, str):
+            return value
+    elif tp is not type(None):
+        return value  # Any, or a section given whole (checked by from_dict)
+    raise MitextureError(f"{what} {key!r} must be {_describe(tp)}, got {value!r}")
 
 
-def parse_override(text: str) -> tuple[list[str], Any]:
-    """``a.b=c`` -> (['a', 'b'], yaml-parsed c)."""
+def _read_text(raw: str) -> Any:
     import yaml
 
-    if "=" not in text:
-        raise MitextureError(f"--set expects key=value, got {text!r}")
-    key, raw = text.split("=", 1)
-    key = key.strip()
-    if not key:
-        raise MitextureError(f"--set expects key=value, got {text!r}")
     try:
-        value = yaml.safe_load(raw) if raw.strip() else ""
+        return yaml.safe_load(raw) if raw.strip() else ""
     except yaml.YAMLError:
-        value = raw
-    return key.split("."), value
+        return raw
 
 
-def apply_override(data: dict, path: list[str], value: Any, cls: type) -> None:
-    """Set ``data[path]`` after checking that the key exists in ``cls``."""
-    node, node_cls = data, cls
-    for i, part in enumerate(path):
-        names = {f.name: f for f in dataclasses.fields(node_cls)}
-        if part not in names:
-            raise MitextureError(f"unknown config key {'.'.join(path)!r}")
-        if i == len(path) - 1:
-            node[part] = value
-        else:
-            sub = typing.get_type_hints(node_cls)[part]
-            if not dataclasses.is_dataclass(sub):
-                raise MitextureError(f"unknown config key {'.'.join(path)!r}")
-            node = node.setdefault(part, {})
-            if not isinstance(node, dict):
-                raise MitextureError(f"config section {part!r} must be a mapping")
-            node_cls = sub
+def apply_override(data: dict, text: str, cls: type) -> None:
+    """Apply ``a.b=c`` to the nested dict ``data`` of ``cls``: the key must exist, and ``c``
+    is read as its field's type."""
+    key, sep, raw = text.partition("=")
+    key = key.strip()
+    if not sep or not key:
+        raise MitextureError(f"--set expects key=value, got {text!r}")
+    tp = key_type(cls, key)
+    *sections, leaf = key.split(".")
+    node = data
+    for part in sections:
+        node = node.setdefault(part, {})
+    node[leaf] = coerce(raw, tp, key, text=True)
+
+
+def _read_yaml(path: str | Path) -> dict:
+    import yaml
+
+    p = Path(path)
+    if not p.is_file():
+        raise MitextureError(f"config file not found: {p}")
+    try:
+        data = yaml.safe_load(p.read_text()) or {}
+    except yaml.YAMLError as exc:
+        raise MitextureError(f"config file {p} is not valid YAML ({one_line(exc)})") from None
+    if not isinstance(data, dict):
+        raise MitextureError(f"config file {p} must hold a mapping")
+    return data
 
 
 def load_config(
@@ -792,32 +835,17 @@ def load_config(
 ) -> T:
     """Defaults <- ``base`` dict <- YAML file(s) <- ``key=value`` overrides, then validated
     (unless ``validate`` is False: types and choices are still checked)."""
-    import yaml
-
     data = to_dict(cls())
     _merge(data, base or {})
     # several presets apply in order, later ones winning (a sweep's base preset, then its
     # ablation preset)
-    paths = (
-        []
-        if yaml_path is None
-        else (list(yaml_path) if isinstance(yaml_path, (list, tuple)) else [yaml_path])
-    )
-    for yaml_path in paths:
-        p = Path(yaml_path)
-        if not p.is_file():
-            raise MitextureError(f"config file not found: {p}")
-        try:
-            loaded = yaml.safe_load(p.read_text()) or {}
-        except yaml.YAMLError as exc:
-            raise MitextureError(f"config file {p} is not valid YAML ({one_line(exc)})") from None
-        if not isinstance(loaded, dict):
-            raise MitextureError(f"config file {p} must hold a mapping")
+    paths = yaml_path if isinstance(yaml_path, (list, tuple)) else [yaml_path]
+    for p in filter(None, paths):
+        loaded = _read_yaml(p)
         from_dict(cls, loaded)  # reject unknown keys with their full names
         _merge(data, loaded)
     for text in overrides or []:
-        path, value = parse_override(text)
-        apply_override(data, path, value, cls)
+        apply_override(data, text, cls)
     cfg = from_dict(cls, data)
     if validate:
         cfg.validate()
@@ -871,15 +899,7 @@ def load_saved_config(cls: type[T], path: str | Path) -> T:
     that a run saved by an earlier version resumes as it started: ``guidance.cfg_phi`` 0
     meant "the same as guidance.cfg" before it became eps_phi's own scale, and a transfer
     saved before ``render.forward_spp`` existed showed the denoisers its spp render."""
-    import yaml
-
-    p = Path(path)
-    try:
-        data = yaml.safe_load(p.read_text()) or {}
-    except yaml.YAMLError as exc:
-        raise MitextureError(f"config file {p} is not valid YAML ({one_line(exc)})") from None
-    if not isinstance(data, dict):
-        raise MitextureError(f"config file {p} must hold a mapping")
+    data = _read_yaml(path)
     guidance, render = data.get("guidance"), data.get("render")
     if isinstance(guidance, dict) and guidance.get("cfg_phi") == 0:
         guidance["cfg_phi"] = guidance.get("cfg", 1.0)
@@ -906,18 +926,18 @@ def save_config(cfg: Any, path: str | Path) -> None:
     write_text(path, yaml.safe_dump(to_dict(cfg), sort_keys=False))
 
 
-def field_docs(cls: type, prefix: str = "") -> list[tuple[str, Any, str]]:
-    """(dotted key, default, docstring) for every leaf field, read from attribute docstrings."""
-    docs = _attribute_docstrings(cls)
+def field_docs(cfg: Any, prefix: str = "") -> list[tuple[str, Any, str]]:
+    """(dotted key, value, docstring) for every leaf field of the config ``cfg`` (a class:
+    its defaults), the docstrings read from the attribute docstrings."""
+    cfg = cfg() if isinstance(cfg, type) else cfg
+    docs = _attribute_docstrings(type(cfg))
     out = []
-    default = cls()
-    hints = typing.get_type_hints(cls)
-    for f in dataclasses.fields(cls):
-        tp = hints[f.name]
-        if dataclasses.is_dataclass(tp):
-            out += field_docs(tp, prefix + f.name + ".")
+    for f in dataclasses.fields(cfg):
+        v = getattr(cfg, f.name)
+        if dataclasses.is_dataclass(v):
+            out += field_docs(v, prefix + f.name + ".")
         else:
-            out.append((prefix + f.name, getattr(default, f.name), docs.get(f.name, "")))
+            out.append((prefix + f.name, v, docs.get(f.name, "")))
     return out
 
 
