@@ -6,9 +6,111 @@ from __future__ import annotations
 import argparse
 import os
 import sys
+import typing
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from collections.abc import Callable
 
 
-def _common_run_args(p: argparse.ArgumentParser) -> None:
+@dataclass(frozen=True)
+class Flag:
+    """A flag that stands for a configuration key, declared once: the parser takes its type
+    and choices from the key's field; the command turns it into ``key=value`` (before
+    ``--set``, which wins)."""
+
+    name: str
+    key: str | None
+    help: str
+    min: int | None = 1
+    """Smallest number accepted (a one-line error below it), or None."""
+    choices: tuple[str, ...] | None = None
+    """The choices offered (default: the field's Literal choices)."""
+    also: Callable[[Any], tuple[str, ...]] | None = None
+    """Further ``key=value`` the flag's value stands for, applied before every flag's own."""
+
+    @property
+    def dest(self) -> str:
+        return self.name[2:].replace("-", "_")
+
+
+SEED = Flag("--seed", "seed", "random seed", min=None)
+RUN_FLAGS = {
+    "fit": (
+        Flag("--steps", "optim.steps", "optimisation steps"),
+        Flag("--res", "render.res", "render resolution (views are resampled to it)"),
+        Flag(
+            "--spp",
+            "render.spp",
+            "samples per pixel of each step's image (its gradient pass: render.spp_grad)",
+        ),
+        Flag("--texture-res", "texture.res", "texture resolution"),
+        Flag(
+            "--texture",
+            "texture.kind",
+            "texture parameterisation: bitmap pyramid (default) or hash-grid neural field",
+        ),
+        Flag("--max-depth", "render.max_depth", "path depth (2 = direct light)"),
+        Flag("--batch", "optim.batch", "views rendered per step"),
+    ),
+    "model": (
+        Flag(
+            "--backend",
+            "model.backend",
+            "tiny: a prior trained on the photos, no pretrained weights (default without "
+            "--model); diffusers: Stable Diffusion + ControlNet",
+            choices=("tiny", "diffusers"),
+        ),
+        Flag(
+            "--model",
+            "model.model",
+            "diffusers model: hub id or folder (default: stable-diffusion-v1-5/"
+            "stable-diffusion-v1-5 with --backend diffusers)",
+            also=lambda v: ("model.backend=diffusers",),
+        ),
+        Flag(
+            "--device",
+            None,
+            "cuda: denoisers on the GPU and Mitsuba's cuda_ad_rgb variant",
+            choices=("cpu", "cuda"),
+            also=lambda v: (
+                ("model.device=cuda", "render.variant=cuda_ad_rgb") if v == "cuda" else ()
+            ),
+        ),
+    ),
+    "transfer": (
+        Flag(
+            "--controlnet",
+            "model.controlnet",
+            "ControlNet hub id or folder, or none (default: normal ControlNet)",
+        ),
+        Flag("--steps", "optim.steps", "distillation steps"),
+        Flag("--personalize-steps", "personalize.steps", "DreamBooth steps (0 = skip)", min=0),
+        Flag("--res", "render.res", "render resolution during distillation"),
+        Flag("--texture-res", "texture.res", "texture resolution"),
+        Flag("--texture", "texture.kind", "texture parameterisation"),
+    ),
+    "personalize": (Flag("--steps", "personalize.steps", "DreamBooth steps"),),
+}
+"""The flags of fit, transfer and personalize that set configuration keys (model: the
+denoiser flags of transfer and personalize)."""
+
+
+def _add_flags(p: argparse.ArgumentParser, command: str, flags) -> None:
+    from .config import FitConfig, TransferConfig, key_type
+
+    cls = FitConfig if command == "fit" else TransferConfig
+    for f in flags:
+        tp = key_type(cls, f.key) if f.key else str
+        literal = typing.get_origin(tp) is typing.Literal
+        choices = f.choices or (typing.get_args(tp) if literal else None)
+        kind = tp if tp in (int, float) else None
+        p.add_argument(f.name, type=kind, choices=choices, help=f.help)
+    p.set_defaults(config_flags=(*(p.get_default("config_flags") or ()), *flags))
+
+
+def _common_args(p: argparse.ArgumentParser, command: str, *, run: bool = True) -> None:
     p.add_argument("--config", help="YAML preset (see configs/)")
     p.add_argument(
         "--set",
@@ -17,38 +119,28 @@ def _common_run_args(p: argparse.ArgumentParser) -> None:
         metavar="KEY=VALUE",
         help="override a config key, e.g. --set optim.lr=0.01 (repeatable)",
     )
-    p.add_argument(
-        "--resume", action="store_true", help="continue a killed run from its checkpoint"
-    )
-    p.add_argument(
-        "--overwrite",
-        action="store_true",
-        help="replace the result in --out (only the files a result owns; never a folder that "
-        "holds the run's inputs or is not a result)",
-    )
-    p.add_argument("--seed", type=int, help="random seed")
+    if run:
+        p.add_argument(
+            "--resume", action="store_true", help="continue a killed run from its checkpoint"
+        )
+        p.add_argument(
+            "--overwrite",
+            action="store_true",
+            help="replace the result in --out (only the files a result owns; never a folder "
+            "that holds the run's inputs or is not a result)",
+        )
+    _add_flags(p, command, (SEED,))
     p.add_argument("--quiet", action="store_true", help="no progress bar")
-    p.add_argument("--help-config", action="store_true", help="list every config key and exit")
+    p.add_argument(
+        "--help-config",
+        action="store_true",
+        help="list every config key (with the value a run would use) and exit",
+    )
 
 
-def _model_args(p: argparse.ArgumentParser) -> None:
+def _model_args(p: argparse.ArgumentParser, command: str) -> None:
     p.add_argument("--masks", help="folder of foreground masks named like the photos")
-    p.add_argument(
-        "--backend",
-        choices=["tiny", "diffusers"],
-        help="tiny: a prior trained on the photos, no pretrained weights (default without "
-        "--model); diffusers: Stable Diffusion + ControlNet",
-    )
-    p.add_argument(
-        "--model",
-        help="diffusers model: hub id or folder (default: stable-diffusion-v1-5/"
-        "stable-diffusion-v1-5 with --backend diffusers)",
-    )
-    p.add_argument(
-        "--device",
-        choices=["cpu", "cuda"],
-        help="cuda: denoisers on the GPU and Mitsuba's cuda_ad_rgb variant",
-    )
+    _add_flags(p, command, RUN_FLAGS["model"])
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -64,22 +156,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--mesh", help="mesh file: OBJ, PLY, glTF/GLB (required)")
     p.add_argument("--envmap", help="HDR environment map, .hdr or .exr (required)")
     p.add_argument("--out", help="result folder (required)")
-    p.add_argument("--steps", type=int, help="optimisation steps")
-    p.add_argument("--res", type=int, help="render resolution (views are resampled to it)")
-    p.add_argument(
-        "--spp",
-        type=int,
-        help="samples per pixel of each step's image (its gradient pass: render.spp_grad)",
-    )
-    p.add_argument("--texture-res", type=int, help="texture resolution")
-    p.add_argument(
-        "--texture",
-        choices=["bitmap", "hashgrid"],
-        help="texture parameterisation: bitmap pyramid (default) or hash-grid neural field",
-    )
-    p.add_argument("--max-depth", type=int, help="path depth (2 = direct light)")
-    p.add_argument("--batch", type=int, help="views rendered per step")
-    _common_run_args(p)
+    _add_flags(p, "fit", RUN_FLAGS["fit"])
+    _common_args(p, "fit")
 
     p = sub.add_parser(
         "transfer",
@@ -91,29 +169,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--mesh", help="target mesh: OBJ, PLY, glTF/GLB (required)")
     p.add_argument("--out", help="result folder (required)")
     p.add_argument("--envmap", help="HDR envmap lighting the renders (default: soft studio)")
-    _model_args(p)
-    p.add_argument(
-        "--controlnet", help="ControlNet hub id or folder, or none (default: normal ControlNet)"
-    )
-    p.add_argument("--steps", type=int, help="distillation steps")
-    p.add_argument("--personalize-steps", type=int, help="DreamBooth steps (0 = skip)")
-    p.add_argument("--res", type=int, help="render resolution during distillation")
-    p.add_argument("--texture-res", type=int, help="texture resolution")
-    p.add_argument("--texture", choices=["bitmap", "hashgrid"], help="texture parameterisation")
-    _common_run_args(p)
+    _model_args(p, "transfer")
+    _add_flags(p, "transfer", RUN_FLAGS["transfer"])
+    _common_args(p, "transfer")
 
     p = sub.add_parser(
         "personalize",
         help="DreamBooth stage alone: fine-tune the model on the photos (cached)",
     )
     p.add_argument("--images", help="folder of photos (required)")
-    _model_args(p)
-    p.add_argument("--steps", type=int, help="DreamBooth steps")
-    p.add_argument("--config", help="YAML preset (see configs/)")
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
-    p.add_argument("--seed", type=int, help="random seed")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
-    p.add_argument("--help-config", action="store_true", help="list every config key and exit")
+    _model_args(p, "personalize")
+    _add_flags(p, "personalize", RUN_FLAGS["personalize"])
+    _common_args(p, "personalize", run=False)
 
     p = sub.add_parser("relight", help="render a result under new envmaps")
     p.add_argument("result", help="result folder")

@@ -7,17 +7,45 @@ from pathlib import Path
 from .errors import MitextureError
 
 
-def _print_config_help(cls) -> int:
+def _print_config_help(cfg, other=None, name: str = "") -> int:
+    """Every key with the value the run would use (``cfg``) and its docstring; ``other``'s
+    value beside it where it differs, marked ``# name:``."""
     from .config import field_docs
 
-    for key, default, doc in field_docs(cls):
-        print(f"{key} = {default!r}\n    {doc}")
+    alt = {k: v for k, v, _ in field_docs(other)} if other is not None else {}
+    for key, value, doc in field_docs(cfg):
+        note = f"  # {name}: {alt[key]!r}" if key in alt and alt[key] != value else ""
+        print(f"{key} = {value!r}{note}\n    {doc}")
     return 0
 
 
-def _positive_flag(name: str, value) -> None:
-    if value is not None and value <= 0:
-        raise MitextureError(f"{name} must be > 0, got {value}")
+def _check_min(name: str, value, lo: int = 1) -> None:
+    if value is not None and value < lo:
+        raise MitextureError(f"{name} must be {'> 0' if lo == 1 else f'>= {lo}'}, got {value}")
+
+
+def _positive_flags(args, *names: str) -> None:
+    for name in names:
+        _check_min(name, getattr(args, name[2:].replace("-", "_")))
+
+
+def _require(args, command: str, *names: str) -> None:
+    """Checked here, not by argparse, so that --help-config needs no inputs."""
+    missing = [f"--{n}" for n in names if not getattr(args, n)]
+    if missing:
+        raise MitextureError(f"{command} needs {', '.join(missing)}")
+
+
+def _flag_overrides(args) -> list[str]:
+    """The ``key=value`` overrides that the configuration flags given stand for (declared in
+    ``cli.RUN_FLAGS``): what they imply first, then their own keys."""
+    given = [(f, getattr(args, f.dest)) for f in args.config_flags]
+    given = [(f, v) for f, v in given if v is not None and v != ""]
+    for f, v in given:
+        if f.min is not None and isinstance(v, (int, float)):
+            _check_min(f.name, v, f.min)
+    implied = [o for f, v in given if f.also for o in f.also(v)]
+    return implied + [f"{f.key}={v}" for f, v in given if f.key]
 
 
 def _resumed_base(args, command: str, cls) -> dict | None:
@@ -33,39 +61,18 @@ def _resumed_base(args, command: str, cls) -> dict | None:
 
 
 def fit_config_from_args(args):
-    """FitConfig from --config, the dedicated flags and --set overrides (in that order), on
-    top of the run's own configuration when resuming."""
+    """FitConfig from --config, the configuration flags and --set overrides (in that order),
+    on top of the run's own configuration when resuming."""
     from .config import FitConfig, load_config
 
-    flags = {
-        "--steps": ("optim.steps", args.steps),
-        "--res": ("render.res", args.res),
-        "--spp": ("render.spp", args.spp),
-        "--texture-res": ("texture.res", args.texture_res),
-        "--max-depth": ("render.max_depth", args.max_depth),
-        "--batch": ("optim.batch", args.batch),
-    }
-    overrides = []
-    for name, (key, value) in flags.items():
-        _positive_flag(name, value)
-        if value is not None:
-            overrides.append(f"{key}={value}")
-    if args.seed is not None:
-        overrides.append(f"seed={args.seed}")
-    if args.texture:
-        overrides.append(f"texture.kind={args.texture}")
     base = _resumed_base(args, "fit", FitConfig)
-    return load_config(FitConfig, args.config, overrides + list(args.set), base=base)
+    return load_config(FitConfig, args.config, [*_flag_overrides(args), *args.set], base=base)
 
 
 def cmd_fit(args) -> int:
-    from .config import FitConfig
-
     if args.help_config:
-        return _print_config_help(FitConfig)
-    missing = [f"--{n}" for n in ("views", "mesh", "envmap", "out") if not getattr(args, n)]
-    if missing:  # checked here, not by argparse, so that --help-config needs no inputs
-        raise MitextureError(f"fit needs {', '.join(missing)}")
+        return _print_config_help(fit_config_from_args(args))
+    _require(args, "fit", "views", "mesh", "envmap", "out")
     cfg = fit_config_from_args(args)
     from .pipeline.fit import run_fit
 
@@ -87,54 +94,24 @@ def cmd_fit(args) -> int:
     return 0
 
 
-def transfer_config_from_args(args, *, personalize_only: bool = False):
-    """TransferConfig from --config, the dedicated flags and --set overrides (in that order),
-    on top of the run's own configuration when resuming. With the tiny backend the
-    personalisation steps (--personalize-steps, personalize --steps) are its prior's."""
+def transfer_config_from_args(args, extra: tuple[str, ...] = ()):
+    """TransferConfig from --config, the configuration flags, --set and ``extra`` overrides
+    (in that order), on top of the backend's defaults, or of the run's own configuration when
+    resuming. With the tiny backend the personalisation steps (--personalize-steps,
+    personalize --steps) are its prior's."""
     from .config import TransferConfig, load_config, load_transfer_config
 
-    if personalize_only:
-        flags = {"--steps": ("personalize.steps", args.steps)}
-    else:
-        flags = {
-            "--steps": ("optim.steps", args.steps),
-            "--res": ("render.res", args.res),
-            "--texture-res": ("texture.res", args.texture_res),
-        }
-    overrides = []
-    for name, (key, value) in flags.items():
-        _positive_flag(name, value)
-        if value is not None:
-            overrides.append(f"{key}={value}")
-    if not personalize_only:
-        if args.personalize_steps is not None:
-            if args.personalize_steps < 0:
-                raise MitextureError("--personalize-steps must be >= 0")
-            overrides.append(f"personalize.steps={args.personalize_steps}")
-        if args.texture:
-            overrides.append(f"texture.kind={args.texture}")
-        if args.controlnet:
-            overrides.append(f"model.controlnet={args.controlnet}")
-    if args.seed is not None:
-        overrides.append(f"seed={args.seed}")
-    if args.backend:
-        overrides.append(f"model.backend={args.backend}")
-    if args.model:
-        overrides.append(f"model.model={args.model}")
-        if not args.backend:
-            overrides.append("model.backend=diffusers")
-    if args.device == "cuda":
-        overrides += ["model.device=cuda", "render.variant=cuda_ad_rgb"]
-    overrides += list(args.set)
+    overrides = [*_flag_overrides(args), *args.set, *extra]
     base = _resumed_base(args, "transfer", TransferConfig)
 
-    def build(extra=()):
+    def build(more=()):
         if base is not None:  # fully resolved already: no backend defaults to layer in
-            return load_config(TransferConfig, args.config, [*overrides, *extra], base=base)
-        return load_transfer_config(args.config, [*overrides, *extra])
+            return load_config(TransferConfig, args.config, [*overrides, *more], base=base)
+        return load_transfer_config(args.config, [*overrides, *more])
 
     cfg = build()
-    steps = args.steps if personalize_only else args.personalize_steps
+    keyed = {f.key: getattr(args, f.dest) for f in args.config_flags}
+    steps = keyed.get("personalize.steps")
     if steps is not None and cfg.model.resolved_backend == "tiny":
         # the tiny prior is the personalisation stage: its training steps are the ones asked
         if steps == 0:
@@ -146,14 +123,26 @@ def transfer_config_from_args(args, *, personalize_only: bool = False):
     return cfg
 
 
-def cmd_transfer(args) -> int:
-    from .config import TransferConfig
+def _print_transfer_help(args) -> int:
+    """transfer's (and personalize's) configuration under the backend the command line
+    selects, with the other backend's values where they differ."""
+    cfg = transfer_config_from_args(args)
+    backend = cfg.model.resolved_backend
+    other = "diffusers" if backend == "tiny" else "tiny"
+    try:
+        alt = transfer_config_from_args(args, (f"model.backend={other}",))
+    except MitextureError:  # this command line means nothing to the other backend
+        alt = None
+    default = " (the default without --model)" if backend == "tiny" else ""
+    where = f"; '# {other}: X': the value under --backend {other} where it differs" if alt else ""
+    print(f"# the values of this command line: the {backend} backend{default}{where}")
+    return _print_config_help(cfg, alt, other)
 
+
+def cmd_transfer(args) -> int:
     if args.help_config:
-        return _print_config_help(TransferConfig)
-    missing = [f"--{n}" for n in ("images", "mesh", "out") if not getattr(args, n)]
-    if missing:
-        raise MitextureError(f"transfer needs {', '.join(missing)}")
+        return _print_transfer_help(args)
+    _require(args, "transfer", "images", "mesh", "out")
     cfg = transfer_config_from_args(args)
     from .pipeline.transfer import run_transfer
 
@@ -179,13 +168,10 @@ def cmd_transfer(args) -> int:
 
 
 def cmd_personalize(args) -> int:
-    from .config import TransferConfig
-
     if args.help_config:
-        return _print_config_help(TransferConfig)
-    if not args.images:
-        raise MitextureError("personalize needs --images")
-    cfg = transfer_config_from_args(args, personalize_only=True)
+        return _print_transfer_help(args)
+    _require(args, "personalize", "images")
+    cfg = transfer_config_from_args(args)
     from .pipeline.transfer import run_personalize
 
     info = run_personalize(args.images, cfg, masks_dir=args.masks, progress=not args.quiet)
@@ -197,10 +183,7 @@ def cmd_personalize(args) -> int:
 def cmd_relight(args) -> int:
     from .pipeline.relight import relight
 
-    _positive_flag("--res", args.res)
-    _positive_flag("--spp", args.spp)
-    _positive_flag("--views", args.views)
-    _positive_flag("--turntable", args.turntable)
+    _positive_flags(args, "--res", "--spp", "--views", "--turntable")
     out = relight(
         args.result,
         args.envmap,
@@ -219,7 +202,7 @@ def cmd_relight(args) -> int:
 def cmd_export(args) -> int:
     from .pipeline.relight import export_result
 
-    _positive_flag("--texture-res", args.texture_res)
+    _positive_flags(args, "--texture-res")
     written = export_result(args.result, fmt=args.format, texture_res=args.texture_res)
     for p in written:
         print(p)
@@ -229,15 +212,14 @@ def cmd_export(args) -> int:
 def cmd_evaluate(args) -> int:
     from .evaluate.command import run_evaluate
 
-    _positive_flag("--res", args.res)
-    _positive_flag("--spp", args.spp)
+    _positive_flags(args, "--res", "--spp")
     return run_evaluate(args)
 
 
 def cmd_sweep(args) -> int:
     from .sweep.command import run_sweep
 
-    _positive_flag("--workers", args.workers)
+    _positive_flags(args, "--workers")
     return run_sweep(args)
 
 
@@ -246,7 +228,7 @@ def cmd_demo(args) -> int:
     relight the result under a second bundled envmap and write ``OUT/report.html``."""
     from .pipeline.demo import DEMO, run_demo
 
-    _positive_flag("--steps", args.steps)
+    _positive_flags(args, "--steps")
     print(
         f"demo: scenes/photos/{DEMO.photos} onto the {DEMO.mesh} mesh under "
         f"{DEMO.envmap}, relit under {DEMO.relight_envmap}"

@@ -334,3 +334,53 @@ def test_help_config_needs_no_inputs_and_missing_inputs_are_named(capsys):
     assert code == 2 and err.strip() == "mitexture: error: fit needs --views, --mesh, --envmap"
     code, err = run_cli(["export", "/no/such/result"], capsys)
     assert code == 2 and "result folder not found" in err
+
+
+def _printed_config(argv, capsys):
+    """--help-config's printout as {key: value} and {key: the other backend's value}."""
+    import ast
+
+    assert main(argv) == 0
+    values, notes = {}, {}
+    for line in capsys.readouterr().out.splitlines():
+        if line.startswith(("#", " ")):
+            continue
+        key, _, rest = line.partition(" = ")
+        value, _, note = rest.partition("  # ")
+        values[key] = ast.literal_eval(value)
+        if note:
+            notes[key] = ast.literal_eval(note.split(": ", 1)[1])
+    return values, notes
+
+
+def _flat(d: dict, prefix: str = "") -> dict:
+    out = {}
+    for k, v in d.items():
+        out.update(_flat(v, f"{prefix}{k}.") if isinstance(v, dict) else {prefix + k: v})
+    return out
+
+
+def test_help_config_prints_the_values_a_default_run_uses(capsys):
+    """Key by key, --help-config prints the configuration a run without flags resolves: for
+    transfer the tiny backend's (not the classes' Stable Diffusion defaults), with the value
+    under --backend diffusers beside every key where it differs."""
+    from mitexture.config import FitConfig, load_config, load_transfer_config, to_dict
+
+    values, notes = _printed_config(["fit", "--help-config"], capsys)
+    assert values == _flat(to_dict(load_config(FitConfig))) and not notes
+    values, notes = _printed_config(["transfer", "--help-config"], capsys)
+    tiny = _flat(to_dict(load_transfer_config()))
+    sd = _flat(to_dict(load_transfer_config(None, ["model.backend=diffusers"])))
+    assert values == tiny
+    assert notes == {k: v for k, v in sd.items() if v != tiny[k]}
+    assert (values["optim.colour_anchor"], notes["optim.colour_anchor"]) == (0.3, 0.0)
+    assert (values["optim.steps"], notes["optim.steps"]) == (400, 2000)
+    # the flags given are part of the values shown
+    values, _ = _printed_config(["transfer", "--steps", "7", "--help-config"], capsys)
+    assert values["optim.steps"] == 7
+
+
+def test_unknown_config_keys_suggest_the_closest(capsys):
+    code, err = run_cli(["fit", "--help-config", "--set", "optim.stepz=3"], capsys)
+    assert code == 2 and len(err.strip().splitlines()) == 1
+    assert "did you mean optim.steps?" in err and "--help-config" in err
