@@ -681,9 +681,11 @@ def unknown_key(key: str, cls: type, what: str = "config key") -> MitextureError
     known = keys(cls)
     close = difflib.get_close_matches(key, known, n=1)
     hint = f"did you mean {close[0]}? " if close else ""
-    where = (
-        "--help-config lists every key" if what == "config key" else "known: " + ", ".join(known)
-    )
+    where = "--help-config lists every key"
+    if what != "config key":  # the keys beside it
+        section = key.rpartition(".")[0] + "." * ("." in key)
+        beside = (k[len(section) :].split(".")[0] for k in known if k.startswith(section))
+        where = "known: " + ", ".join(section + k for k in dict.fromkeys(beside))
     return MitextureError(f"unknown {what} {key!r} ({hint}{where})")
 
 
@@ -810,18 +812,19 @@ def apply_override(data: dict, text: str, cls: type) -> None:
     node[leaf] = coerce(raw, tp, key, text=True)
 
 
-def _read_yaml(path: str | Path) -> dict:
+def read_yaml(path: str | Path, what: str = "config file") -> dict:
+    """The mapping a YAML file holds (empty: {}); a missing or broken file is one line."""
     import yaml
 
     p = Path(path)
     if not p.is_file():
-        raise MitextureError(f"config file not found: {p}")
+        raise MitextureError(f"{what} not found: {p}")
     try:
         data = yaml.safe_load(p.read_text()) or {}
     except yaml.YAMLError as exc:
-        raise MitextureError(f"config file {p} is not valid YAML ({one_line(exc)})") from None
+        raise MitextureError(f"{what} {p} is not valid YAML ({one_line(exc)})") from None
     if not isinstance(data, dict):
-        raise MitextureError(f"config file {p} must hold a mapping")
+        raise MitextureError(f"{what} {p} must hold a mapping")
     return data
 
 
@@ -841,7 +844,7 @@ def load_config(
     # ablation preset)
     paths = yaml_path if isinstance(yaml_path, (list, tuple)) else [yaml_path]
     for p in filter(None, paths):
-        loaded = _read_yaml(p)
+        loaded = read_yaml(p)
         from_dict(cls, loaded)  # reject unknown keys with their full names
         _merge(data, loaded)
     for text in overrides or []:
@@ -899,7 +902,7 @@ def load_saved_config(cls: type[T], path: str | Path) -> T:
     that a run saved by an earlier version resumes as it started: ``guidance.cfg_phi`` 0
     meant "the same as guidance.cfg" before it became eps_phi's own scale, and a transfer
     saved before ``render.forward_spp`` existed showed the denoisers its spp render."""
-    data = _read_yaml(path)
+    data = read_yaml(path)
     guidance, render = data.get("guidance"), data.get("render")
     if isinstance(guidance, dict) and guidance.get("cfg_phi") == 0:
         guidance["cfg_phi"] = guidance.get("cfg", 1.0)

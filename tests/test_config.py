@@ -163,3 +163,21 @@ def test_the_committed_transfer_defaults_are_stable_diffusions():
         None, ["model.backend=diffusers", f"model.model={spelled.model.model}"]
     )
     assert to_dict(spelled) == to_dict(defaults)
+
+
+def test_set_reads_each_value_as_its_fields_type():
+    """--set's text becomes the field's type: a string field takes it as typed (a name that
+    looks like a number stays a name), lists, bools and unions are read as YAML."""
+    from mitexture.config import load_transfer_config
+
+    cfg = load_transfer_config(
+        None,
+        ["personalize.token=123", "model.channels_last=yes", "tiny.channels=[8, 16]"]
+        + ["texture.detail_skip=2", "guidance.mode=sds"],
+    )
+    assert cfg.personalize.token == "123" and cfg.model.channels_last is True
+    assert cfg.tiny.channels == [8, 16] and cfg.texture.detail_skip == 2
+    with pytest.raises(MitextureError, match="'tiny.channels' must be a list of integers, got 16"):
+        load_transfer_config(None, ["tiny.channels=16"])
+    with pytest.raises(MitextureError, match=r"did you mean guidance.mode\? --help-config"):
+        load_transfer_config(None, ["guidance.mdoe=sds"])

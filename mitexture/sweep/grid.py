@@ -27,29 +27,55 @@ from __future__ import annotations
 import itertools
 import re
 from dataclasses import asdict, dataclass, field
+from operator import attrgetter
 from pathlib import Path
 
-from ..errors import MitextureError, one_line
+from ..errors import MitextureError
 
 STUDIO = "studio"
 """The envmap name that stands for the default studio light of ``transfer``."""
 
-KEYS = {
-    "root",
-    "photos",
-    "masks",
-    "meshes",
-    "envmaps",
-    "base",
-    "presets",
-    "set",
-    "seeds",
-    "evaluate",
-    "resources",
-    "out",
-}
-EVALUATE_KEYS = {"res", "spp", "clip", "envmaps"}
-RESOURCE_KEYS = {"cpus", "gpus"}
+Named = list[str | None] | dict[str, str | None] | str | None
+"""An axis: a list of paths (named after the file or folder) or a mapping name: path."""
+
+
+@dataclass
+class EvaluateSpec:
+    """``evaluate:``: how each run is scored."""
+
+    res: int = 256
+    spp: int = 32
+    clip: str | bool | None = "auto"
+    envmaps: Named = None
+
+
+@dataclass
+class ResourcesSpec:
+    """``resources:``: per run, Ray's task resources and the pool's threads."""
+
+    cpus: int = 1
+    gpus: float | None = None  # None: 1 where the run's config puts the model on cuda
+
+
+@dataclass
+class GridSpec:
+    """GRID.yaml's keys and their types (the module's docstring shows them in use); read by
+    the configs' own coercion, so an unknown key or a wrong type is one line naming it."""
+
+    root: str | None = None
+    photos: Named = None
+    masks: Named = None
+    meshes: Named = None
+    envmaps: Named = None
+    base: str | None = None
+    presets: Named = None
+    set: list[str] | str = field(default_factory=list)
+    seeds: list[int] | int = field(default_factory=lambda: [0])
+    evaluate: EvaluateSpec = field(default_factory=EvaluateSpec)
+    resources: ResourcesSpec = field(default_factory=ResourcesSpec)
+    out: str | None = None
+
+
 _MESH_SUFFIXES = {".obj", ".ply", ".glb", ".gltf", ".stl", ".off"}
 _ENV_SUFFIXES = {".hdr", ".exr"}
 
@@ -110,7 +136,7 @@ def _named(value, key: str, base: Path, *, allow_special=()) -> dict[str, str | 
     ``base``. ``allow_special`` values (e.g. studio, null) pass through unresolved."""
     if value is None:
         return {}
-    if isinstance(value, (str, Path)):
+    if isinstance(value, str):
         value = [value]
     if isinstance(value, list):
         items = []
@@ -120,10 +146,8 @@ def _named(value, key: str, base: Path, *, allow_special=()) -> dict[str, str | 
                 continue
             p = Path(str(v))
             items.append((p.stem if p.suffix else p.name, v))
-    elif isinstance(value, dict):
-        items = [(str(k), v) for k, v in value.items()]
     else:
-        raise MitextureError(f"grid key '{key}' must be a list or a mapping, not {value!r}")
+        items = [(str(k), v) for k, v in value.items()]
     out: dict[str, str | None] = {}
     for name, v in items:
         name = _slug(name)
@@ -148,39 +172,26 @@ def _open_envmap(path, what: str) -> None:
         raise MitextureError(f"{what}: {exc}") from None
 
 
-def _positive_int(value, key: str) -> int:
-    if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
-        raise MitextureError(f"grid key '{key}' must be a positive integer, not {value!r}")
-    return value
-
-
 def load_grid(path: str | Path) -> Grid:
     """Read and check GRID.yaml; expand it into its runs.
 
     Raises MitextureError (one line) for an unreadable file, an unknown key, a missing photo
     folder, mesh, envmap or preset, a preset or override the config rejects, or an empty axis.
     """
-    import yaml
-
-    from ..config import load_transfer_config
+    from ..config import from_dict, load_transfer_config, read_yaml
 
     path = Path(path)
-    if not path.is_file():
-        raise MitextureError(f"grid file not found: {path}")
-    try:
-        data = yaml.safe_load(path.read_text())
-    except yaml.YAMLError as exc:
-        raise MitextureError(f"grid {path} is not valid YAML ({one_line(exc)})") from None
-    if not isinstance(data, dict):
-        raise MitextureError(f"grid {path} must hold a mapping (photos:, meshes:, ...)")
-    unknown = sorted(set(data) - KEYS)
-    if unknown:
-        raise MitextureError(
-            f"unknown grid key '{unknown[0]}' in {path} (known: {', '.join(sorted(KEYS))})"
-        )
-    base = (path.parent / str(data.get("root") or ".")).resolve()
+    g = from_dict(GridSpec, read_yaml(path, "grid file"), what="grid key")
+    for key in ("evaluate.res", "evaluate.spp", "resources.cpus"):
+        if attrgetter(key)(g) <= 0:
+            raise MitextureError(
+                f"grid key '{key}' must be a positive integer, not {attrgetter(key)(g)}"
+            )
+    if g.resources.gpus is not None and g.resources.gpus < 0:
+        raise MitextureError(f"grid key 'resources.gpus' must be >= 0, not {g.resources.gpus}")
+    base = (path.parent / (g.root or ".")).resolve()
 
-    photos = _named(data.get("photos"), "photos", base)
+    photos = _named(g.photos, "photos", base)
     if not photos:
         raise MitextureError(f"grid {path} names no photo sets (photos:)")
     from ..assets.photos import image_files
@@ -190,14 +201,14 @@ def load_grid(path: str | Path) -> Grid:
             raise MitextureError(f"grid photos '{name}': folder not found: {p}")
         if not image_files(Path(p)):
             raise MitextureError(f"grid photos '{name}': no images in {p}")
-    masks = _named(data.get("masks") or {}, "masks", base)
+    masks = _named(g.masks, "masks", base)
     for name, p in masks.items():
         if name not in photos:
             raise MitextureError(f"grid masks '{name}' names no photo set of photos:")
         if p is not None and not Path(p).is_dir():
             raise MitextureError(f"grid masks '{name}': folder not found: {p}")
 
-    meshes = _named(data.get("meshes"), "meshes", base)
+    meshes = _named(g.meshes, "meshes", base)
     if not meshes:
         raise MitextureError(f"grid {path} names no meshes (meshes:)")
     for name, p in meshes.items():
@@ -206,7 +217,7 @@ def load_grid(path: str | Path) -> Grid:
         if Path(p).suffix.lower() not in _MESH_SUFFIXES:
             raise MitextureError(f"grid meshes '{name}': not a mesh file (OBJ/PLY/glTF): {p}")
 
-    envmaps = _named(data.get("envmaps") or [STUDIO], "envmaps", base, allow_special={STUDIO})
+    envmaps = _named(g.envmaps or [STUDIO], "envmaps", base, allow_special={STUDIO})
     for name, p in envmaps.items():
         if p is None:
             raise MitextureError(f"grid envmaps '{name}': give a file or '{STUDIO}'")
@@ -216,66 +227,31 @@ def load_grid(path: str | Path) -> Grid:
             _open_envmap(p, f"grid envmaps '{name}'")
 
     here = path.parent.resolve()  # presets and out: relative to the grid file, not root
-    base_preset = data.get("base")
     base_files: tuple[str, ...] = ()
-    if base_preset is not None:
-        bp = (here / str(base_preset)).resolve()
+    if g.base is not None:
+        bp = (here / g.base).resolve()
         if not bp.is_file():
             raise MitextureError(f"grid base preset not found: {bp}")
         base_files = (str(bp),)
-    presets = _named(data.get("presets") or {"default": None}, "presets", here)
+    presets = _named(g.presets or {"default": None}, "presets", here)
     for name, p in presets.items():
         if p is not None and not Path(p).is_file():
             raise MitextureError(f"grid presets '{name}': file not found: {p}")
 
-    overrides = data.get("set") or []
-    if isinstance(overrides, str):
-        overrides = [overrides]
-    if not isinstance(overrides, list) or not all(isinstance(o, str) for o in overrides):
-        raise MitextureError("grid key 'set' must be a list of key=value strings")
-
-    seeds = data.get("seeds", [0])
-    if isinstance(seeds, int) and not isinstance(seeds, bool):
-        seeds = [seeds]
-    if (
-        not isinstance(seeds, list)
-        or not seeds
-        or not all(isinstance(s, int) and not isinstance(s, bool) for s in seeds)
-    ):
-        raise MitextureError(f"grid key 'seeds' must be a list of integers, not {seeds!r}")
+    overrides = [g.set] if isinstance(g.set, str) else g.set
+    seeds = [g.seeds] if isinstance(g.seeds, int) else g.seeds
+    if not seeds:
+        raise MitextureError("grid key 'seeds' must be a list of integers, not []")
     if len(set(seeds)) != len(seeds):
         raise MitextureError(f"grid key 'seeds' repeats a seed: {seeds}")
 
-    ev = data.get("evaluate") or {}
-    if not isinstance(ev, dict):
-        raise MitextureError("grid key 'evaluate' must be a mapping (res, spp, clip, envmaps)")
-    bad = sorted(set(ev) - EVALUATE_KEYS)
-    if bad:
-        raise MitextureError(
-            f"unknown grid key 'evaluate.{bad[0]}' (known: {', '.join(sorted(EVALUATE_KEYS))})"
-        )
-    eval_res = _positive_int(ev.get("res", 256), "evaluate.res")
-    eval_spp = _positive_int(ev.get("spp", 32), "evaluate.spp")
-    clip = ev.get("clip", "auto")
-    clip = None if clip in (None, "none", False) else str(clip)
-    eval_env = _named(ev.get("envmaps") or [], "evaluate.envmaps", base)
+    ev = g.evaluate
+    clip = None if ev.clip in (None, "none", False) else str(ev.clip)
+    eval_env = _named(ev.envmaps, "evaluate.envmaps", base)
     for name, p in eval_env.items():
         if p is None or not Path(p).is_file() or Path(p).suffix.lower() not in _ENV_SUFFIXES:
             raise MitextureError(f"grid evaluate.envmaps '{name}': no .hdr/.exr file at {p}")
         _open_envmap(p, f"grid evaluate.envmaps '{name}'")
-
-    res = data.get("resources") or {}
-    if not isinstance(res, dict):
-        raise MitextureError("grid key 'resources' must be a mapping (cpus, gpus)")
-    bad = sorted(set(res) - RESOURCE_KEYS)
-    if bad:
-        raise MitextureError(f"unknown grid key 'resources.{bad[0]}' (known: cpus, gpus)")
-    cpus = _positive_int(res.get("cpus", 1), "resources.cpus")
-    gpus_given = res.get("gpus")
-    if gpus_given is not None and (
-        isinstance(gpus_given, bool) or not isinstance(gpus_given, (int, float)) or gpus_given < 0
-    ):
-        raise MitextureError(f"grid key 'resources.gpus' must be a number >= 0, not {gpus_given}")
 
     # every combination's config is resolved now: an unknown key or a bad value in a preset
     # fails here, before any run starts
@@ -287,10 +263,9 @@ def load_grid(path: str | Path) -> Grid:
         except MitextureError as exc:
             raise MitextureError(f"grid preset '{pname}': {exc}") from None
         wants_gpu = cfg.model.device == "cuda"
-        resolved_gpus[pname] = float(gpus_given if gpus_given is not None else int(wants_gpu))
+        resolved_gpus[pname] = float(wants_gpu if g.resources.gpus is None else g.resources.gpus)
 
-    out = data.get("out")
-    out_path = (here / str(out)).resolve() if out else None
+    out_path = (here / g.out).resolve() if g.out else None
 
     runs = []
     for (ph, pdir), (me, mpath), (en, epath), (pr, pfile), seed in itertools.product(
@@ -310,10 +285,10 @@ def load_grid(path: str | Path) -> Grid:
                 config_files=base_files + ((pfile,) if pfile else ()),
                 overrides=tuple(overrides),
                 seed=seed,
-                cpus=cpus,
+                cpus=g.resources.cpus,
                 gpus=resolved_gpus[pr],
-                eval_res=eval_res,
-                eval_spp=eval_spp,
+                eval_res=ev.res,
+                eval_spp=ev.spp,
                 eval_clip=clip,
                 eval_envmaps=tuple(p for p in eval_env.values() if p),
             )
