@@ -35,7 +35,6 @@ class Flag:
         return self.name[2:].replace("-", "_")
 
 
-SEED = Flag("--seed", "seed", "random seed", min=None)
 RUN_FLAGS = {
     "fit": (
         Flag("--steps", "optim.steps", "optimisation steps"),
@@ -129,7 +128,7 @@ def _common_args(p: argparse.ArgumentParser, command: str, *, run: bool = True) 
             help="replace the result in --out (only the files a result owns; never a folder "
             "that holds the run's inputs or is not a result)",
         )
-    _add_flags(p, command, (SEED,))
+    _add_flags(p, command, (Flag("--seed", "seed", "random seed", min=None),))
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument(
         "--help-config",

@@ -65,7 +65,7 @@ class FitRenderConfig(RenderConfig):
 
     def validate(self) -> None:
         super().validate()
-        _nonnegative(self, "spp_grad")  # 0 = render.spp
+        _positive(self, "spp_grad", zero=True)  # 0 = render.spp
 
     @property
     def adjoint_spp(self) -> int:
@@ -87,7 +87,7 @@ class TransferRenderConfig(RenderConfig):
 
     def validate(self) -> None:
         super().validate()
-        _nonnegative(self, "forward_spp")  # 0 = render.spp
+        _positive(self, "forward_spp", zero=True)  # 0 = render.spp
 
 
 @dataclass
@@ -133,7 +133,7 @@ class TextureConfig:
 
     def validate(self) -> None:
         _positive(self, "res", "levels")
-        _nonnegative(self, "material_skip", "chroma_skip")
+        _positive(self, "material_skip", "chroma_skip", zero=True)
         if self.detail_skip != "auto" and self.detail_skip < 0:
             raise MitextureError("texture.detail_skip must be 'auto' or >= 0")
         if not 0.0 <= self.roughness_min < self.roughness_max <= 1.0:
@@ -174,7 +174,7 @@ class HashGridConfig:
             raise MitextureError("hashgrid.log2_table must be in [4, 24]")
         if not self.per_level_scale >= 1.0:
             raise MitextureError("hashgrid.per_level_scale must be >= 1")
-        _nonnegative(self, "hidden_layers")
+        _positive(self, "hidden_layers", zero=True)
 
 
 @dataclass
@@ -224,7 +224,7 @@ class OptimBase:
             raise MitextureError("optim.ema must be in [0, 1)")
         if not 0.0 < self.level_lr <= 1.0:
             raise MitextureError("optim.level_lr must be in (0, 1]")
-        _nonnegative(self, "tv_roughness", "tv_metallic")
+        _positive(self, "tv_roughness", "tv_metallic", zero=True)
 
 
 @dataclass
@@ -243,7 +243,7 @@ class OptimConfig(OptimBase):
     def validate(self) -> None:
         super().validate()
         _positive(self, "batch")
-        _nonnegative(self, "metallic_prior")
+        _positive(self, "metallic_prior", zero=True)
 
 
 @dataclass
@@ -305,7 +305,7 @@ class ModelConfig:
             raise MitextureError(f"model.device must be cpu or cuda, not {self.device!r}")
         if self.dtype == "float16" and self.device == "cpu":
             raise MitextureError("model.dtype float16 needs model.device cuda (use bfloat16)")
-        _nonnegative(self, "controlnet_scale")
+        _positive(self, "controlnet_scale", zero=True)
 
     @property
     def resolved_backend(self) -> str:
@@ -406,7 +406,7 @@ class PersonalizeConfig:
 
     def validate(self) -> None:
         _positive(self, "lr", "batch", "crop_scale", "max_grad_norm")
-        _nonnegative(self, "steps", "warmup", "resolution")
+        _positive(self, "steps", "warmup", "resolution", zero=True)
         if not self.token.strip():
             raise MitextureError("personalize.token must not be empty")
         if self.crop_scale > 1:
@@ -476,7 +476,7 @@ class GuidanceConfig:
     def validate(self) -> None:
         _positive(self, "camera_lr", "lora_rank", "phi_updates", "cfg", "cfg_phi")
         _positive(self, "phi_lr")
-        _nonnegative(self, "patches", "grad_clip", "encode_res", "camera_hidden")
+        _positive(self, "patches", "grad_clip", "encode_res", "camera_hidden", zero=True)
         if not 0.0 < self.t_min < self.t_max <= 1.0:
             raise MitextureError("guidance.t_min/t_max must satisfy 0 < t_min < t_max <= 1")
         if self.t_max_final and not self.t_min < self.t_max_final <= 1.0:
@@ -533,7 +533,7 @@ class TransferOptimConfig(OptimBase):
 
     def validate(self) -> None:
         super().validate()
-        _nonnegative(self, "colour_anchor")
+        _positive(self, "colour_anchor", zero=True)
 
 
 @dataclass
@@ -624,19 +624,14 @@ def _validate_sections(cfg) -> None:
             v.validate()
 
 
-def _positive(obj, *names: str) -> None:
-    _bounded(obj, names, lambda v: v > 0, "> 0")
-
-
-def _nonnegative(obj, *names: str) -> None:
-    _bounded(obj, names, lambda v: v >= 0, ">= 0")
-
-
-def _bounded(obj, names, ok, words: str) -> None:
+def _positive(obj, *names: str, zero: bool = False) -> None:
+    """Each named field > 0 (``zero``: >= 0), else a one-line error naming its key."""
     section = next((_SECTION[c] for c in type(obj).__mro__ if c in _SECTION), "")
     for n in names:
-        if not ok(getattr(obj, n)):
-            raise MitextureError(f"{section}.{n} must be {words}, got {getattr(obj, n)}")
+        if getattr(obj, n) < 0 or (getattr(obj, n) == 0 and not zero):
+            raise MitextureError(
+                f"{section}.{n} must be {'>=' if zero else '>'} 0, got {getattr(obj, n)}"
+            )
 
 
 _SECTION = {  # each section's class (and its dataclass bases) -> its key in the configs
@@ -655,14 +650,6 @@ def to_dict(cfg: Any) -> dict:
     return dataclasses.asdict(cfg)
 
 
-def keys(cls: type, prefix: str = "") -> list[str]:
-    """Every leaf key of ``cls``, dotted (``optim.steps``)."""
-    out = []
-    for name, tp in typing.get_type_hints(cls).items():
-        out += keys(tp, f"{prefix}{name}.") if dataclasses.is_dataclass(tp) else [prefix + name]
-    return out
-
-
 def key_type(cls: type, key: str, *, what: str = "config key") -> Any:
     """The declared type of the dotted ``key`` of ``cls`` (an unknown key is an error)."""
     tp = cls
@@ -674,52 +661,31 @@ def key_type(cls: type, key: str, *, what: str = "config key") -> Any:
     return tp
 
 
-def unknown_key(key: str, cls: type, what: str = "config key") -> MitextureError:
-    """One line naming an unknown key, with the closest known one and where the rest are."""
+def unknown_key(key: str, cls: type, what: str = "config key", prefix: str = "") -> MitextureError:
+    """One line naming the unknown ``key`` (in the section ``cls`` at ``prefix``), with the
+    closest known key and where the others are."""
     import difflib
 
-    known = keys(cls)
-    close = difflib.get_close_matches(key, known, n=1)
+    close = difflib.get_close_matches(key, [prefix + k for k, _, _ in field_docs(cls)], n=1)
     hint = f"did you mean {close[0]}? " if close else ""
-    where = "--help-config lists every key"
-    if what != "config key":  # the keys beside it
-        section = key.rpartition(".")[0] + "." * ("." in key)
-        beside = (k[len(section) :].split(".")[0] for k in known if k.startswith(section))
-        where = "known: " + ", ".join(section + k for k in dict.fromkeys(beside))
+    beside = ", ".join(prefix + f.name for f in dataclasses.fields(cls))
+    where = "--help-config lists every key" if what == "config key" else f"known: {beside}"
     return MitextureError(f"unknown {what} {key!r} ({hint}{where})")
 
 
-def from_dict(
-    cls: type[T], data: dict | None, prefix: str = "", *, what: str = "config key", root=None
-) -> T:
+def from_dict(cls: type[T], data: dict | None, prefix: str = "", *, what: str = "config key") -> T:
     """Build ``cls`` from a nested dict (None: its defaults); unknown keys and wrong types are
     one-line errors naming the dotted key (``what`` says what kind of key)."""
-    if data is None:
-        data = {}
-    if not isinstance(data, dict):
+    if not isinstance(data or {}, dict):
         raise MitextureError(f"{what} {prefix[:-1] or '<root>'!r} must be a mapping, got {data!r}")
-    root = root or cls
     hints = typing.get_type_hints(cls)
-    kwargs = {}
-    for k, v in data.items():
+    for k in data or {}:
         if k not in hints:
-            raise unknown_key(prefix + str(k), root, what)
-        tp, key = hints[k], prefix + k
-        sub = dataclasses.is_dataclass(tp)
-        kwargs[k] = (
-            from_dict(tp, v, key + ".", what=what, root=root)
-            if sub
-            else coerce(v, tp, key, what=what)
-        )
-    return cls(**kwargs)
+            raise unknown_key(prefix + str(k), cls, what, prefix)
+    return cls(**{k: coerce(v, hints[k], prefix + k, what=what) for k, v in (data or {}).items()})
 
 
-_NAMES = {
-    int: ("an integer", "integers"),
-    float: ("a number", "numbers"),
-    str: ("a string", "strings"),
-}
-_NAMES |= {bool: ("true or false", "booleans"), type(None): ("null", "nulls")}
+_NAMES = {int: "an integer", float: "a number", str: "a string", bool: "true or false"}
 _BOOLS = {"true": True, "yes": True, "1": True, "false": False, "no": False, "0": False}
 
 
@@ -729,11 +695,11 @@ def _describe(tp: Any) -> str:
         return "one of " + ", ".join(map(str, args))
     if origin in (typing.Union, types.UnionType):
         return " or ".join(map(_describe, args))
-    if origin in (list, tuple):
-        return f"a list of {_NAMES[args[0]][1]}" if args and args[0] in _NAMES else "a list"
+    if origin in (list, tuple):  # a list of integers, numbers, strings
+        return f"a list of {_NAMES[args[0]].split()[-1]}s" if args[0] in _NAMES else "a list"
     if origin is dict:
         return "a mapping"
-    return _NAMES.get(tp, (str(tp),))[0]
+    return _NAMES.get(tp, "null" if tp is type(None) else str(tp))
 
 
 def coerce(value: Any, tp: Any, key: str, *, what: str = "config key", text: bool = False) -> Any:
@@ -744,6 +710,8 @@ def coerce(value: Any, tp: Any, key: str, *, what: str = "config key", text: boo
     if text and tp is not str:
         value = _read_text(value)
     origin, args = typing.get_origin(tp), typing.get_args(tp)
+    if dataclasses.is_dataclass(tp):  # a section
+        return from_dict(tp, value, key + ".", what=what)
     if origin is Literal:
         if value in args:
             return value
@@ -757,13 +725,11 @@ def coerce(value: Any, tp: Any, key: str, *, what: str = "config key", text: boo
                 pass
     elif origin in (list, tuple):
         if isinstance(value, (list, tuple)):
-            items = [coerce(v, args[0] if args else Any, key, what=what) for v in value]
+            items = [coerce(v, args[0], key, what=what) for v in value]
             return tuple(items) if origin is tuple else items
     elif origin is dict:
         if isinstance(value, dict):
-            return {
-                k: coerce(v, args[1] if args else Any, key, what=what) for k, v in value.items()
-            }
+            return {k: coerce(v, args[1], key, what=what) for k, v in value.items()}
     elif tp is bool:
         if isinstance(value, bool) or (isinstance(value, str) and value.lower() in _BOOLS):
             return value if isinstance(value, bool) else _BOOLS[value.lower()]
@@ -784,7 +750,7 @@ def coerce(value: Any, tp: Any, key: str, *, what: str = "config key", text: boo
         if isinstance(value, str):
             return value
     elif tp is not type(None):
-        return value  # Any, or a section given whole (checked by from_dict)
+        return value  # Any
     raise MitextureError(f"{what} {key!r} must be {_describe(tp)}, got {value!r}")
 
 
@@ -889,10 +855,10 @@ def load_transfer_config(
     the defaults of the backend they select (:data:`TINY_TRANSFER_DEFAULTS` under the tiny
     backend), checked against that backend (:meth:`TransferConfig.check_backend`)."""
     first = load_config(TransferConfig, yaml_path, overrides, validate=False)
-    if first.model.resolved_backend == "tiny":
-        cfg = load_config(TransferConfig, yaml_path, overrides, base=TINY_TRANSFER_DEFAULTS)
-    else:
-        cfg = load_config(TransferConfig, yaml_path, overrides)
+    tiny = first.model.resolved_backend == "tiny"
+    cfg = load_config(
+        TransferConfig, yaml_path, overrides, TINY_TRANSFER_DEFAULTS if tiny else None
+    )
     cfg.check_backend()
     return cfg
 

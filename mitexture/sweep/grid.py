@@ -109,10 +109,9 @@ class RunSpec:
 
     @classmethod
     def from_dict(cls, d: dict) -> RunSpec:
-        d = dict(d)
-        for k in ("config_files", "overrides", "eval_envmaps"):
-            d[k] = tuple(d[k])
-        return cls(**d)
+        from ..config import from_dict
+
+        return from_dict(cls, d, what="run key")
 
 
 @dataclass
@@ -134,31 +133,18 @@ def _slug(name: str) -> str:
 def _named(value, key: str, base: Path, *, allow_special=()) -> dict[str, str | None]:
     """A list (names from the file/folder names) or a mapping name -> path, resolved against
     ``base``. ``allow_special`` values (e.g. studio, null) pass through unresolved."""
-    if value is None:
-        return {}
-    if isinstance(value, str):
-        value = [value]
-    if isinstance(value, list):
-        items = []
-        for v in value:
-            if v is None or str(v) in allow_special:
-                items.append((str(v) if v is not None else "default", v))
-                continue
-            p = Path(str(v))
-            items.append((p.stem if p.suffix else p.name, v))
-    else:
-        items = [(str(k), v) for k, v in value.items()]
+    if isinstance(value, (str, list)):
+        value = [value] if isinstance(value, str) else value
+        special = (None, *allow_special)
+        value = [(v or "default" if v in special else Path(v).stem, v) for v in value]
     out: dict[str, str | None] = {}
-    for name, v in items:
-        name = _slug(name)
+    for name, v in value.items() if isinstance(value, dict) else value or ():
+        name = _slug(str(name))
         if name in out:
             raise MitextureError(
                 f"grid key '{key}': two entries are named {name!r}; use a mapping name: path"
             )
-        if v is None or str(v) in allow_special:
-            out[name] = None if v is None else str(v)
-        else:
-            out[name] = str((base / str(v)).resolve())
+        out[name] = v if v is None or v in allow_special else str((base / v).resolve())
     return out
 
 
