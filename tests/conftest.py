@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -228,3 +229,53 @@ def restore_threads():
     yield
     dr.set_thread_count(before[0])
     torch.set_num_threads(before[1])
+
+
+# --------------------------------------------------------------------------- a small fit
+FIT_FAST = ["--texture-res", "32", "--spp", "1", "--quiet", "--set", "texture.levels=2"]
+FIT_FAST += ["--set", "render.views_res=32", "--set", "render.views_spp=2"]
+"""The flags of the smallest fit that still writes a whole result folder."""
+
+
+@pytest.fixture(scope="session")
+def fit_sample(tmp_path_factory) -> dict:
+    """The procedural vase's fit case, made once for the session: 3 calibrated views of 32 px,
+    the mesh and the sky (``write_sample``'s dict). Read only."""
+    from mitexture.testing.procedural import write_sample
+
+    return write_sample(
+        tmp_path_factory.mktemp("fit_sample"),
+        n_views=3,
+        res=32,
+        texture_res=32,
+        spp=8,
+        sky_width=32,
+    )
+
+
+def fit_argv(sample, out, *extra, mesh=None, views=None) -> list[str]:
+    """``mitexture fit`` on ``sample`` into ``out`` with :data:`FIT_FAST` and ``extra``."""
+    argv = [
+        "fit", "--views", views or sample["views"], "--mesh", mesh or sample["mesh"],
+        "--envmap", sample["envmap"], "--out", out, *FIT_FAST, *extra,
+    ]  # fmt: skip
+    return [str(a) for a in argv]
+
+
+@pytest.fixture(scope="session")
+def fitted_result(fit_sample, tmp_path_factory) -> Path:
+    """A finished 6-step fit of :func:`fit_sample`, made once for the session. Read only:
+    a test that changes a result works on :func:`result_copy`."""
+    from mitexture.cli import main
+
+    out = tmp_path_factory.mktemp("fitted") / "result"
+    assert main(fit_argv(fit_sample, out, "--steps", "6")) == 0
+    return out
+
+
+@pytest.fixture
+def result_copy(fitted_result, tmp_path) -> Path:
+    """A copy of :func:`fitted_result` of the test's own, to damage, export or relight."""
+    import shutil
+
+    return Path(shutil.copytree(fitted_result, tmp_path / "r"))

@@ -20,25 +20,15 @@ FAST = ["--steps", "6", "--texture-res", "32", "--spp", "1", "--quiet", "--set",
 FAST += ["--set", "render.views_res=64", "--set", "render.views_spp=4"]
 
 
-@pytest.fixture(scope="module")
-def sample(tmp_path_factory):
-    """A tiny demo sample: 3 views of 32 px of the procedural vase, with its mesh and sky."""
-    from mitexture.testing.procedural import write_sample
-
-    return write_sample(
-        tmp_path_factory.mktemp("sample"), n_views=3, res=32, texture_res=32, spp=8, sky_width=32
-    )
-
-
-def fit_args(sample, out, *extra):
+def fit_args(fit_sample, out, *extra):
     return [
         "fit",
         "--views",
-        str(sample["views"]),
+        str(fit_sample["views"]),
         "--mesh",
-        str(sample["mesh"]),
+        str(fit_sample["mesh"]),
         "--envmap",
-        str(sample["envmap"]),
+        str(fit_sample["envmap"]),
         "--out",
         str(out),
         *FAST,
@@ -75,11 +65,11 @@ def test_help_is_fast():
     assert r.stdout.strip() == "[]"
 
 
-def _break(sample, tmp_path, what):
+def _break(fit_sample, tmp_path, what):
     """Copy the sample and damage one input; returns (views, mesh, envmap) paths."""
     views = tmp_path / "views"
-    shutil.copytree(sample["views"], views)
-    mesh, env = Path(sample["mesh"]), Path(sample["envmap"])
+    shutil.copytree(fit_sample["views"], views)
+    mesh, env = Path(fit_sample["mesh"]), Path(fit_sample["envmap"])
     tj = views / "transforms.json"
     if what == "missing_mesh":
         mesh = tmp_path / "nope.obj"
@@ -128,8 +118,8 @@ BAD = {
 
 
 @pytest.mark.parametrize("what", sorted(BAD))
-def test_bad_input_one_line_no_result(sample, tmp_path, capsys, what):
-    views, mesh, env = _break(sample, tmp_path, what)
+def test_bad_input_one_line_no_result(fit_sample, tmp_path, capsys, what):
+    views, mesh, env = _break(fit_sample, tmp_path, what)
     out = tmp_path / "out"
     code, err = run_cli(
         ["fit", "--views", views, "--mesh", mesh, "--envmap", env, "--out", out, *FAST], capsys
@@ -152,16 +142,16 @@ def test_bad_input_one_line_no_result(sample, tmp_path, capsys, what):
         ["--spp", "0"],
     ],
 )
-def test_bad_numbers_and_keys(sample, tmp_path, capsys, flag):
+def test_bad_numbers_and_keys(fit_sample, tmp_path, capsys, flag):
     out = tmp_path / "out"
-    code, err = run_cli(fit_args(sample, out, *flag), capsys)
+    code, err = run_cli(fit_args(fit_sample, out, *flag), capsys)
     assert code != 0 and err.startswith("mitexture: error:") and len(err.strip().splitlines()) == 1
     assert not out.exists()
 
 
-def test_fit_end_to_end_then_refuse_overwrite_resume_export_relight(sample, tmp_path, capsys):
+def test_fit_end_to_end_then_refuse_overwrite_resume_export_relight(fit_sample, tmp_path, capsys):
     out = tmp_path / "res"
-    code, err = run_cli(fit_args(sample, out), capsys)
+    code, err = run_cli(fit_args(fit_sample, out), capsys)
     assert code == 0, err
     for rel in [
         "config.yaml",
@@ -193,7 +183,7 @@ def test_fit_end_to_end_then_refuse_overwrite_resume_export_relight(sample, tmp_
     assert np.isfinite(img).all() and img[..., :3].max() > 0
 
     # an existing result is not overwritten by accident
-    code, err = run_cli(fit_args(sample, out), capsys)
+    code, err = run_cli(fit_args(fit_sample, out), capsys)
     assert code != 0 and "--overwrite" in err
 
     # export regenerates from the checkpoint; at another resolution, beside the result's own
@@ -214,7 +204,7 @@ def test_fit_end_to_end_then_refuse_overwrite_resume_export_relight(sample, tmp_
             "relight",
             out,
             "--envmap",
-            sample["envmap"],
+            fit_sample["envmap"],
             "--res",
             "24",
             "--spp",
@@ -232,7 +222,7 @@ def test_fit_end_to_end_then_refuse_overwrite_resume_export_relight(sample, tmp_
 
 
 @pytest.mark.parametrize("kind", ["bitmap", "hashgrid"])
-def test_resume_continues_a_killed_run(sample, tmp_path, capsys, kind, kill_at, restore_threads):
+def test_resume_continues_a_killed_run(fit_sample, tmp_path, capsys, kind, kill_at, restore_threads):
     """A run killed after a checkpoint past the warm-up resumes, finishes with the full step
     count and lands where an uninterrupted run lands, to a tolerance far below how far the
     maps moved after the kill."""
@@ -247,12 +237,12 @@ def test_resume_continues_a_killed_run(sample, tmp_path, capsys, kind, kill_at, 
     every = ["--set", "optim.checkpoint_every=25", "--steps", "45", "--texture", kind]
     every += ["--set", "render.threads=1"]
     whole = tmp_path / "whole"
-    code, err = run_cli(fit_args(sample, whole, *every), capsys)
+    code, err = run_cli(fit_args(fit_sample, whole, *every), capsys)
     assert code == 0, err
 
     out = tmp_path / "killed"
     kill_at(30)  # 10 steps past the warm-up, 5 past the checkpoint at 25
-    code, err = run_cli(fit_args(sample, out, *every), capsys)
+    code, err = run_cli(fit_args(fit_sample, out, *every), capsys)
     kill_at(None)
     assert code == 130 and "--resume" in err
     assert not (out / "metrics.json").exists(), "a killed run must not look complete"
@@ -262,11 +252,11 @@ def test_resume_continues_a_killed_run(sample, tmp_path, capsys, kind, kill_at, 
         [
             "fit",
             "--views",
-            sample["views"],
+            fit_sample["views"],
             "--mesh",
-            sample["mesh"],
+            fit_sample["mesh"],
             "--envmap",
-            sample["envmap"],
+            fit_sample["envmap"],
             "--out",
             out,
             "--resume",
@@ -291,7 +281,7 @@ def test_resume_continues_a_killed_run(sample, tmp_path, capsys, kind, kill_at, 
     assert yaml.safe_load((out / "config.yaml").read_text())["texture"]["kind"] == kind
 
 
-def test_hashgrid_export_rebakes_the_field_at_any_resolution(sample, tmp_path, capsys):
+def test_hashgrid_export_rebakes_the_field_at_any_resolution(fit_sample, tmp_path, capsys):
     """export --texture-res queries the field at the texels of the new resolution; back at the
     fit's own resolution it reproduces the fit's maps exactly."""
     import torch
@@ -302,7 +292,7 @@ def test_hashgrid_export_rebakes_the_field_at_any_resolution(sample, tmp_path, c
     from mitexture.texture.bake import bake_texels
 
     out = tmp_path / "field"
-    code, err = run_cli(fit_args(sample, out, "--texture", "hashgrid", "--steps", "30"), capsys)
+    code, err = run_cli(fit_args(fit_sample, out, "--texture", "hashgrid", "--steps", "30"), capsys)
     assert code == 0, err
     coarse = read_textures(out / "textures")
     code, err = run_cli(["export", out, "--texture-res", "128"], capsys)

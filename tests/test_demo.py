@@ -184,6 +184,7 @@ def test_views_sheet_grid(small_sample):
         assert np.abs(sheet[y : y + 32, x : x + 32].astype(int) - want).max() <= 1
 
 
+@pytest.mark.e2e
 def test_transfer_demo_sample_and_report(tmp_path, monkeypatch):
     """The demo's pieces at a small size: the sample, a transfer with the tiny backend, a
     relight, the offline report (every image it references exists)."""
@@ -236,6 +237,7 @@ SMALL = (
 )
 
 
+@pytest.mark.e2e
 def test_demo_runs_the_bundled_photos_and_writes_the_report(tmp_path, monkeypatch):
     """``mitexture demo``'s run at a small size: the real photos land in OUT/inputs/photos,
     the report shows photos, masks, the 4 views, relit views, the turntable GIF, curves, the

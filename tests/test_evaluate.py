@@ -327,20 +327,12 @@ def test_true_texture_beats_the_mean_colour(sphere, grad_env, sphere_photos):
 
 # --------------------------------------------------------------------------- a result folder
 @pytest.fixture(scope="module")
-def fitted(tmp_path_factory):
-    """A tiny fitted demo result and its views (RGBA PNGs: the photos, alpha = mask)."""
-    from mitexture.cli import main
-    from mitexture.testing.procedural import write_sample
-
-    root = tmp_path_factory.mktemp("evaluate")
-    sample = write_sample(root / "sample", n_views=3, res=32, texture_res=32, spp=8, sky_width=32)
-    out = root / "result"
-    args = ["fit", "--views", sample["views"], "--mesh", sample["mesh"]]
-    args += ["--envmap", sample["envmap"], "--out", out, "--steps", "6", "--texture-res", "32"]
-    args += ["--spp", "1", "--quiet", "--set", "texture.levels=2"]
-    args += ["--set", "render.views_res=32", "--set", "render.views_spp=2"]
-    assert main([str(a) for a in args]) == 0
-    return out, sample["views"]
+def fitted(fit_sample, fitted_result, tmp_path_factory):
+    """A tiny fitted result of the module's own and its views (RGBA PNGs: the photos,
+    alpha = mask)."""
+    out = tmp_path_factory.mktemp("evaluate") / "result"
+    shutil.copytree(fitted_result, out)
+    return out, fit_sample["views"]
 
 
 def test_evaluate_result_folder(fitted, tmp_path):

@@ -24,21 +24,16 @@ pytestmark = pytest.mark.usefixtures("hub_offline")
 
 
 @pytest.fixture(scope="module")
-def fitted(tmp_path_factory):
-    """A tiny fitted demo result, its views (RGBA PNGs: the photos), a dim and a bright copy
-    of its envmap and a tiny random CLIP folder."""
+def fitted(fit_sample, fitted_result, tmp_path_factory):
+    """A tiny fitted result of the module's own, its views (RGBA PNGs: the photos), a dim
+    and a bright copy of its envmap and a tiny random CLIP folder."""
     from mitexture.assets.envmap import load_envmap, save_envmap_exr
-    from mitexture.testing.procedural import write_sample
     from mitexture.testing.random_clip import save_random_clip
 
     root = tmp_path_factory.mktemp("evaluate_cli")
-    sample = write_sample(root / "sample", n_views=3, res=32, texture_res=32, spp=8, sky_width=32)
     out = root / "result"
-    args = ["fit", "--views", sample["views"], "--mesh", sample["mesh"]]
-    args += ["--envmap", sample["envmap"], "--out", out, "--steps", "6", "--texture-res", "32"]
-    args += ["--spp", "1", "--quiet", "--set", "texture.levels=2"]
-    args += ["--set", "render.views_res=32", "--set", "render.views_spp=2"]
-    assert main([str(a) for a in args]) == 0
+    shutil.copytree(fitted_result, out)
+    sample = fit_sample
     env = load_envmap(sample["envmap"])
     save_envmap_exr(root / "dim.exr", env * 0.25)
     save_envmap_exr(root / "bright.exr", env * 3.0)

@@ -118,6 +118,7 @@ def check_quickstart(nb, tmp_path: Path) -> None:
     assert all((result / "renders" / f"{v}.png").is_file() for v in VIEWS)
 
 
+@pytest.mark.e2e
 def test_quickstart(tmp_path):
     check_quickstart(execute("quickstart.ipynb", tmp_path), tmp_path)
 
@@ -188,6 +189,7 @@ def check_experiments(nb) -> None:
         assert r["run_id"] in listing
 
 
+@pytest.mark.e2e
 def test_experiments_on_handmade_sweep(tmp_path):
     """The analysis against a sweep folder given by $MITEXTURE_SWEEP (no runs made)."""
     sweep = write_handmade_sweep(tmp_path / "sweep")
@@ -199,6 +201,7 @@ def test_experiments_on_handmade_sweep(tmp_path):
     assert "studio_small_03_1k.patch_ratio" in relit
 
 
+@pytest.mark.e2e
 def test_experiments_runs_the_quick_sweep(tmp_path, monkeypatch):
     """Quick mode as committed: the notebook runs configs/sweeps/quick.yaml itself."""
     monkeypatch.delenv("MITEXTURE_SWEEP", raising=False)

@@ -11,33 +11,15 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import fit_argv
 
 from mitexture.cli import main
 
 PACKAGE = Path(__file__).resolve().parents[1] / "mitexture"
 
 
-@pytest.fixture(scope="module")
-def sample(tmp_path_factory):
-    from mitexture.testing.procedural import write_sample
-
-    return write_sample(
-        tmp_path_factory.mktemp("sample"), n_views=3, res=32, texture_res=32, spp=8, sky_width=32
-    )
-
-
-def fit_argv(sample, out, *extra):
-    argv = [
-        "fit", "--views", sample["views"], "--mesh", sample["mesh"],
-        "--envmap", sample["envmap"], "--out", out, "--texture-res", "32", "--spp", "1",
-        "--quiet", "--set", "texture.levels=2", "--set", "render.views_res=32",
-        "--set", "render.views_spp=2", *extra,
-    ]  # fmt: skip
-    return [str(a) for a in argv]
-
-
 def test_a_nan_texel_stops_fit_and_keeps_the_last_good_checkpoint(
-    sample, tmp_path, capsys, monkeypatch
+    fit_sample, tmp_path, capsys, monkeypatch
 ):
     """Mitsuba drops most non-finite samples, so a NaN texel may never show in the loss:
     then it is caught before the next checkpoint; from views where it does reach the render
@@ -60,7 +42,7 @@ def test_a_nan_texel_stops_fit_and_keeps_the_last_good_checkpoint(
 
     monkeypatch.setattr(Trainer, "run_step", poisoned)
     out = tmp_path / "nan"
-    code = main(fit_argv(sample, out, "--steps", "40", "--set", "optim.checkpoint_every=25"))
+    code = main(fit_argv(fit_sample, out, "--steps", "40", "--set", "optim.checkpoint_every=25"))
     err = capsys.readouterr().err.strip()
     assert code == 2, err
     assert len(err.splitlines()) == 1 and "diverged" in err
@@ -111,13 +93,12 @@ def test_a_non_finite_loss_stops_the_trainer_before_adam_steps():
     assert [c["step"] for c in trainer.curve] == [0, 1, 2]
 
 
-def test_checkpoints_load_as_data_only(sample, tmp_path, capsys):
+def test_checkpoints_load_as_data_only(result_copy, tmp_path, capsys):
     """A state.pt that would run code when unpickled is refused, and the code does not run
     (``torch.load(weights_only=False)`` ran it)."""
     import torch
 
-    out = tmp_path / "r"
-    assert main(fit_argv(sample, out, "--steps", "3")) == 0
+    out = result_copy
     marker = tmp_path / "pwned"
 
     class Payload:
@@ -134,13 +115,13 @@ def test_checkpoints_load_as_data_only(sample, tmp_path, capsys):
     assert not marker.exists()
 
 
-def test_every_result_file_has_an_ordinary_mode(sample, tmp_path):
+def test_every_result_file_has_an_ordinary_mode(fit_sample, tmp_path):
     """Renders, textures, exports, the envmap copy, checkpoints: 0666 less the umask (files
     from mkstemp alone are 0600, unreadable to the rest of a team)."""
     old = os.umask(0o022)
     try:
         out = tmp_path / "r"
-        assert main(fit_argv(sample, out, "--steps", "2")) == 0
+        assert main(fit_argv(fit_sample, out, "--steps", "2")) == 0
     finally:
         os.umask(old)
     modes = {p.relative_to(out).as_posix(): p.stat().st_mode & 0o777 for p in out.rglob("*")}
@@ -150,21 +131,21 @@ def test_every_result_file_has_an_ordinary_mode(sample, tmp_path):
     assert not wrong, wrong
 
 
-def test_a_run_killed_before_its_first_checkpoint_leaves_nothing(sample, tmp_path, kill_at):
+def test_a_run_killed_before_its_first_checkpoint_leaves_nothing(fit_sample, tmp_path, kill_at):
     out = tmp_path / "early"
     kill_at(1)
-    assert main(fit_argv(sample, out, "--steps", "5", "--set", "optim.checkpoint_every=3")) == 130
+    assert main(fit_argv(fit_sample, out, "--steps", "5", "--set", "optim.checkpoint_every=3")) == 130
     assert not out.exists()
 
 
-def test_resume_keeps_the_runs_own_configuration(sample, tmp_path, kill_at):
+def test_resume_keeps_the_runs_own_configuration(fit_sample, tmp_path, kill_at):
     """--resume continues with the configuration the run started with."""
     out = tmp_path / "r"
     kill_at(4)
-    argv = fit_argv(sample, out, "--steps", "6", "--set", "optim.checkpoint_every=2")
+    argv = fit_argv(fit_sample, out, "--steps", "6", "--set", "optim.checkpoint_every=2")
     assert main([*argv, "--set", "render.max_depth=3"]) == 130
     kill_at(None)
-    assert main(fit_argv(sample, out, "--resume")) == 0
+    assert main(fit_argv(fit_sample, out, "--resume")) == 0
     from mitexture.pipeline.result import load_result
 
     res = load_result(out)
@@ -208,7 +189,7 @@ def test_to_numpy_detaches_and_keeps_values():
     assert to_numpy(torch.ones(2, dtype=torch.bfloat16)).dtype == np.float32
 
 
-def test_a_checkpoint_with_a_measured_detail_skip_reads_back(sample, tmp_path):
+def test_a_checkpoint_with_a_measured_detail_skip_reads_back(fit_sample, tmp_path):
     """texture.detail_skip auto: the pyramid the views' footprint chose (levels left out)
     is the checkpoint's, so an unfinished run's maps read back from it (preview, relight,
     export of a run in flight) equal what the finished run writes."""
@@ -218,7 +199,7 @@ def test_a_checkpoint_with_a_measured_detail_skip_reads_back(sample, tmp_path):
 
     out = tmp_path / "skip"
     # 512 texels seen by 32 px views: many texels per pixel, so auto leaves levels out
-    argv = fit_argv(sample, out, "--steps", "6")
+    argv = fit_argv(fit_sample, out, "--steps", "6")
     argv[argv.index("--texture-res") + 1] = "512"
     assert main(argv) == 0
     skip = json.loads((out / "metrics.json").read_text())["detail_skip"]

@@ -14,28 +14,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import fit_argv
 
 from mitexture.cli import main
-
-FAST = ["--texture-res", "32", "--spp", "1", "--quiet", "--set", "texture.levels=2"]
-FAST += ["--set", "render.views_res=32", "--set", "render.views_spp=2"]
-
-
-@pytest.fixture(scope="module")
-def sample(tmp_path_factory):
-    from mitexture.testing.procedural import write_sample
-
-    return write_sample(
-        tmp_path_factory.mktemp("sample"), n_views=3, res=32, texture_res=32, spp=8, sky_width=32
-    )
-
-
-def fit_argv(sample, out, *extra, mesh=None, views=None):
-    argv = [
-        "fit", "--views", views or sample["views"], "--mesh", mesh or sample["mesh"],
-        "--envmap", sample["envmap"], "--out", out, *FAST, *extra,
-    ]  # fmt: skip
-    return [str(a) for a in argv]
 
 
 def run(argv, capsys) -> tuple[int, str]:
@@ -49,40 +30,40 @@ def tree(folder: Path) -> dict[str, bytes]:
 
 
 # --------------------------------------------------------------------------- --overwrite
-def test_overwrite_refuses_a_folder_holding_the_runs_inputs(sample, tmp_path, capsys):
+def test_overwrite_refuses_a_folder_holding_the_runs_inputs(fit_sample, tmp_path, capsys):
     """--out at the views folder, or at a project folder above the inputs: refused, and
     every input stays as it was."""
     import shutil
 
     project = tmp_path / "project"
-    shutil.copytree(sample["views"], project / "views")
+    shutil.copytree(fit_sample["views"], project / "views")
     (project / "notes.txt").write_text("my notes")
     before = tree(project)
     for out in (project / "views", project):
         code, err = run(
-            fit_argv(sample, out, "--steps", "2", "--overwrite", views=project / "views"), capsys
+            fit_argv(fit_sample, out, "--steps", "2", "--overwrite", views=project / "views"),
+            capsys,
         )
         assert code == 2 and len(err.splitlines()) == 1 and "holds the run's input" in err, err
     assert tree(project) == before
 
 
-def test_overwrite_replaces_only_what_the_result_owns(sample, tmp_path, capsys):
-    out = tmp_path / "r"
-    assert run(fit_argv(sample, out, "--steps", "2"), capsys)[0] == 0
+def test_overwrite_replaces_only_what_the_result_owns(fit_sample, result_copy, capsys):
+    out = result_copy
     (out / "my_notes.txt").write_text("keep me")
     (out / "renders" / "left_front.png").write_bytes(b"stale")
-    code, err = run(fit_argv(sample, out, "--steps", "3", "--overwrite"), capsys)
+    code, err = run(fit_argv(fit_sample, out, "--steps", "3", "--overwrite"), capsys)
     assert code == 0, err
     assert (out / "my_notes.txt").read_text() == "keep me"
     assert (out / "renders" / "left_front.png").read_bytes() != b"stale"
     assert json.loads((out / "metrics.json").read_text())["timings"]["steps"] == 3
 
 
-def test_overwrite_refuses_a_folder_that_is_not_a_result(sample, tmp_path, capsys):
+def test_overwrite_refuses_a_folder_that_is_not_a_result(fit_sample, tmp_path, capsys):
     out = tmp_path / "docs"
     out.mkdir()
     (out / "thesis.tex").write_text("\\section{}")
-    code, err = run(fit_argv(sample, out, "--steps", "2", "--overwrite"), capsys)
+    code, err = run(fit_argv(fit_sample, out, "--steps", "2", "--overwrite"), capsys)
     assert code == 2 and "not a mitexture result" in err, err
     assert (out / "thesis.tex").read_text() == "\\section{}"
 
@@ -97,13 +78,17 @@ def test_demo_overwrite_refuses_a_folder_that_is_not_a_demo(tmp_path, capsys):
 
 
 # --------------------------------------------------------------------------- --resume
-def test_resume_refuses_another_run_and_records_a_new_step_count(sample, tmp_path, capsys, kill_at):
+def test_resume_refuses_another_run_and_records_a_new_step_count(
+    fit_sample, tmp_path, capsys, kill_at
+):
     from mitexture.testing.procedural import procedural_mesh, save_obj
 
     out = tmp_path / "r"
     kill_at(4)
     assert (
-        run(fit_argv(sample, out, "--steps", "8", "--set", "optim.checkpoint_every=2"), capsys)[0]
+        run(fit_argv(fit_sample, out, "--steps", "8", "--set", "optim.checkpoint_every=2"), capsys)[
+            0
+        ]
         == 130
     )
     kill_at(None)
@@ -112,23 +97,23 @@ def test_resume_refuses_another_run_and_records_a_new_step_count(sample, tmp_pat
     tm = procedural_mesh()
     tm.vertices = tm.vertices * 1.1
     other = save_obj(tmp_path / "other.obj", tm)
-    code, err = run(fit_argv(sample, out, "--resume", mesh=other), capsys)
+    code, err = run(fit_argv(fit_sample, out, "--resume", mesh=other), capsys)
     assert code == 2 and "other inputs" in err and "mesh" in err, err
-    code, err = run(fit_argv(sample, out, "--resume", "--set", "optim.lr=0.5"), capsys)
+    code, err = run(fit_argv(fit_sample, out, "--resume", "--set", "optim.lr=0.5"), capsys)
     assert code == 2 and "optim.lr" in err, err
     assert (out / "checkpoints" / "run.json").read_text() == run_json  # refusals change nothing
 
-    code, err = run(fit_argv(sample, out, "--resume", "--steps", "10"), capsys)
+    code, err = run(fit_argv(fit_sample, out, "--resume", "--steps", "10"), capsys)
     assert code == 0, err
     rec = json.loads((out / "checkpoints" / "run.json").read_text())
     assert rec["changes"] == [{"key": "optim.steps", "from": 8, "to": 10, "at_step": 4}]
     assert json.loads((out / "metrics.json").read_text())["timings"]["steps"] == 10
     # a finished run: resuming it without a change has nothing to do
-    code, err = run(fit_argv(sample, out, "--resume"), capsys)
+    code, err = run(fit_argv(fit_sample, out, "--resume"), capsys)
     assert code == 2 and "finished" in err, err
 
 
-def test_ctrl_c_checkpoints_the_step_in_flight(sample, tmp_path, capsys, monkeypatch):
+def test_ctrl_c_checkpoints_the_step_in_flight(fit_sample, tmp_path, capsys, monkeypatch):
     from mitexture.pipeline.run_folder import load_state
     from mitexture.pipeline.trainer import Trainer
 
@@ -142,17 +127,17 @@ def test_ctrl_c_checkpoints_the_step_in_flight(sample, tmp_path, capsys, monkeyp
     monkeypatch.setattr(Trainer, "run_step", interrupted)
     out = tmp_path / "r"
     code, err = run(
-        fit_argv(sample, out, "--steps", "40", "--set", "optim.checkpoint_every=25"), capsys
+        fit_argv(fit_sample, out, "--steps", "40", "--set", "optim.checkpoint_every=25"), capsys
     )
     assert code == 130 and "--resume" in err
     assert load_state(out / "checkpoints" / "state.pt")["step"] == 6  # not 0: the step was kept
 
 
-def test_a_run_killed_before_its_first_checkpoint_resumes_from_the_start(sample, tmp_path):
+def test_a_run_killed_before_its_first_checkpoint_resumes_from_the_start(fit_sample, tmp_path):
     """kill -9 before the first checkpoint leaves the recorded inputs and no state: --resume
     runs it from step 0 (and a plain rerun says to use --resume)."""
     out = tmp_path / "r"
-    argv = fit_argv(sample, out, "--steps", "400", "--set", "optim.checkpoint_every=400")
+    argv = fit_argv(fit_sample, out, "--steps", "400", "--set", "optim.checkpoint_every=400")
     proc = subprocess.Popen([sys.executable, "-m", "mitexture", *argv], stderr=subprocess.DEVNULL)
     deadline = time.monotonic() + 120
     while not (out / "checkpoints" / "run.json").is_file() and time.monotonic() < deadline:
@@ -165,7 +150,7 @@ def test_a_run_killed_before_its_first_checkpoint_resumes_from_the_start(sample,
     r = subprocess.run([sys.executable, "-m", "mitexture", *argv], capture_output=True, text=True)
     assert r.returncode == 2 and "--resume" in r.stderr
     r = subprocess.run(
-        [sys.executable, "-m", "mitexture", *fit_argv(sample, out, "--resume", "--steps", "3")],
+        [sys.executable, "-m", "mitexture", *fit_argv(fit_sample, out, "--resume", "--steps", "3")],
         capture_output=True,
         text=True,
     )
@@ -183,9 +168,8 @@ with lock(sys.argv[1]):
 """
 
 
-def test_a_second_writer_into_a_live_runs_folder_is_refused(sample, tmp_path, capsys):
-    out = tmp_path / "r"
-    assert run(fit_argv(sample, out, "--steps", "2"), capsys)[0] == 0
+def test_a_second_writer_into_a_live_runs_folder_is_refused(fit_sample, result_copy, capsys):
+    out = result_copy
     holder = subprocess.Popen(
         [sys.executable, "-c", HOLD_LOCK, str(out / ".lock")], stdout=subprocess.PIPE, text=True
     )
@@ -193,14 +177,14 @@ def test_a_second_writer_into_a_live_runs_folder_is_refused(sample, tmp_path, ca
         assert holder.stdout.readline().strip() == "locked"
         before = tree(out)
         for extra in (["--overwrite"], ["--resume", "--steps", "4"]):
-            code, err = run(fit_argv(sample, out, *extra), capsys)
+            code, err = run(fit_argv(fit_sample, out, *extra), capsys)
             assert code == 2 and "another mitexture run" in err and str(holder.pid) in err, err
         assert tree(out) == before
     finally:
         holder.kill()
         holder.wait()
     # the lock dies with its holder: the folder is writable again
-    assert run(fit_argv(sample, out, "--steps", "2", "--overwrite"), capsys)[0] == 0
+    assert run(fit_argv(fit_sample, out, "--steps", "2", "--overwrite"), capsys)[0] == 0
 
 
 SWEEP_PARENT = """
@@ -297,7 +281,7 @@ def test_a_mesh_at_any_scale_or_offset_renders_as_the_original(tmp_path, name, t
 
 
 def test_a_result_whose_renders_show_nothing_is_an_error_not_a_result(
-    sample, tmp_path, capsys, monkeypatch
+    fit_sample, tmp_path, capsys, monkeypatch
 ):
     from mitexture.render.bridge import Renderer
 
@@ -310,15 +294,14 @@ def test_a_result_whose_renders_show_nothing_is_an_error_not_a_result(
 
     monkeypatch.setattr(Renderer, "render_aov", blind)
     out = tmp_path / "r"
-    code, err = run(fit_argv(sample, out, "--steps", "2"), capsys)
+    code, err = run(fit_argv(fit_sample, out, "--steps", "2"), capsys)
     assert code == 2 and "does not show" in err, err
     assert not (out / "metrics.json").exists()
 
 
 # --------------------------------------------------------------------------- derived outputs
-def test_export_at_another_resolution_goes_beside_the_result(sample, tmp_path, capsys):
-    out = tmp_path / "r"
-    assert run(fit_argv(sample, out, "--steps", "2"), capsys)[0] == 0
+def test_export_at_another_resolution_goes_beside_the_result(result_copy, capsys):
+    out = result_copy
     own = tree(out / "textures")
     code, err = run(["export", out, "--texture-res", "8"], capsys)
     assert code == 0, err
@@ -328,11 +311,10 @@ def test_export_at_another_resolution_goes_beside_the_result(sample, tmp_path, c
     assert read_textures(out / "exports" / "texture_8" / "textures")["albedo"].shape == (8, 8, 3)
 
 
-def test_relight_keeps_envmaps_of_the_same_name_apart(sample, tmp_path, capsys):
+def test_relight_keeps_envmaps_of_the_same_name_apart(result_copy, tmp_path, capsys):
     from mitexture.assets.envmap import save_envmap_exr
 
-    out = tmp_path / "r"
-    assert run(fit_argv(sample, out, "--steps", "2"), capsys)[0] == 0
+    out = result_copy
     save_envmap_exr(tmp_path / "a" / "ok.exr", np.full((8, 16, 3), 0.2, np.float32))
     save_envmap_exr(tmp_path / "b" / "ok.exr", np.full((8, 16, 3), 3.0, np.float32))
     argv = [
@@ -353,10 +335,9 @@ def test_relight_keeps_envmaps_of_the_same_name_apart(sample, tmp_path, capsys):
 @pytest.mark.parametrize(
     "flag, value", [("--scale", "-1"), ("--scale", "nan"), ("--rotation", "inf")]
 )
-def test_relight_refuses_meaningless_light(sample, tmp_path, capsys, flag, value):
-    out = tmp_path / "r"
-    assert run(fit_argv(sample, out, "--steps", "1"), capsys)[0] == 0
-    code, err = run(["relight", out, "--envmap", sample["envmap"], flag, value], capsys)
+def test_relight_refuses_meaningless_light(fit_sample, result_copy, capsys, flag, value):
+    out = result_copy
+    code, err = run(["relight", out, "--envmap", fit_sample["envmap"], flag, value], capsys)
     assert code == 2 and flag in err, err
 
 
@@ -369,28 +350,27 @@ def test_relight_refuses_meaningless_light(sample, tmp_path, capsys, flag, value
         ("checkpoints/run.json", "run.json"),
     ],
 )
-def test_a_damaged_result_file_is_named_in_one_line(sample, tmp_path, capsys, damage, words):
-    out = tmp_path / "r"
-    assert run(fit_argv(sample, out, "--steps", "1"), capsys)[0] == 0
+def test_a_damaged_result_file_is_named_in_one_line(result_copy, capsys, damage, words):
+    out = result_copy
     (out / damage).write_bytes(b"\x00garbage: [unclosed")
     code, err = run(["export", out], capsys)
     assert code == 2 and len(err.splitlines()) == 1 and words in err, err
 
 
-def test_a_full_disk_is_one_line_naming_the_file(sample, tmp_path, capsys, monkeypatch):
+def test_a_full_disk_is_one_line_naming_the_file(fit_sample, tmp_path, capsys, monkeypatch):
     from mitexture.export import gltf
 
     def full(path, data):
         raise OSError(28, "No space left on device", str(path))
 
     monkeypatch.setattr(gltf, "write_bytes", full)
-    code, err = run(fit_argv(sample, tmp_path / "r", "--steps", "1"), capsys)
+    code, err = run(fit_argv(fit_sample, tmp_path / "r", "--steps", "1"), capsys)
     assert code == 2 and len(err.splitlines()) == 1, err
     assert "model.glb" in err and "No space left" in err
     assert not (tmp_path / "r" / "metrics.json").exists()
 
 
-def test_the_sweep_opens_its_inputs_up_front(tmp_path, sample, capsys):
+def test_the_sweep_opens_its_inputs_up_front(tmp_path, fit_sample, capsys):
     from mitexture.assets.images import save_exr
 
     (tmp_path / "empty").mkdir()
@@ -399,14 +379,14 @@ def test_the_sweep_opens_its_inputs_up_front(tmp_path, sample, capsys):
     save_exr(tmp_path / "nan.exr", bad)
     for photos, env, words in (
         (tmp_path / "empty", "studio", "no images"),
-        (sample["views"], str(tmp_path / "nan.exr"), "nan.exr"),
+        (fit_sample["views"], str(tmp_path / "nan.exr"), "nan.exr"),
     ):
         grid = tmp_path / "g.yaml"
         grid.write_text(
             textwrap.dedent(
                 f"""
                 photos: {{p: {photos}}}
-                meshes: {{m: {sample["mesh"]}}}
+                meshes: {{m: {fit_sample["mesh"]}}}
                 envmaps: {{e: {env}}}
                 """
             )
@@ -477,10 +457,9 @@ def test_an_inverted_mask_is_named_in_one_line(tmp_path, capsys):
     assert not (tmp_path / "r").exists()
 
 
-def test_a_result_without_its_envmap_copy_says_so(sample, tmp_path, capsys):
+def test_a_result_without_its_envmap_copy_says_so(result_copy, capsys):
     """No quiet fall-back to the path the run once read its envmap from."""
-    out = tmp_path / "r"
-    assert run(fit_argv(sample, out, "--steps", "1"), capsys)[0] == 0
+    out = result_copy
     (out / "envmap.exr").unlink()
     code, err = run(["export", out], capsys)
     assert code == 2 and "no envmap" in err, err

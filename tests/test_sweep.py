@@ -229,6 +229,7 @@ def read_csv(path: Path) -> list[dict]:
         return list(csv.DictReader(fh))
 
 
+@pytest.mark.e2e
 @pytest.mark.skipif(importlib.util.find_spec("ray") is None, reason="Ray not installed")
 def test_ray_sweep_records_failures_and_resumes(data, tmp_path, monkeypatch):
     """2 x 1 runs as Ray tasks on a local cluster; one photo set is unreadable. The good run

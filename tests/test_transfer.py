@@ -192,10 +192,11 @@ def test_a_nan_in_the_denoisers_stops_the_run(
     assert all(bool(torch.isfinite(v).all()) for v in state["texture"].values())
 
 
-@pytest.mark.parametrize("preset", sorted(p.stem for p in ABLATIONS.glob("*.yaml")))
-def test_every_ablation_preset_runs(preset, inputs, tiny_sd_dirs, cache, tmp_path):
-    """Each preset end to end through the CLI with the random SD folder (what each row
-    computes: tests/test_ablations.py)."""
+@pytest.mark.parametrize("preset", ["full", "no_controlnet"])
+def test_an_ablation_preset_runs_through_the_cli(preset, inputs, tiny_sd_dirs, cache, tmp_path):
+    """A preset end to end through the CLI with the random SD folder: the paper's row, and
+    the one row that drops ``--controlnet``. What every row computes is checked by config
+    and by its step's gradient in tests/test_ablations.py, at a fraction of a CLI run."""
     from mitexture.config import TransferConfig, load_config
 
     cfg = load_config(TransferConfig, ABLATIONS / f"{preset}.yaml")
