@@ -85,7 +85,7 @@ def resample_targets(targets, width: int):
 
 class FitObjective(FitViews):
     """One fit step for the :class:`~mitexture.pipeline.trainer.Trainer` with a torch
-    texture (the hash-grid field): render ``optim.batch`` training views with the current
+    texture (the hash-grid field, any texture whose ``backend`` is torch): render ``optim.batch`` training views with the current
     maps through the bridge, the photometric loss plus the material priors, backward per
     view (one view's graph at a time)."""
 
@@ -140,9 +140,10 @@ model is in the loop); the hash-grid field is a torch module whatever this says.
 
 
 def make_objective(cfg: FitConfig, renderer, texture, cameras, targets):
-    """The fit step for ``texture``: :class:`FitObjective` through the torch bridge, or its
-    Dr.Jit twin for the Dr.Jit texture."""
-    if getattr(texture, "backend", "torch") == "drjit":
+    """The fit step for ``texture`` on the side of the bridge its maps live on (its
+    ``backend``, :class:`~mitexture.texture.protocol.Texture`): :class:`FitObjective`
+    through the torch bridge, or its Dr.Jit twin."""
+    if texture.backend == "drjit":
         from .fit_drjit import DrJitFitObjective
 
         return DrJitFitObjective(cfg, renderer, texture, cameras, targets)
@@ -253,9 +254,9 @@ def run_fit(
             "command": "fit",
             "final_loss": curve[-1]["loss"] if curve else float("nan"),
             "train_psnr_db": float(np.mean(train_psnr)),
-            # the pyramid's finest level: res / 2**detail_skip (texel_lod: the views' mip level)
-            "detail_skip": int(getattr(texture, "detail_skip", 0)),
-            "texel_lod": lod,
+            # e.g. the pyramid's finest level: res / 2**detail_skip
+            **texture.metrics(),
+            "texel_lod": lod,  # the views' mip level
             "curve": curve,
             "timings": {"load_s": t_load, "optimize_s": t_opt, **trainer.timings.as_dict()},
         }

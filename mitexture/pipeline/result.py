@@ -9,7 +9,6 @@ its own. :class:`~mitexture.pipeline.run_folder.RunFolder` is the writer of the 
 from __future__ import annotations
 
 import json
-import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -105,24 +104,18 @@ class Result:
         """The maps held by ``checkpoints/state.pt``, baked at ``texture_res`` (default: the
         run's own resolution)."""
         from ..texture import make_texture
-        from .trainer import ParamEMA
+        from .trainer import load_final_texture
 
         state = F.load_state(self.path / F.CKPT / F.STATE)
-        # the pyramid's measured detail_skip (texture.detail_skip: auto) is the checkpoint's
-        tex = make_texture(
-            self.config, mesh=self.mesh, detail_skip=_detail_skip(state, self.config)
-        )
+        # built to the checkpoint's layout (a pyramid's measured detail_skip is the state's)
+        tex = make_texture(self.config, mesh=self.mesh, checkpoint=state.get("texture") or {})
         try:
-            tex.load_state_dict(state["texture"])
+            load_final_texture(tex, state)
         except (KeyError, RuntimeError) as exc:
             raise MitextureError(
                 f"checkpoint in {self.path / F.CKPT} does not match the run's configuration "
                 f"({one_line(exc)})"
             ) from None
-        if state.get("ema"):  # the averaged parameters are the result
-            ema = ParamEMA(tex, 0.0)
-            ema.load_state_dict(state["ema"])
-            ema.copy_to(tex)
         return tex.bake(texture_res)
 
     # -- light ------------------------------------------------------------------------------
@@ -187,12 +180,3 @@ def load_result(path: str | Path) -> Result:
     command = command or ("transfer" if isinstance(cfg, TransferConfig) else "fit")
     mesh = F.load_mesh(ckpt / F.MESH)
     return Result(path=path, command=command, config=cfg, mesh=mesh, inputs=inputs)
-
-
-def _detail_skip(state: dict, cfg) -> int | None:
-    """The levels a checkpoint's bitmap pyramid leaves out, read off its finest level's
-    size (texture.res / 2**skip); None for a hash-grid field."""
-    finest = (state.get("texture") or {}).get("pyramid.0")
-    if finest is None or cfg.texture.kind != "bitmap":
-        return None
-    return max(0, round(math.log2(cfg.texture.res / max(1, finest.shape[-1]))))

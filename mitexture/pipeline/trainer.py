@@ -37,59 +37,30 @@ def lr_at(step: int, steps: int, lr: float, lr_final: float, warmup: int = 20) -
 
 
 def make_optimizer(texture, optim, hashgrid=None):
-    """Adam over the texture parameters (``optim``: an OptimBase section; ``hashgrid``: the
-    hash-grid section, for the field's own rates). The fused kernel is ~5x faster on big maps.
-
-    Every parameter group carries a ``base_lr`` (``optim.lr`` for bitmaps, scaled per pyramid
-    level by ``optim.level_lr``; the encoding's and the MLP's own rates for the hash-grid
-    field) that the schedule scales.
-    """
-    if getattr(texture, "backend", "torch") == "drjit":
-        from .drjit_optim import DrJitAdam
-
-        n = texture.n_levels
-        if optim.level_lr != 1.0:
-            groups = [
-                {"levels": [lvl], "lr": r, "base_lr": r}
-                for lvl, r in enumerate(level_rates(n, optim))
-            ]
-        else:
-            groups = [{"levels": list(range(n)), "lr": optim.lr, "base_lr": optim.lr}]
-        return DrJitAdam(texture, groups)
-    import torch
-
-    if hasattr(texture, "param_groups"):
-        if hashgrid is None:
-            raise MitextureError("a hash-grid texture needs the hashgrid configuration")
-        groups = texture.param_groups(hashgrid.lr_encoding, hashgrid.lr_mlp)
-    elif hasattr(texture, "pyramid") and optim.level_lr != 1.0:
-        rates = level_rates(len(texture.pyramid), optim)
-        groups = [
-            {"params": [p], "lr": r, "base_lr": r}
-            for p, r in zip(texture.pyramid, rates, strict=True)
-        ]
-    else:
-        groups = [{"params": list(texture.parameters()), "lr": optim.lr, "base_lr": optim.lr}]
-    try:
-        return torch.optim.Adam(groups, betas=(0.9, 0.99), fused=True)
-    except (RuntimeError, TypeError):  # devices/builds without a fused Adam
-        return torch.optim.Adam(groups, betas=(0.9, 0.99))
-
-
-def level_rates(n: int, optim) -> list[float]:
-    """Adam's base rate of each of a bitmap pyramid's ``n`` levels, finest first: the
-    coarsest gets ``optim.lr``, each finer one ``optim.level_lr`` times the next coarser's."""
-    return [optim.lr * optim.level_lr ** (n - 1 - lvl) for lvl in range(n)]
+    """Adam over ``texture``'s parameters (``optim``: an OptimBase section; ``hashgrid``: the
+    hash-grid section, for the field's own rates), as the texture makes it
+    (:meth:`~mitexture.texture.protocol.Texture.make_optimizer`): every parameter group
+    carries a ``base_lr`` that the schedule scales."""
+    return texture.make_optimizer(optim, hashgrid)
 
 
 def make_ema(texture, decay: float):
-    """The moving average of ``texture``'s parameters (:class:`ParamEMA`, or its Dr.Jit
-    twin for the Dr.Jit texture)."""
-    if getattr(texture, "backend", "torch") == "drjit":
-        from .drjit_optim import DrJitEMA
+    """The moving average of ``texture``'s parameters, as the texture makes it
+    (:meth:`~mitexture.texture.protocol.Texture.make_average`: :class:`ParamEMA` for a
+    torch module)."""
+    return texture.make_average(decay)
 
-        return DrJitEMA(texture, decay)
-    return ParamEMA(texture, decay)
+
+def load_final_texture(texture, state: dict):
+    """Load a Trainer checkpoint (:meth:`Trainer.state_dict`) into a fresh ``texture`` as
+    the result it stands for: the averaged parameters where the run kept an average.
+    Returns ``texture``."""
+    texture.load_state_dict(state["texture"])
+    if state.get("ema"):
+        average = texture.make_average(0.0)  # the decay is the checkpoint's
+        average.load_state_dict(state["ema"])
+        average.copy_to(texture)
+    return texture
 
 
 class ParamEMA:
@@ -217,7 +188,10 @@ def _finite(value) -> bool:
 
 
 class Trainer:
-    """Adam on ``texture`` under ``optim`` (an OptimBase section), stepping an objective."""
+    """Adam on ``texture`` under ``optim`` (an OptimBase section), stepping an objective.
+
+    ``texture`` is a :class:`~mitexture.texture.protocol.Texture`: the Trainer asks it for
+    its optimiser and average and never looks at what it is made of."""
 
     def __init__(
         self,

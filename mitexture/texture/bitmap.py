@@ -27,6 +27,7 @@ import torch.nn.functional as F
 from ..assets.images import REC709_LUMINANCE
 from ..render.scene import MAPS
 from ..tensors import to_numpy
+from .protocol import TorchTexture
 
 # channel slices of the packed (5, H, W) tensor
 SLICES = {"albedo": slice(0, 3), "roughness": slice(3, 4), "metallic": slice(4, 5)}
@@ -42,9 +43,10 @@ class _ClampST(torch.autograd.Function):
         return g, None, None
 
 
-class PackedTexture(torch.nn.Module):
-    """Base of the texture parameterisations: a subclass's ``packed()`` gives the (5, H, W)
-    maps in range (albedo, roughness, metallic channels as in ``SLICES``)."""
+class PackedTexture(torch.nn.Module, TorchTexture):
+    """Base of the torch texture parameterisations (:class:`~mitexture.texture.protocol.
+    Texture`): a subclass's ``packed()`` gives the (5, H, W) maps in range (albedo,
+    roughness, metallic channels as in ``SLICES``)."""
 
     def maps(self) -> dict[str, torch.Tensor]:
         """{'albedo': (H, W, 3), 'roughness': (H, W, 1), 'metallic': (H, W, 1)} (HWC)."""
@@ -59,10 +61,10 @@ class PackedTexture(torch.nn.Module):
         with torch.no_grad():
             return {k: to_numpy(v) for k, v in self.maps().items()}
 
-    def parameters_finite(self) -> bool:
-        """Whether every parameter is finite (checked before a checkpoint is kept)."""
-        with torch.no_grad():
-            return all(bool(torch.isfinite(p).all()) for p in self.parameters())
+    @torch.no_grad()
+    def bake(self, res: int | None = None) -> dict[str, np.ndarray]:
+        """The maps as float32 numpy arrays, resampled to ``res`` (area down, bilinear up)."""
+        return resample_packed(self.packed(), res)
 
 
 class BitmapTexture(PackedTexture):
@@ -155,10 +157,27 @@ class BitmapTexture(PackedTexture):
             total = F.interpolate(total[None], size=(r, r), mode="bilinear", align_corners=False)[0]
         return total
 
+    # -- what the loops ask (texture.protocol) ------------------------------------------------
+    def param_groups(self, optim, hashgrid=None) -> list[dict]:
+        """One Adam group, or with ``optim.level_lr`` one per level at :func:`level_rates`."""
+        if optim.level_lr == 1.0:
+            return super().param_groups(optim)
+        rates = level_rates(self.levels, optim)
+        return [
+            {"params": [p], "lr": r, "base_lr": r} for p, r in zip(self.pyramid, rates, strict=True)
+        ]
+
     @torch.no_grad()
-    def bake(self, res: int | None = None) -> dict[str, np.ndarray]:
-        """The maps as float32 numpy arrays, resampled to ``res`` (area down, bilinear up)."""
-        return resample_packed(self.packed(), res)
+    def init_albedo(self, rgb_linear) -> None:
+        """Start the albedo at one linear colour (the coarsest level holds it)."""
+        level = self.pyramid[-1]
+        level[:3] = torch.as_tensor(np.asarray(rgb_linear, np.float32), device=level.device)[
+            :, None, None
+        ]
+
+    def metrics(self) -> dict:
+        """``detail_skip``: the finest levels left out (the finest is res / 2**skip)."""
+        return {"detail_skip": int(self.detail_skip)}
 
     @torch.no_grad()
     def set_maps(self, maps: dict[str, np.ndarray]) -> None:
@@ -198,6 +217,12 @@ class BitmapTexture(PackedTexture):
             self.pyramid[0][:1].copy_(((full[:3] - up) * w).sum(0, keepdim=True).to(dev))
         # roughness/metallic go to the finest level that holds them (its last 2 channels)
         self.pyramid[self.material_skip][-2:].copy_(area(full[3:], self.material_skip).to(dev))
+
+
+def level_rates(n: int, optim) -> list[float]:
+    """Adam's base rate of each of a bitmap pyramid's ``n`` levels, finest first: the
+    coarsest gets ``optim.lr``, each finer one ``optim.level_lr`` times the next coarser's."""
+    return [optim.lr * optim.level_lr ** (n - 1 - lvl) for lvl in range(n)]
 
 
 def resample_packed(packed: torch.Tensor, res: int | None = None) -> dict[str, np.ndarray]:

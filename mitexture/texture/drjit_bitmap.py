@@ -18,7 +18,7 @@ import mitsuba as mi
 import numpy as np
 
 from ..render.scene import CHANNELS, MAPS
-from .bitmap import SLICES, resample_packed
+from .bitmap import SLICES, level_rates, resample_packed
 from .drjit_ops import resize_adjoint, resize_bilinear
 
 
@@ -32,7 +32,11 @@ class DrJitBitmapTexture:
     at them and :meth:`backward` carries their gradients to the levels by hand (through the
     clamp unchanged, a straight-through estimator; back through the upsampling by its
     gather adjoint). Left to Dr.Jit's AD graph the same pass costs a copy of every map's
-    gradient per step (12 ms at 2048^2, measured)."""
+    gradient per step (12 ms at 2048^2, measured).
+
+    It implements :class:`~mitexture.texture.protocol.Texture` on Dr.Jit's side of the
+    bridge (``backend`` ``drjit``): its optimiser and average are
+    :class:`~mitexture.pipeline.drjit_optim.DrJitAdam` and ``DrJitEMA``."""
 
     backend = "drjit"
 
@@ -189,6 +193,38 @@ class DrJitBitmapTexture:
         import torch
 
         return resample_packed(torch.from_numpy(self.packed_numpy()), res)
+
+    # -- what the loops ask (texture.protocol) ------------------------------------------------
+    def make_optimizer(self, optim, hashgrid=None):
+        """:class:`~mitexture.pipeline.drjit_optim.DrJitAdam` over the levels: one group at
+        ``optim.lr``, or with ``optim.level_lr`` one per level (``BitmapTexture``'s rates)."""
+        from ..pipeline.drjit_optim import DrJitAdam
+
+        n = self.n_levels
+        if optim.level_lr != 1.0:
+            groups = [
+                {"levels": [lvl], "lr": r, "base_lr": r}
+                for lvl, r in enumerate(level_rates(n, optim))
+            ]
+        else:
+            groups = [{"levels": list(range(n)), "lr": optim.lr, "base_lr": optim.lr}]
+        return DrJitAdam(self, groups)
+
+    def make_average(self, decay: float):
+        """:class:`~mitexture.pipeline.drjit_optim.DrJitEMA` of the levels."""
+        from ..pipeline.drjit_optim import DrJitEMA
+
+        return DrJitEMA(self, decay)
+
+    def init_albedo(self, rgb_linear) -> None:
+        """Start the albedo at one linear colour (the coarsest level holds it)."""
+        r = self.sizes[-1]
+        rgb = mi.Float(np.asarray(rgb_linear, np.float32).ravel())
+        self.levels[-1]["albedo"] = dr.tile(rgb, r * r)
+
+    def metrics(self) -> dict:
+        """``detail_skip``: the finest levels left out (the finest is res / 2**skip)."""
+        return {"detail_skip": int(self.detail_skip)}
 
     # -- parameters -------------------------------------------------------------------------
     def parameters(self) -> list:

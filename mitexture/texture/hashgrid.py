@@ -244,8 +244,9 @@ class HashGridTexture(PackedTexture):
     """Albedo/roughness/metallic maps produced by a hash-grid field at the texels' 3D points.
 
     The same interface as ``BitmapTexture`` (``packed``, ``maps``, ``maps_numpy``, ``bake``;
-    here ``bake(res)`` queries the field at the texels of any resolution), plus
-    ``param_groups`` for the paper's two learning rates (encoding, MLP).
+    here ``bake(res)`` queries the field at the texels of any resolution), with
+    ``param_groups`` giving the paper's two learning rates (encoding, MLP). Its albedo
+    starts at ``init_albedo`` everywhere (:meth:`init_albedo` leaves it there).
     """
 
     def __init__(
@@ -301,11 +302,15 @@ class HashGridTexture(PackedTexture):
         self._sparse = None  # (texel ids, A, A^T), built on first use: ~10 s at 1024^2
         self.to(device)
 
-    def param_groups(self, lr_encoding: float, lr_mlp: float) -> list[dict]:
-        """Optimizer groups with the paper's separate rates for the table and the MLP."""
+    def param_groups(self, optim, hashgrid=None) -> list[dict]:
+        """Adam's groups with the paper's separate rates for the table and the MLP
+        (``hashgrid.lr_encoding``, ``hashgrid.lr_mlp``; ``optim``'s rate is not used)."""
+        if hashgrid is None:
+            raise MitextureError("a hash-grid texture needs the hashgrid configuration")
+        enc, mlp = hashgrid.lr_encoding, hashgrid.lr_mlp
         return [
-            {"params": [self.table], "lr": lr_encoding, "base_lr": lr_encoding},
-            {"params": list(self.mlp.parameters()), "lr": lr_mlp, "base_lr": lr_mlp},
+            {"params": [self.table], "lr": enc, "base_lr": enc},
+            {"params": list(self.mlp.parameters()), "lr": mlp, "base_lr": mlp},
         ]
 
     def _decode(self, enc: torch.Tensor) -> torch.Tensor:
