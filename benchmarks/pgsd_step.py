@@ -2,8 +2,8 @@
 
 Builds SD-1.5-shaped models with random weights (UNet 860 M, ControlNet 361 M, VAE, CLIP
 text encoder; the personalised UNet is a copy), renders a mesh at the model's resolution and
-times whole transfer steps (``Distiller.run_step``, the code ``mitexture transfer`` runs)
-phase by phase, for several settings in one process so every row shares the same machine
+times whole transfer steps (``Trainer.run_step`` on the ``Distiller``, the code
+``mitexture transfer`` runs) phase by phase, for several settings in one process so every row shares the same machine
 state. The share of a step spent outside the denoisers (render, geometry condition, VAE
 encode, backward through the encoder and the renderer, optimiser) is the number to watch.
 
@@ -160,7 +160,7 @@ def main() -> int:
     from mitexture.assets.mesh import load_mesh
     from mitexture.config import TransferConfig, load_config
     from mitexture.pipeline.trainer import PhaseTimings
-    from mitexture.pipeline.transfer import PHASES, Distiller
+    from mitexture.pipeline.transfer import PHASES, make_distillation
     from mitexture.render.bridge import make_renderer
 
     if not Path(args.mesh).is_file():
@@ -191,14 +191,14 @@ def main() -> int:
             mesh, studio_envmap(), cfg.render, cfg.envmap, texture_res=cfg.texture.res
         )
         models = models_for(tiny)
-        dist = Distiller(cfg, renderer, mesh, models, psi, "a photo of sks object")
-        dist.run_step()  # warm-up: kernel compilation, allocator
-        dist.trainer.timings = PhaseTimings(PHASES + ("optimizer",))
+        trainer, dist = make_distillation(cfg, renderer, mesh, models, psi, "a photo of sks object")
+        trainer.run_step(dist)  # warm-up: kernel compilation, allocator
+        trainer.timings = PhaseTimings(PHASES + ("optimizer",))
         t0 = time.perf_counter()
         for _ in range(args.steps):
-            dist.run_step()
+            trainer.run_step(dist)
         wall = (time.perf_counter() - t0) / args.steps
-        sec = {k: v / args.steps for k, v in dist.timings.seconds.items()}
+        sec = {k: v / args.steps for k, v in trainer.timings.seconds.items()}
         total = sum(sec.values())
         other = total - sum(sec[k] for k in DENOISER)
         rows.append((name, wall, sec, other / total))
@@ -206,7 +206,7 @@ def main() -> int:
             f"{name}: {wall:.1f} s/step, outside the denoisers {100 * other / total:.1f} %",
             flush=True,
         )
-        del dist, renderer
+        del trainer, dist, renderer
     cols = [*PHASES, "optimizer"]
     print()
     print("| variant | s/step | " + " | ".join(cols) + " | outside denoisers |")

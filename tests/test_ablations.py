@@ -214,10 +214,11 @@ def renderer(sphere, grad_env):
 
 
 def preset_run(preset, dirs, renderer, *sets, models=None):
-    """(cfg, models, psi, Distiller) of ``preset`` on the random SD folder at test size: the
+    """(cfg, models, psi, Trainer, Distiller) of ``preset`` on the random SD folder at test
+    size: the
     models loaded through the real loader (the random ControlNet standing in for the normal
     and the depth one), a perturbed copy of the base UNet as eps_psi."""
-    from mitexture.pipeline.transfer import Distiller, load_models
+    from mitexture.pipeline.transfer import load_models, make_distillation
 
     overrides = [
         f"model.model={dirs['model']}",
@@ -238,12 +239,12 @@ def preset_run(preset, dirs, renderer, *sets, models=None):
     assert cfg.model.resolved_backend == "diffusers"
     models = models or load_models(cfg)
     psi = perturbed(models.unet)
-    dist = Distiller(cfg, renderer, renderer.mesh, models, psi, PROMPT)
-    return cfg, models, psi, dist
+    trainer, dist = make_distillation(cfg, renderer, renderer.mesh, models, psi, PROMPT)
+    return cfg, models, psi, trainer, dist
 
 
-def distil_step(dist) -> dict:
-    """One whole distillation step (``Distiller.run_step``, texture and eps_phi updates);
+def distil_step(trainer, dist) -> dict:
+    """One whole distillation step (``trainer.run_step(dist)``, texture and eps_phi updates);
     returns what its PGSD loss saw before eps_phi was updated (latents, condition, camera,
     view, generator state, rho's offset and the LoRA's state) and the gradient that reached
     the latents, with the step's record."""
@@ -269,7 +270,7 @@ def distil_step(dist) -> dict:
 
     g.loss = loss
     try:
-        seen["record"] = dist.run_step()
+        seen["record"] = trainer.run_step(dist)
     finally:
         del g.loss
     return seen
@@ -281,12 +282,12 @@ def test_the_step_gradient_is_the_independent_vsd_gradient(preset, tiny_sd_dirs,
     whole steps is w(t) (eps_psi - eps_phi) computed by calling diffusers directly. rho is
     made non-zero first, so its hook (conditional half only) is what is checked; cfg7_5 runs
     eps_psi's two passes through one shared ControlNet pass that eps_phi's one pass slices."""
-    cfg, models, psi, dist = preset_run(preset, tiny_sd_dirs, renderer)
+    cfg, models, psi, trainer, dist = preset_run(preset, tiny_sd_dirs, renderer)
     assert (models.controlnet is None) == (preset == "no_controlnet")
     with torch.no_grad():
         torch.nn.init.normal_(dist.guidance.rho.fc2.weight, std=0.1)
     for _ in range(2):
-        seen = distil_step(dist)
+        seen = distil_step(trainer, dist)
         assert torch.count_nonzero(seen["rho_offset"]) > 0
         assert_close(seen["grad"], expected_gradient(models, cfg, psi, models.unet, seen))
 
@@ -294,15 +295,15 @@ def test_the_step_gradient_is_the_independent_vsd_gradient(preset, tiny_sd_dirs,
 def test_full_optimises_the_hash_grid_field_at_the_papers_rates(tiny_sd_dirs, renderer):
     from mitexture.texture.hashgrid import HashGridTexture
 
-    cfg, models, psi, dist = preset_run("full", tiny_sd_dirs, renderer)
+    cfg, models, psi, trainer, dist = preset_run("full", tiny_sd_dirs, renderer)
     assert isinstance(dist.texture, HashGridTexture)
-    table, mlp = dist.trainer.optimizer.param_groups
+    table, mlp = trainer.optimizer.param_groups
     assert table["params"] == [dist.texture.table] and table["base_lr"] == 0.01
     assert mlp["base_lr"] == 0.001
     before = [p.detach().clone() for p in dist.texture.parameters()]
     rho0 = copy.deepcopy(dist.guidance.rho.state_dict())
     for _ in range(3):
-        dist.run_step()
+        trainer.run_step(dist)
     assert any(
         not torch.equal(a, b) for a, b in zip(before, dist.texture.parameters(), strict=True)
     )
@@ -314,7 +315,9 @@ def test_t_max_final_anneals_the_distillers_timesteps(tiny_sd_dirs, renderer):
     optim.steps, rho's updates keep the whole range."""
     from mitexture.guidance.pgsd import PGSD
 
-    cfg, models, psi, dist = preset_run("full", tiny_sd_dirs, renderer, "guidance.t_max_final=0.1")
+    cfg, models, psi, trainer, dist = preset_run(
+        "full", tiny_sd_dirs, renderer, "guidance.t_max_final=0.1"
+    )
     calls = []
     real = PGSD.t_range
 
@@ -323,7 +326,7 @@ def test_t_max_final_anneals_the_distillers_timesteps(tiny_sd_dirs, renderer):
         return real(self, step, steps)
 
     dist.guidance.t_range = spy.__get__(dist.guidance)
-    records = [dist.run_step() for _ in range(cfg.optim.steps)]
+    records = [trainer.run_step(dist) for _ in range(cfg.optim.steps)]
     assert calls == [(s, cfg.optim.steps) for s in range(cfg.optim.steps)]
     assert dist.guidance.t_range(cfg.optim.steps - 1, cfg.optim.steps) == (20, 100)
     assert records[-1]["t"] <= 100
@@ -334,13 +337,13 @@ def test_sds_rows_are_w_times_eps_psi_minus_the_noise_and_vsd_differs(tiny_sd_di
     the step; no camera encoder. VSD (full) on the same render, t and noise differs."""
     grads = {}
     for preset in ("sds_cfg1", "sds_cfg100"):
-        cfg, models, psi, dist = preset_run(preset, tiny_sd_dirs, renderer)
+        cfg, models, psi, trainer, dist = preset_run(preset, tiny_sd_dirs, renderer)
         assert dist.guidance.rho is None and dist.guidance.phi_optimizer is None
-        seen = distil_step(dist)
+        seen = distil_step(trainer, dist)
         assert_close(seen["grad"], expected_gradient(models, cfg, psi, None, seen))
         grads[preset] = seen
     # the full row with the same eps_psi on the same inputs
-    cfg, models, psi, dist = preset_run("full", tiny_sd_dirs, renderer)
+    cfg, models, psi, trainer, dist = preset_run("full", tiny_sd_dirs, renderer)
     seen = grads["sds_cfg1"]
     vsd = expected_gradient(models, cfg, psi, models.unet, {**seen, "rho_offset": None})
     assert differ(vsd, seen["grad"])
@@ -351,14 +354,14 @@ def test_personalized_phi_gives_a_zero_gradient_at_step_0(tiny_sd_dirs, renderer
     """eps_phi is the personalised UNet and rho starts at zero: eps_psi == eps_phi, so the
     first step's gradient is exactly zero and the texture does not move; once rho has
     trained, it is not."""
-    cfg, models, psi, dist = preset_run("personalized_phi", tiny_sd_dirs, renderer)
+    cfg, models, psi, trainer, dist = preset_run("personalized_phi", tiny_sd_dirs, renderer)
     assert dist.guidance.unet_phi is dist.guidance.unet_psi
     before = [p.detach().clone() for p in dist.texture.parameters()]
-    seen = distil_step(dist)
+    seen = distil_step(trainer, dist)
     assert seen["record"]["grad_norm"] == 0.0 and torch.count_nonzero(seen["grad"]) == 0
     assert torch.count_nonzero(expected_gradient(models, cfg, psi, psi, seen)) == 0
     assert all(torch.equal(a, b) for a, b in zip(before, dist.texture.parameters(), strict=True))
-    seen = distil_step(dist)
+    seen = distil_step(trainer, dist)
     assert seen["record"]["grad_norm"] > 0
     assert_close(seen["grad"], expected_gradient(models, cfg, psi, psi, seen))
 
@@ -367,13 +370,13 @@ def test_frozen_rho_is_random_fixed_and_changes_the_gradient(tiny_sd_dirs, rende
     """The frozen encoder is non-zero, unchanged by the steps (nothing of eps_phi trains),
     its offset reaches the UNet as computed independently, and the gradient differs from
     that of no camera encoder on the same render, t and noise."""
-    cfg, models, psi, dist = preset_run("frozen_camera_encoder", tiny_sd_dirs, renderer)
+    cfg, models, psi, trainer, dist = preset_run("frozen_camera_encoder", tiny_sd_dirs, renderer)
     g = dist.guidance
     assert g.phi_optimizer is None and not any(p.requires_grad for p in g.rho.parameters())
     rho0 = copy.deepcopy(g.rho.state_dict())
     assert torch.count_nonzero(rho0["fc2.weight"]) > 0
     for _ in range(2):
-        seen = distil_step(dist)
+        seen = distil_step(trainer, dist)
         assert torch.count_nonzero(seen["rho_offset"]) > 0
         assert_close(seen["grad"], expected_gradient(models, cfg, psi, models.unet, seen))
         assert np.isnan(seen["record"]["loss_phi"])
@@ -397,7 +400,7 @@ def test_keep_lora_changes_eps_phi_after_an_update(tiny_sd_dirs, renderer):
     """The LoRA starts as the plain model (its up-projections at zero); one step's update
     moves it, after which eps_phi (LoRA on) differs from the plain UNet on the same inputs,
     and the gradient matches the independent computation with the LoRA on."""
-    cfg, models, psi, dist = preset_run("keep_lora", tiny_sd_dirs, renderer)
+    cfg, models, psi, trainer, dist = preset_run("keep_lora", tiny_sd_dirs, renderer)
     g = dist.guidance
     try:
         z = torch.randn(1, models.latent_channels, 16, 16)
@@ -416,7 +419,7 @@ def test_keep_lora_changes_eps_phi_after_an_update(tiny_sd_dirs, renderer):
         plain, on = plain_and_lora()
         assert torch.equal(plain, on)
         for step in range(2):
-            seen = distil_step(dist)
+            seen = distil_step(trainer, dist)
             lora_now = copy.deepcopy(g.lora.state_dict())
             g.lora.load_state_dict(seen["lora"])  # the LoRA the loss saw
             expected = expected_gradient(models, cfg, psi, models.unet, seen, lora=g.lora)
@@ -432,14 +435,16 @@ def test_keep_lora_changes_eps_phi_after_an_update(tiny_sd_dirs, renderer):
 def test_cfg7_5_guides_eps_psi_only_and_phi_s_unconditional_pass_has_no_camera(
     tiny_sd_dirs, renderer
 ):
-    cfg, models, psi, dist = preset_run("cfg7_5", tiny_sd_dirs, renderer)
+    cfg, models, psi, trainer, dist = preset_run("cfg7_5", tiny_sd_dirs, renderer)
     assert (cfg.guidance.cfg, cfg.guidance.cfg_phi) == (7.5, 1.0)
     # phi guided too (a user's choice): its unconditional pass sees no prompt and no camera
-    cfg, models, psi, dist = preset_run("cfg7_5", tiny_sd_dirs, renderer, "guidance.cfg_phi=3")
+    cfg, models, psi, trainer, dist = preset_run(
+        "cfg7_5", tiny_sd_dirs, renderer, "guidance.cfg_phi=3"
+    )
     with torch.no_grad():
         torch.nn.init.normal_(dist.guidance.rho.fc2.weight, std=0.1)
         torch.nn.init.normal_(dist.guidance.rho.fc2.bias, std=0.1)  # rho(anything) != 0
-    seen = distil_step(dist)
+    seen = distil_step(trainer, dist)
     assert_close(seen["grad"], expected_gradient(models, cfg, psi, models.unet, seen))
 
 
@@ -473,7 +478,7 @@ def test_the_depth_preset_feeds_inverse_depth_to_the_depth_controlnet(tiny_sd_di
     off the object; exactly MiDaS-style normalised disparity of the step's depth AOV."""
     from mitexture.pipeline.transfer import sample_camera
 
-    cfg, models, psi, dist = preset_run("depth_controlnet", tiny_sd_dirs, renderer)
+    cfg, models, psi, trainer, dist = preset_run("depth_controlnet", tiny_sd_dirs, renderer)
     assert cfg.model.condition == "depth"
     assert models.controlnet_path == Path(tiny_sd_dirs["controlnet"]).resolve()
     fed = []
@@ -481,7 +486,7 @@ def test_the_depth_preset_feeds_inverse_depth_to_the_depth_controlnet(tiny_sd_di
         lambda m, args, kw: fed.append(kw["controlnet_cond"].detach().clone()), with_kwargs=True
     )
     try:
-        seen = distil_step(dist)
+        seen = distil_step(trainer, dist)
     finally:
         hook.remove()
     assert_close(seen["grad"], expected_gradient(models, cfg, psi, models.unet, seen))
@@ -518,8 +523,8 @@ def test_the_v_prediction_branch(tiny_sd_dirs, tiny_models, renderer):
 
     vsched = DDPMScheduler.from_config(tiny_models.scheduler.config, prediction_type="v_prediction")
     models = dataclasses.replace(tiny_models, scheduler=vsched)
-    cfg, _, psi, dist = preset_run("sds_cfg1", tiny_sd_dirs, renderer, models=models)
-    seen = distil_step(dist)
+    cfg, _, psi, trainer, dist = preset_run("sds_cfg1", tiny_sd_dirs, renderer, models=models)
+    seen = distil_step(trainer, dist)
     assert_close(seen["grad"], expected_gradient(models, cfg, psi, None, seen))
 
     class TrueVelocity(torch.nn.Module):

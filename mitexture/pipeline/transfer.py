@@ -86,22 +86,17 @@ class Distiller:
     """The PGSD objective: what a distillation step computes for the
     :class:`~mitexture.pipeline.trainer.Trainer` (render, condition, encode, the guidance
     loss with the colour anchor and material priors, backward), then the update of eps_phi's
-    camera encoder (and LoRA, or copy) on the same render. It holds its Trainer, so tests
-    and notebooks can step it by hand (``run_step``)."""
+    camera encoder (and LoRA, or copy) on the same render. ``texture`` is the one it renders
+    (a torch :class:`~mitexture.texture.protocol.Texture`); the Trainer that steps it is the
+    caller's (:func:`make_distillation` builds both; by hand: ``trainer.run_step(dist)``)."""
 
     phases = PHASES
     watch = ("loss", "grad_norm")
 
-    def __init__(self, cfg: TransferConfig, renderer, mesh, models, unet_psi, prompt: str):
+    def __init__(self, cfg: TransferConfig, renderer, mesh, texture, models, unet_psi, prompt: str):
         from ..guidance.pgsd import PGSD
-        from ..texture import make_texture
-        from .trainer import Trainer
 
-        self.cfg, self.renderer, self.mesh = cfg, renderer, mesh
-        self.texture = make_texture(cfg, renderer.device, mesh=mesh)
-        self.trainer = Trainer(
-            self.texture, cfg.optim, hashgrid=cfg.hashgrid, phases=PHASES, name="distillation"
-        )
+        self.cfg, self.renderer, self.mesh, self.texture = cfg, renderer, mesh, texture
         self.guidance = PGSD(
             models,
             unet_psi,
@@ -113,33 +108,13 @@ class Distiller:
         self.use_condition = models.controlnet is not None
         self.colour_target = None  # (3,) sRGB, for optim.colour_anchor
 
-    @property
-    def step(self) -> int:
-        return self.trainer.step
-
-    @property
-    def curve(self) -> list[dict]:
-        return self.trainer.curve
-
-    @property
-    def timings(self):
-        return self.trainer.timings
-
     def state_dict(self) -> dict:
-        return {
-            **self.trainer.state_dict(),
-            "command": "transfer",
-            "guidance": self.guidance.state_dict(),
-            "config": to_dict(self.cfg),
-        }
+        """What a checkpoint holds of the objective besides the Trainer's state: eps_phi's
+        extras (rho, LoRA, the copy) and their optimiser."""
+        return {"guidance": self.guidance.state_dict()}
 
     def load_state_dict(self, state: dict) -> None:
-        self.trainer.load_state_dict(state)
         self.guidance.load_state_dict(state["guidance"])
-
-    def run_step(self) -> dict:
-        """One whole step (texture update + rho update); returns its record."""
-        return self.trainer.run_step(self)
 
     # -- the objective ----------------------------------------------------------------------
     def _generator(self, step: int):
@@ -239,23 +214,27 @@ class Distiller:
 
         self.colour_target = torch.as_tensor(np.asarray(rgb_srgb, np.float32))
 
-    def init_albedo(self, rgb_linear) -> None:
-        """Start a bitmap texture's albedo at one colour (its coarsest level holds it)."""
-        import torch
 
-        if not hasattr(self.texture, "pyramid"):
-            return  # the hash-grid field starts at texture.init_albedo
-        with torch.no_grad():
-            level = self.texture.pyramid[-1]
-            level[:3] = torch.as_tensor(np.asarray(rgb_linear, np.float32), device=level.device)[
-                :, None, None
-            ]
-        if self.trainer.ema is not None:  # the average starts from the same point
-            self.trainer.ema.reset(self.texture)
+def make_trainer(cfg: TransferConfig, texture):
+    """The Trainer of a distillation (its phases, the optim and hashgrid sections)."""
+    from .trainer import Trainer
 
-    def final_texture(self):
-        """The texture that becomes the result (the averaged parameters with optim.ema)."""
-        return self.trainer.final_texture()
+    return Trainer(texture, cfg.optim, hashgrid=cfg.hashgrid, phases=PHASES, name="distillation")
+
+
+def make_distillation(
+    cfg: TransferConfig, renderer, mesh, models, unet_psi, prompt: str, *, init_rgb=None
+):
+    """(Trainer, Distiller): a fresh texture for ``mesh`` (its albedo started at the linear
+    colour ``init_rgb`` where the texture can), its Trainer, and the PGSD objective that
+    the Trainer steps (``trainer.run_step(dist)``, ``trainer.run(dist)``)."""
+    from ..texture import make_texture
+
+    texture = make_texture(cfg, renderer.device, mesh=mesh)
+    if init_rgb is not None:  # before the Trainer: its average starts from the same point
+        texture.init_albedo(init_rgb)
+    trainer = make_trainer(cfg, texture)
+    return trainer, Distiller(cfg, renderer, mesh, texture, models, unet_psi, prompt)
 
 
 def mean_photo_colour(photos) -> np.ndarray:
@@ -399,24 +378,36 @@ def run_transfer(
         psi, models = personalize_stage(cfg, photos, models, progress=progress)
         t_personalize = time.perf_counter() - t0
         prompt = cfg.guidance.prompt or psi.prompt
-        dist = Distiller(cfg, renderer, mesh, models, psi.unet, prompt)
         photo_srgb = mean_photo_colour(photos)
+        init_rgb = None
         if cfg.texture.init_from_photos:
             from ..assets.images import srgb_to_linear
 
-            dist.init_albedo(srgb_to_linear(photo_srgb))
+            init_rgb = srgb_to_linear(photo_srgb)
+        trainer, dist = make_distillation(
+            cfg, renderer, mesh, models, psi.unet, prompt, init_rgb=init_rgb
+        )
         dist.set_colour_target(photo_srgb)
         if state is not None:
+            trainer.load_state_dict(state)
             dist.load_state_dict(state)
 
         def checkpoint():
-            run.save_state({**dist.state_dict(), "personalize": psi.key})
+            run.save_state(
+                {
+                    **trainer.state_dict(),
+                    "command": "transfer",
+                    **dist.state_dict(),
+                    "config": to_dict(cfg),
+                    "personalize": psi.key,
+                }
+            )
 
         t_opt = time.perf_counter()
-        dist.trainer.run(dist, on_checkpoint=checkpoint, progress=progress, desc="distil")
+        trainer.run(dist, on_checkpoint=checkpoint, progress=progress, desc="distil")
         t_opt = time.perf_counter() - t_opt
 
-        maps = dist.final_texture().bake()
+        maps = trainer.final_texture().bake()
         metrics = {
             "command": "transfer",
             "backend": cfg.model.resolved_backend,
@@ -424,12 +415,12 @@ def run_transfer(
             "controlnet": cfg.model.controlnet if cfg.model.use_controlnet else None,
             "prompt": prompt,
             "personalize": psi.info(),
-            "curve": dist.curve,
+            "curve": trainer.curve,
             "timings": {
                 "load_s": t_load,
                 "personalize_s": t_personalize,
                 "optimize_s": t_opt,
-                **dist.timings.as_dict(),
+                **trainer.timings.as_dict(),
             },
         }
         run.finalize(renderer, mesh, maps, cfg, metrics, envmap_path=envmap_path, t_start=t_start)
