@@ -84,10 +84,10 @@ def resample_targets(targets, width: int):
 
 
 class FitObjective(FitViews):
-    """One fit step for the :class:`~mitexture.pipeline.trainer.Trainer` with a torch
-    texture (the hash-grid field, any texture whose ``backend`` is torch): render ``optim.batch`` training views with the current
-    maps through the bridge, the photometric loss plus the material priors, backward per
-    view (one view's graph at a time)."""
+    """One fit step for the :class:`~mitexture.pipeline.trainer.Trainer` with a texture
+    whose ``backend`` is torch (the hash-grid field): render ``optim.batch`` training views
+    with the current maps through the bridge, the photometric loss plus the material
+    priors, backward per view (one view's graph at a time)."""
 
     def __init__(self, cfg: FitConfig, renderer, texture, cameras, targets):
         super().__init__(cfg, renderer, texture, cameras)
@@ -125,13 +125,21 @@ def fit_textures(renderer, cameras, targets, cfg: FitConfig, *, mesh=None, progr
     """Fit a fresh texture to ``targets`` (premultiplied (N, H, W, 4)) seen from ``cameras``;
     returns the Trainer (its ``final_texture()`` is the result). For scripts and tests; the
     ``fit`` command adds the result folder, checkpoints and resume around the same loop."""
+    trainer, objective, _ = make_fit(cfg, renderer, cameras, targets, mesh)
+    trainer.run(objective, progress=progress)
+    return trainer
+
+
+def make_fit(cfg: FitConfig, renderer, cameras, targets, mesh=None):
+    """(Trainer, objective, texel_lod): a fresh texture for ``cameras``' views (its
+    ``detail_skip`` measured from them, see :func:`measured_detail_skip`; ``mesh`` None: the
+    renderer's), its Trainer and fit's step for it (:func:`make_objective`)."""
     from ..texture import make_texture
 
-    skip, _ = measured_detail_skip(cfg, mesh if mesh is not None else renderer.mesh, cameras)
+    skip, lod = measured_detail_skip(cfg, mesh if mesh is not None else renderer.mesh, cameras)
     texture = make_texture(cfg, renderer.device, mesh=mesh, detail_skip=skip, backend=BACKEND)
     trainer = make_trainer(cfg, texture)
-    trainer.run(make_objective(cfg, renderer, texture, cameras, targets), progress=progress)
-    return trainer
+    return trainer, make_objective(cfg, renderer, texture, cameras, targets), lod
 
 
 BACKEND = "drjit"
@@ -201,7 +209,6 @@ def run_fit(
     from ..render.bridge import make_renderer
     from ..render.camera import Camera
     from ..tensors import to_numpy
-    from ..texture import make_texture
     from .run_folder import RunFolder, check_in_view, digest
 
     t_start = time.perf_counter()
@@ -229,12 +236,9 @@ def run_fit(
         targets = resample_targets(premultiplied_targets(views.images), cfg.render.res)
         h, w = targets.shape[1:3]
         cameras = [Camera(m, views.fov_x_deg, w, h) for m in views.to_world]
-        skip, lod = measured_detail_skip(cfg, mesh, cameras)
-        texture = make_texture(cfg, renderer.device, mesh=mesh, detail_skip=skip, backend=BACKEND)
-        trainer = make_trainer(cfg, texture)
+        trainer, objective, lod = make_fit(cfg, renderer, cameras, targets, mesh)
         if state is not None:
             trainer.load_state_dict(state)
-        objective = make_objective(cfg, renderer, texture, cameras, targets)
 
         def checkpoint():
             run.save_state({**trainer.state_dict(), "command": "fit", "config": to_dict(cfg)})
@@ -255,7 +259,7 @@ def run_fit(
             "final_loss": curve[-1]["loss"] if curve else float("nan"),
             "train_psnr_db": float(np.mean(train_psnr)),
             # e.g. the pyramid's finest level: res / 2**detail_skip
-            **texture.metrics(),
+            **trainer.texture.metrics(),
             "texel_lod": lod,  # the views' mip level
             "curve": curve,
             "timings": {"load_s": t_load, "optimize_s": t_opt, **trainer.timings.as_dict()},
