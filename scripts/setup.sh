@@ -30,17 +30,40 @@ if ! have_llvm; then
 fi
 
 py="${PYTHON:-python3}"
-if [ ! -x .venv/bin/python ]; then
+if ! command -v "$py" >/dev/null 2>&1; then
+  echo "mitexture needs Python >= 3.10: '$py' not found (set PYTHON=/path/to/python3)" >&2
+  exit 1
+fi
+# .venv/.mitexture-venv is written once the venv is whole (.mitexture-installed by earlier
+# set-ups, after their install): a venv left half-made (an interrupted run, a Python without
+# ensurepip) is made again, never mistaken for a good one
+whole() { [ -f .venv/.mitexture-venv ] || [ -f .venv/.mitexture-installed ]; }
+if [ -e .venv ] && { ! whole || ! .venv/bin/python -c "" >/dev/null 2>&1; }; then
+  echo "[setup] .venv is incomplete or broken; making it again"
+  rm -rf .venv
+fi
+if [ ! -e .venv ]; then
+  if ! "$py" -c "import ensurepip, venv" >/dev/null 2>&1; then
+    echo "mitexture's set-up needs Python's venv module with ensurepip (Debian/Ubuntu: sudo apt-get install python3-venv)" >&2
+    exit 1
+  fi
   echo "[setup] creating .venv"
-  "$py" -m venv .venv
+  if ! "$py" -m venv .venv; then
+    rm -rf .venv
+    echo "[setup] '$py -m venv .venv' failed" >&2
+    exit 1
+  fi
+  touch .venv/.mitexture-venv
 fi
 stamp=.venv/.mitexture-installed
-want="$(sha1sum pyproject.toml | cut -d' ' -f1)"
+want="$(sha1sum pyproject.toml scripts/torch_source.sh | sha1sum | cut -d' ' -f1)"
 if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
-  echo "[setup] installing torch==2.13.0 (CPU) and mitexture"
+  # torch first and pinned, as the build this machine needs (scripts/torch_source.sh: the
+  # CPU build without an NVIDIA GPU); an open range would pull PyPI's multi-GB CUDA build
+  read -r -a torch_args <<<"$(bash scripts/torch_source.sh .venv/bin/python)"
+  echo "[setup] installing ${torch_args[*]} and mitexture"
   log=.venv/pip-install.log
-  # torch first and pinned: an open range would pull a multi-GB CUDA build.
-  if ! { .venv/bin/python -m pip install --disable-pip-version-check torch==2.13.0 &&
+  if ! { .venv/bin/python -m pip install --disable-pip-version-check "${torch_args[@]}" &&
          .venv/bin/python -m pip install --disable-pip-version-check -e ".[dev]"; } >"$log" 2>&1; then
     tail -n 30 "$log" >&2
     echo "[setup] pip install failed; full log in $log" >&2

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import re
 import shutil
 import subprocess
@@ -58,3 +59,56 @@ def test_no_absolute_machine_paths_in_the_repository():
                 hits.append(f"{p.relative_to(REPO)}:{n}: {line.strip()[:120]}")
     if hits:
         pytest.fail("absolute paths of a machine in the repository:\n" + "\n".join(hits))
+
+
+# --------------------------------------------------------------------------- set-up's torch
+STUB_PYTHON = """#!/usr/bin/env bash
+# a python whose pip finds the +cpu build only where $HAS_CPU_BUILD is 1
+[ "$HAS_CPU_BUILD" = 1 ]
+"""
+
+
+@pytest.mark.skipif(
+    shutil.which("bash") is None or os.uname().sysname != "Linux" or os.uname().machine != "x86_64",
+    reason="the CUDA/CPU split of PyPI's torch is Linux x86_64's",
+)
+@pytest.mark.parametrize(
+    "has_cpu_build, gpu, index, want",
+    [
+        ("1", False, "", "torch==2.13.0+cpu"),  # the configured sources hold it (a wheel folder)
+        (
+            "0",
+            False,
+            "",
+            "torch==2.13.0+cpu --extra-index-url https://download.pytorch.org/whl/cpu",
+        ),
+        ("0", True, "", "torch==2.13.0"),  # an NVIDIA GPU: PyPI's CUDA build
+        (
+            "1",
+            False,
+            "https://example.org/cu130",
+            "torch==2.13.0 --index-url https://example.org/cu130",
+        ),
+    ],
+)
+def test_setup_picks_the_cpu_torch_build_unless_there_is_a_gpu(
+    tmp_path, has_cpu_build, gpu, index, want
+):
+    """scripts/torch_source.sh with pip and nvidia-smi stubbed: a stock machine (PyPI only,
+    no GPU) gets the CPU build from PyTorch's CPU index, not PyPI's CUDA build."""
+    bin_dir = tmp_path / "bin"
+    bin_dir.mkdir()
+    py = bin_dir / "python"
+    py.write_text(STUB_PYTHON)
+    py.chmod(0o755)
+    smi = bin_dir / "nvidia-smi"  # ahead of any real one on PATH
+    smi.write_text("#!/usr/bin/env bash\n" + ("echo 'GPU 0: NVIDIA H100'" if gpu else "exit 9"))
+    smi.chmod(0o755)
+    env = {"PATH": f"{bin_dir}:/usr/bin:/bin", "HAS_CPU_BUILD": has_cpu_build}
+    if index:
+        env["MITEXTURE_TORCH_INDEX"] = index
+    out = subprocess.run(
+        ["bash", str(REPO / "scripts" / "torch_source.sh"), str(py)],
+        env=env, capture_output=True, text=True, check=True,
+    ).stdout.strip()  # fmt: skip
+    assert out == want
