@@ -234,7 +234,7 @@ def cmd_demo(args) -> int:
         f"{DEMO.envmap}, relit under {DEMO.relight_envmap}"
     )
     done = run_demo(Path(args.out), steps=args.steps, progress=not args.quiet)
-    msg = f"demo done in {done['seconds']:.0f} s: {done['report']}"
+    msg = f"demo done in {done['seconds']:.0f} s: {Path(done['report']).resolve()}"
     scores = done["scores"]
     if scores:
         bc = scores["baseline_block_copy"]
