@@ -52,6 +52,13 @@ RUN_FLAGS = {
         ),
         Flag("--max-depth", "render.max_depth", "path depth (2 = direct light)"),
         Flag("--batch", "optim.batch", "views rendered per step"),
+        Flag(
+            "--device",
+            None,
+            "cuda: render with Mitsuba's cuda_ad_rgb variant (an NVIDIA GPU)",
+            choices=("cpu", "cuda"),
+            also=lambda v: ("render.variant=cuda_ad_rgb",) if v == "cuda" else (),
+        ),
     ),
     "model": (
         Flag(
@@ -85,7 +92,13 @@ RUN_FLAGS = {
             "ControlNet hub id or folder, or none (default: normal ControlNet)",
         ),
         Flag("--steps", "optim.steps", "distillation steps"),
-        Flag("--personalize-steps", "personalize.steps", "DreamBooth steps (0 = skip)", min=0),
+        Flag(
+            "--personalize-steps",
+            "personalize.steps",
+            "DreamBooth steps; 0 = none, eps_psi is the base model (--model only: the tiny "
+            "backend's prior is trained for tiny.steps and cannot skip)",
+            min=0,
+        ),
         Flag("--res", "render.res", "render resolution during distillation"),
         Flag("--texture-res", "texture.res", "texture resolution"),
         Flag("--texture", "texture.kind", "texture parameterisation"),
@@ -142,12 +155,25 @@ def _model_args(p: argparse.ArgumentParser, command: str) -> None:
     _add_flags(p, command, RUN_FLAGS["model"])
 
 
+def _version() -> str:
+    """The installed distribution's version (the package's own when not installed)."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("mitexture")
+    except PackageNotFoundError:
+        from . import __version__
+
+        return __version__
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="mitexture",
         description="Image-guided, relightable PBR textures (albedo, roughness, metallic) "
         "for meshes, on Mitsuba 3.",
     )
+    parser.add_argument("--version", action="version", version=f"mitexture {_version()}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
 
     p = sub.add_parser("fit", help="fit texture maps to calibrated photos under a known envmap")

@@ -222,7 +222,9 @@ def test_fit_end_to_end_then_refuse_overwrite_resume_export_relight(fit_sample, 
 
 
 @pytest.mark.parametrize("kind", ["bitmap", "hashgrid"])
-def test_resume_continues_a_killed_run(fit_sample, tmp_path, capsys, kind, kill_at, restore_threads):
+def test_resume_continues_a_killed_run(
+    fit_sample, tmp_path, capsys, kind, kill_at, restore_threads
+):
     """A run killed after a checkpoint past the warm-up resumes, finishes with the full step
     count and lands where an uninterrupted run lands, to a tolerance far below how far the
     maps moved after the kill."""
@@ -374,3 +376,20 @@ def test_unknown_config_keys_suggest_the_closest(capsys):
     code, err = run_cli(["fit", "--help-config", "--set", "optim.stepz=3"], capsys)
     assert code == 2 and len(err.strip().splitlines()) == 1
     assert "did you mean optim.steps?" in err and "--help-config" in err
+
+
+def test_version_and_fits_device_flag(capsys):
+    """``--version`` names the installed version; fit's ``--device cuda`` renders with
+    Mitsuba's CUDA variant (shown by --help-config, so no GPU is needed to check it)."""
+    from importlib.metadata import version
+
+    with pytest.raises(SystemExit) as done:
+        main(["--version"])
+    assert (
+        done.value.code == 0
+        and capsys.readouterr().out.strip() == f"mitexture {version('mitexture')}"
+    )
+    values, _ = _printed_config(["fit", "--device", "cuda", "--help-config"], capsys)
+    assert values["render.variant"] == "cuda_ad_rgb"
+    values, _ = _printed_config(["fit", "--device", "cpu", "--help-config"], capsys)
+    assert values["render.variant"] != "cuda_ad_rgb"

@@ -369,3 +369,20 @@ def test_mask_sheet_layout():
     np.testing.assert_allclose(sheet[tile + 6, 10], 0.85)  # and between rows
     np.testing.assert_allclose(sheet[tile + 12 + 16, pair + 12 + 4], 1.0)  # the missing pair
     np.testing.assert_allclose(sheet[tile + 12 + 16, 4], [1.0, 0.0, 0.0])  # the third photo
+
+
+def test_fewer_than_three_photos_run_with_one_warning(tmp_path, caplog, monkeypatch):
+    """The tiny backend's personalisation on one photo warns in one line naming the folder
+    (DreamBooth's calls the same check); on three it does not."""
+    from mitexture.config import TinyConfig
+    from mitexture.guidance import cache, tiny
+
+    monkeypatch.setattr(cache, "cached_or_trained", lambda *a, **k: "trained")  # no training
+    for n, warned in ((3, False), (1, True)):
+        caplog.clear()
+        photos = load_photos(write_photos(tmp_path / f"p{n}", n=n))
+        with caplog.at_level(logging.WARNING):
+            assert tiny.personalize_tiny(photos, TinyConfig(), cache=tmp_path) == "trained"
+        lines = [r.getMessage() for r in caplog.records if "photo" in r.getMessage()]
+        assert len(lines) == int(warned), lines
+    assert "1 photo in" in lines[0] and str(tmp_path / "p1") in lines[0]

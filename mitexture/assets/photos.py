@@ -50,6 +50,22 @@ class Photos:
         return h.hexdigest()
 
 
+MIN_PHOTOS = 3
+"""Fewer photos than this still run, with a warning: TextureDreamer personalises on 3-5."""
+
+
+def warn_if_few(photos: Photos) -> None:
+    """Log one warning line when ``photos`` holds fewer than :data:`MIN_PHOTOS` photos: a
+    prior personalised on one or two views of the object learns little of its other sides."""
+    if len(photos) < MIN_PHOTOS:
+        where = photos.paths[0].parent if photos.paths else "the photo folder"
+        log.warning(
+            "mitexture: warning: %d photo%s in %s; personalisation expects %d-5 photos of the "
+            "object from different sides (the result will follow the few views it has)",
+            len(photos), "" if len(photos) == 1 else "s", where, MIN_PHOTOS,
+        )  # fmt: skip
+
+
 def image_files(folder: Path) -> list[Path]:
     """The image files of ``folder`` in the order ``load_photos`` numbers them (by name)."""
     return sorted(p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_EXTS)

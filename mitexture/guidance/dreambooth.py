@@ -102,6 +102,9 @@ def personalize(
 
     ``models.unet`` (the base model) is never modified: training runs on a copy.
     """
+    from ..assets.photos import warn_if_few
+
+    warn_if_few(photos)
     prompt = instance_prompt(cfg.prompt, cfg.token, cfg.class_word)
     key = cache_key(photos.digest(), models.model_key, cfg, seed)
     if cfg.steps == 0:  # no personalisation: eps_psi is the base model itself

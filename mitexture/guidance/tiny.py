@@ -290,8 +290,10 @@ def personalize_tiny(
     :class:`~mitexture.guidance.cache.PersonalizeResult`): the prior trained from scratch on
     ``photos``, or loaded from ``cache/tiny/<key>`` when this exact training was done before,
     cached as DreamBooth's UNet is (:mod:`mitexture.guidance.cache`)."""
+    from ..assets.photos import warn_if_few
     from .cache import cached_or_trained, load_cached
 
+    warn_if_few(photos)
     key = tiny_cache_key(photos.digest(), tiny_cfg, seed)
     path = Path(cache) / "tiny" / key
     return cached_or_trained(
