@@ -103,7 +103,8 @@ def path(rel: str | os.PathLike) -> Path:
     p = ROOT / rel
     if not p.exists():
         raise MitextureError(
-            f"bundled sample file missing: {p} (scenes/ ships with a clone of the repository)"
+            f"bundled sample file missing: {p} (scenes/ ships with a clone of the repository, "
+            "not with an installed wheel: run the demo from a clone, e.g. scripts/demo.sh)"
         )
     return p
 
