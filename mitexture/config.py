@@ -208,6 +208,8 @@ class OptimBase:
     size, so texels that few pixels observe random-walk into speckle at the full rate."""
     lr_final: float = 0.003
     """Learning rate reached at the last step (cosine decay)."""
+    warmup: int = 20
+    """Steps of linear learning-rate warm-up before the cosine decay."""
     ema: float = 0.98
     """Decay of the moving average of the texture parameters that becomes the result
     (0 = the last iterate); averages out Monte Carlo gradient noise."""
@@ -224,7 +226,7 @@ class OptimBase:
             raise MitextureError("optim.ema must be in [0, 1)")
         if not 0.0 < self.level_lr <= 1.0:
             raise MitextureError("optim.level_lr must be in (0, 1]")
-        _positive(self, "tv_roughness", "tv_metallic", zero=True)
+        _positive(self, "tv_roughness", "tv_metallic", "warmup", zero=True)
 
 
 @dataclass

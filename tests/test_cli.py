@@ -236,19 +236,21 @@ def test_resume_continues_a_killed_run(
     # one render thread: with two, the order of the gradient's scatter-adds varies from run
     # to run, and so the last bits of a step: 1 in 5 whole runs then ended 2 % of the maps'
     # movement away from the resumed one (the same 0.0050 every time: two orders, measured)
-    every = ["--set", "optim.checkpoint_every=25", "--steps", "45", "--texture", kind]
-    every += ["--set", "render.threads=1"]
+    every = ["--set", "optim.checkpoint_every=8", "--steps", "16", "--texture", kind]
+    every += ["--set", "optim.warmup=4", "--set", "render.threads=1"]
+    if kind == "hashgrid":  # a small table: the same resume, a fraction of the dense gradient
+        every += ["--set", "hashgrid.log2_table=12"]
     whole = tmp_path / "whole"
     code, err = run_cli(fit_args(fit_sample, whole, *every), capsys)
     assert code == 0, err
 
     out = tmp_path / "killed"
-    kill_at(30)  # 10 steps past the warm-up, 5 past the checkpoint at 25
+    kill_at(12)  # 8 steps past the warm-up, 4 past the checkpoint at 8
     code, err = run_cli(fit_args(fit_sample, out, *every), capsys)
     kill_at(None)
     assert code == 130 and "--resume" in err
     assert not (out / "metrics.json").exists(), "a killed run must not look complete"
-    assert load_state(out / "checkpoints" / "state.pt")["step"] == 25
+    assert load_state(out / "checkpoints" / "state.pt")["step"] == 8
     at_kill = state_maps(out)
     code, err = run_cli(
         [
@@ -268,8 +270,8 @@ def test_resume_continues_a_killed_run(
     )
     assert code == 0, err
     m = json.loads((out / "metrics.json").read_text())
-    assert m["timings"]["steps"] == 45  # 25 before the kill + 20 after, none repeated
-    assert [c["step"] for c in m["curve"]] == list(range(45))
+    assert m["timings"]["steps"] == 16  # 8 before the kill + 8 after, none repeated
+    assert [c["step"] for c in m["curve"]] == list(range(16))
     # the hash field: 6e-8 of the motion when this test runs alone, 3.7e-3 (roughness) after
     # the whole suite with ../shared beside it (the same every time: something earlier tests
     # leave in the process, likely torch's thread settings); a resume that lost a step or the

@@ -44,7 +44,7 @@ def spot_small(tmp_path_factory):
 
 @pytest.mark.parametrize(
     "kind, extra",
-    [("bitmap", ["texture.levels=4"]), ("hashgrid", ["texture.kind=hashgrid"])],
+    [("bitmap", ["texture.levels=4"]), ("hashgrid", ["texture.kind=hashgrid", "hashgrid.log2_table=14"])],
 )
 def test_spot_fit_recovers_maps_and_relights(spot_small, kind, extra):
     from mitexture.assets.envmap import load_envmap

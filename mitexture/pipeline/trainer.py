@@ -30,7 +30,7 @@ from ..errors import MitextureError
 
 def lr_at(step: int, steps: int, lr: float, lr_final: float, warmup: int = 20) -> float:
     """Short linear warm-up, then cosine decay from ``lr`` to ``lr_final``."""
-    if step < warmup:
+    if step < warmup:  # (warmup 0: straight into the decay)
         return lr * (step + 1) / warmup
     t = (step - warmup) / max(1, steps - warmup)
     return lr_final + 0.5 * (lr - lr_final) * (1 + math.cos(math.pi * min(t, 1.0)))
@@ -246,7 +246,7 @@ class Trainer:
         check, Adam, the moving average, the objective's after-step; returns the record."""
         oc, step = self.cfg, self.step
         # every group follows the same warm-up and cosine decay, relative to its own rate
-        scale = lr_at(step, oc.steps, 1.0, oc.lr_final / oc.lr)
+        scale = lr_at(step, oc.steps, 1.0, oc.lr_final / oc.lr, oc.warmup)
         for g in self.optimizer.param_groups:
             g["lr"] = g.get("base_lr", oc.lr) * scale
         self.optimizer.zero_grad(set_to_none=True)
