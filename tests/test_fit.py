@@ -44,7 +44,12 @@ def spot_small(tmp_path_factory):
 
 @pytest.mark.parametrize(
     "kind, extra",
-    [("bitmap", ["texture.levels=4"]), ("hashgrid", ["texture.kind=hashgrid", "hashgrid.log2_table=14"])],
+    [
+        ("bitmap", ["texture.levels=4", "optim.steps=90"]),
+        # the field needs more steps; a 2^14 table is plenty for 128^2 texels (measured
+        # 21.2 dB relit, 20.5 with the default 2^19 table, 1/32 of its size)
+        ("hashgrid", ["texture.kind=hashgrid", "hashgrid.log2_table=14", "optim.steps=150"]),
+    ],
 )
 def test_spot_fit_recovers_maps_and_relights(spot_small, kind, extra):
     from mitexture.assets.envmap import load_envmap
@@ -59,7 +64,7 @@ def test_spot_fit_recovers_maps_and_relights(spot_small, kind, extra):
         s["mesh_path"],
         s["envs"]["train"],
         s["work"] / f"out_{kind}",
-        ["optim.steps=150", "texture.res=128", "render.spp=2", *extra],
+        ["texture.res=128", "render.spp=2", *extra],
     )
     maps = load_result(s["work"] / f"out_{kind}").maps()
     cams = list(standard_views(s["mesh"].center, s["mesh"].radius, res=64).values())
@@ -71,8 +76,8 @@ def test_spot_fit_recovers_maps_and_relights(spot_small, kind, extra):
     }
     fit_db = relit_psnr(s["mesh"], s["gt"], maps, test_env, cams, spp=32)
     grey_db = relit_psnr(s["mesh"], s["gt"], grey, test_env, cams, spp=32)
-    # measured: bitmap 21.5 dB, hashgrid 20.5 dB, grey 14.6 dB; albedo MAE 0.085 (bitmap),
-    # 0.091 (hashgrid) vs 0.353 for grey
+    # measured: bitmap 22.1 dB, hashgrid 21.2 dB, grey 15.6 dB; albedo MAE 0.081 (bitmap),
+    # 0.101 (hashgrid) vs 0.353 for grey
     print(f"relit: {kind} fit {fit_db:.2f} dB, grey {grey_db:.2f} dB")
     assert fit_db > grey_db + 5, (fit_db, grey_db)
     # the albedo where the mesh has texels is close to the truth
@@ -110,7 +115,7 @@ def test_fit_separates_roughness_stripes(spot_small):
         s["mesh_path"],
         s["envs"]["test"],
         s["work"] / "out_studio",
-        ["optim.steps=150", "texture.res=128", "texture.levels=4", "render.spp=2"],
+        ["optim.steps=90", "texture.res=128", "texture.levels=4", "render.spp=2"],
     )
     maps = load_result(s["work"] / "out_studio").maps()
     cov = bake_texels(s["mesh"], 128).coverage
@@ -118,4 +123,4 @@ def test_fit_separates_roughness_stripes(spot_small):
     fit_r = maps["roughness"][..., 0]
     lo, hi = fit_r[cov & (gt_r < 0.5)].mean(), fit_r[cov & (gt_r > 0.5)].mean()
     print(f"roughness glossy {lo:.3f} matte {hi:.3f}")
-    assert hi - lo > 0.05, (lo, hi)  # measured 0.479 vs 0.590
+    assert hi - lo > 0.05, (lo, hi)  # measured 0.497 vs 0.599 (90 steps)
