@@ -24,6 +24,12 @@ ROOT = Path(__file__).resolve().parents[1] / "scenes"
 
 PHOTO_SETS = ("bear_plushie", "colorful_sneaker")
 """Photo sets in ``scenes/photos`` (5 casual photos each, real backgrounds, no masks)."""
+PHOTO_CREDIT = (
+    "Photos: DreamBooth dataset (Ruiz, Li, Jampani, Pritch, Rubinstein, Aberman), photos by "
+    "Nataniel Ruiz, CC BY 4.0 (creativecommons.org/licenses/by/4.0), downscaled to 768 px"
+)
+"""The attribution CC BY 4.0 asks for wherever the bundled photos are shown (the report,
+the notebooks); sources in ``scenes/README.md``."""
 MESHES = {
     "spot": "meshes/spot/spot.obj",
     "teapot": "meshes/teapot/teapot.obj",

@@ -273,6 +273,7 @@ def test_demo_runs_the_bundled_photos_and_writes_the_report(tmp_path, monkeypatc
     for src in srcs:
         assert (out / src).is_file(), src
     assert sum(s.startswith("inputs/photos/") for s in srcs) == 5
+    assert "photos by Nataniel Ruiz, CC BY 4.0" in page  # the attribution CC BY asks for
     assert any(s.endswith("photos_masked.png") for s in srcs)
     assert sum("/renders/" in s for s in srcs) == 4
     assert sum("/relight/studio_small_03/" in s for s in srcs) == 4

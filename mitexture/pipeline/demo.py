@@ -90,7 +90,7 @@ def run_demo(
     'seconds'} (``scores`` None when the metric failed: the report is written without it)."""
     from ..assets.envmap import envmap_mean_luminance, load_envmap
     from ..config import load_transfer_config
-    from ..scenes import MESHES, envmap, mesh
+    from ..scenes import MESHES, PHOTO_CREDIT, envmap, mesh
     from .relight import relight
     from .report import write_report
     from .transfer import run_transfer
@@ -145,8 +145,9 @@ def run_demo(
         "settings": ", ".join(overrides) or "(defaults)",
     }
     report = write_report(
-        out, res, photos, relit, metrics, scores, extra_timings=timings, about=notes
-    )
+        out, res, photos, relit, metrics, scores, extra_timings=timings, about=notes,
+        credit=PHOTO_CREDIT,
+    )  # fmt: skip
     return {
         "report": report,
         "result": res,

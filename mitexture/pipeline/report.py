@@ -93,11 +93,13 @@ def write_report(
     *,
     extra_timings: dict | None = None,
     about: dict | None = None,
+    credit: str | None = None,
 ) -> Path:
     """Write ``out/report.html`` for the transfer in ``result`` (paths inside ``out``).
 
     ``extra_timings``: more ``name_s`` seconds for the timings table (relight, evaluation);
-    ``about``: what went in (name -> text), listed at the top."""
+    ``about``: what went in (name -> text), listed at the top; ``credit``: the photos'
+    attribution, shown under them (CC BY photos must carry it wherever they are shown)."""
     from ..assets.photos import image_files
 
     out, result = Path(out), Path(result)
@@ -123,6 +125,8 @@ def write_report(
         ]
         parts.append("</table>")
     parts += ["<h2>Inputs</h2>", "".join(_img(p, out, 160, p.name) for p in photos)]
+    if credit:
+        parts.append(f"<p class='credit' style='font-size:12px'>{html.escape(credit)}</p>")
     sheet = result / "inputs" / "photos_masked.png"
     if sheet.is_file():
         parts += ["<h3>Photos with their masks, as used</h3>", _img(sheet, out, 800)]
