@@ -2,7 +2,7 @@
 
 A *display image* here is an sRGB-encoded (H, W, 3) float array in [0, 1] (or uint8, read as
 k / 255), what a PNG viewer shows. Renders are linear and premultiplied by coverage;
-:func:`to_display` turns one into a display image by DESIGN.md's rule (un-premultiply, clip to
+:func:`to_display` turns one into a display image by docs/conventions.md's rule (un-premultiply, clip to
 [0, 1], sRGB-encode, composite over white with the alpha).
 
 :func:`contact_sheet` is the one grid of pictures every sheet of the package is made with: the
@@ -41,7 +41,7 @@ def to_display(
 ) -> np.ndarray:
     """Linear RGBA -> sRGB RGB in [0, 1] composited over ``background`` (float32).
 
-    Follows DESIGN.md: un-premultiply (renders are premultiplied by coverage; pass
+    Follows docs/conventions.md: un-premultiply (renders are premultiplied by coverage; pass
     ``premultiplied=False`` for straight-alpha images such as loaded RGBA files), clip to
     [0, 1], sRGB-encode, composite with alpha. An RGB input is taken as opaque.
     """

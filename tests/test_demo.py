@@ -177,7 +177,7 @@ def test_views_sheet_grid(small_sample):
     assert sheet.shape == (2 * 34 + 2, 2 * 34 + 2, 3)  # 3 views -> 2 x 2 grid, 2 px padding
     assert np.all(sheet[:2] == 200) and np.all(sheet[:, 34:36] == 200)  # grey padding
     assert np.all(sheet[36:68, 36:68] == 200)  # the missing fourth view
-    # the views in reading order, each over white by DESIGN.md's display rule
+    # the views in reading order, each over white by docs/conventions.md's display rule
     views = load_views(small_sample["views"]).images
     for view, (y, x) in zip(views, ((2, 2), (2, 36), (36, 2)), strict=True):
         want = to_uint8(to_display(view, premultiplied=False)).astype(int)

@@ -1,6 +1,6 @@
 """Environment maps: equirectangular, linear RGB, Mitsuba's default mapping.
 
-Convention (DESIGN.md): row 0 of the (H, W, 3) array is the +Y (up) pole, the image centre
+Convention (docs/conventions.md): row 0 of the (H, W, 3) array is the +Y (up) pole, the image centre
 looks along +Z. Nothing here rotates maps; callers hand the array to Mitsuba as-is.
 """
 

@@ -2,7 +2,7 @@
 
 :func:`procedural_sky` is the demo's lighting and one of the preview's envmap choices: a blue
 gradient over a brown-grey ground and a small bright sun at :data:`SUN_DIRECTION` (40 degrees
-up), so rotating it visibly moves the shading. Mitsuba's equirect mapping (DESIGN.md): image
+up), so rotating it visibly moves the shading. Mitsuba's equirect mapping (docs/conventions.md): image
 row 0 is +Y, the image centre +Z.
 """
 

@@ -13,7 +13,7 @@ folder holding ``config.json`` and ``model.safetensors`` (or ``pytorch_model.bin
 ``preprocessor_config.json`` its hub repo carries. The preprocessing (resize of the shortest
 side, centre crop, rescale, normalisation) follows that file, or CLIP's defaults without it,
 and is done here with PIL and numpy: transformers' default image processor needs torchvision,
-which does not import beside the CPU torch build (DESIGN.md). It reproduces
+which does not import beside the CPU torch build (pyproject: no torchvision). It reproduces
 ``CLIPImageProcessor`` on 8-bit images (tested).
 
 The tests run this code on a tiny random CLIP saved in the hub's layout

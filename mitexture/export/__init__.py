@@ -1,4 +1,4 @@
-"""Export of a textured result into the result folder layout of DESIGN.md.
+"""Export of a textured result into the result folder layout of docs/conventions.md.
 
 ``DIR/textures/{albedo,roughness,metallic}.{png,exr}``, ``DIR/model.glb``,
 ``DIR/model.obj`` + ``model.mtl``, ``DIR/scene.xml`` + ``DIR/mesh.ply``. numpy / PIL / OpenEXR

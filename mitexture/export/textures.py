@@ -1,6 +1,6 @@
 """Texture maps on disk: ``textures/{albedo,roughness,metallic}.{png,exr}`` of the result folder.
 
-Maps in memory are float32 (H, W, C) arrays, row 0 = top, all LINEAR. On disk (DESIGN.md):
+Maps in memory are float32 (H, W, C) arrays, row 0 = top, all LINEAR. On disk (docs/conventions.md):
 8-bit PNGs hold albedo sRGB-encoded and roughness/metallic linear (grayscale); EXRs hold the
 same maps linear float32 and are the lossless copy every reader should prefer.
 

@@ -437,7 +437,7 @@ def _non_finite_error(g: torch.Tensor, latents: torch.Tensor, t: int, step: int)
 
 def srgb_over_white(rgba: torch.Tensor) -> torch.Tensor:
     """(H, W, 4) premultiplied linear render -> (1, 3, H, W) sRGB over white, differentiable
-    (DESIGN.md: un-premultiply, clip, sRGB-encode, composite with alpha)."""
+    (docs/conventions.md: un-premultiply, clip, sRGB-encode, composite with alpha)."""
     from ..assets.images import linear_to_srgb_torch
 
     a = rgba[..., 3:4].clamp(0.0, 1.0)

@@ -1,6 +1,6 @@
 """The result folder of a run while it is being written: the result contract in one place.
 
-Layout (DESIGN.md)::
+Layout (docs/conventions.md)::
 
     OUT/checkpoints/   config.yaml (resolved), mesh.npz (the mesh as used), run.json (inputs),
                        state.pt (resume state; tensors and plain data only)

@@ -72,7 +72,7 @@ def render_for_prior(renderer, maps: dict, camera, *, spp: int, forward_spp: int
 
 
 def condition_map(renderer, camera, kind: str) -> np.ndarray:
-    """(H, W, 3) ControlNet input for ``camera``: the normal map (DESIGN.md's convention) or
+    """(H, W, 3) ControlNet input for ``camera``: the normal map (docs/conventions.md's convention) or
     normalised inverse depth."""
     from ..guidance.pgsd import depth_condition
 
