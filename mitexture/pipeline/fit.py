@@ -9,13 +9,13 @@ on roughness and metallic, and takes an Adam step on the texture pyramid.
 from __future__ import annotations
 
 import math
-import time
 from pathlib import Path
 
 import numpy as np
 
-from ..config import FitConfig, to_dict
+from ..config import FitConfig
 from .fit_views import FitViews
+from .run_template import RunTemplate
 
 
 def srgb_slope(x, floor: float = 0.02):
@@ -203,69 +203,62 @@ def run_fit(
     ``cfg`` None: the defaults, or with ``resume`` the run's own configuration (a resumed run
     may change only ``optim.steps``; see :class:`~mitexture.pipeline.run_folder.RunFolder`).
     """
-    from ..assets.envmap import load_envmap
-    from ..assets.mesh import load_mesh
-    from ..assets.views import load_views
-    from ..render.bridge import make_renderer
-    from ..render.camera import Camera
-    from ..tensors import to_numpy
-    from .run_folder import RunFolder, check_in_view, digest
+    inputs = {"views": views_dir, "mesh": mesh_path, "envmap": envmap_path}
+    run = FitRun(out, cfg, inputs, resume=resume, overwrite=overwrite, progress=progress)
+    return run.execute()
 
-    t_start = time.perf_counter()
-    run = RunFolder(out, "fit")
-    run.check(resume=resume, overwrite=overwrite, inputs=[views_dir, mesh_path, envmap_path])
-    if cfg is None:
-        cfg = (run.saved_config(FitConfig) if resume else None) or FitConfig()
-    # every input is read and checked before anything is written
-    views = load_views(views_dir)
-    mesh = load_mesh(mesh_path)
-    envmap = load_envmap(envmap_path)
-    digests = {
-        "views": digest(views.images, views.to_world, views.fov_x_deg),
-        "mesh": mesh.key,
-        "envmap": digest(envmap),
-    }
-    paths = {k: str(Path(p).resolve()) for k, p in
-             (("views", views_dir), ("mesh", mesh_path), ("envmap", envmap_path))}  # fmt: skip
-    t_load = time.perf_counter() - t_start
 
-    with run.writing(overwrite=overwrite and not resume):
-        state = run.start(cfg, mesh, paths, digests, resume=resume)
-        renderer = make_renderer(mesh, envmap, cfg.render, cfg.envmap, texture_res=cfg.texture.res)
-        check_in_view(renderer, mesh)
-        targets = resample_targets(premultiplied_targets(views.images), cfg.render.res)
-        h, w = targets.shape[1:3]
-        cameras = [Camera(m, views.fov_x_deg, w, h) for m in views.to_world]
-        trainer, objective, lod = make_fit(cfg, renderer, cameras, targets, mesh)
-        if state is not None:
-            trainer.load_state_dict(state)
+class FitRun(RunTemplate):
+    """``fit`` in the run template: calibrated views in, their premultiplied targets at
+    ``render.res``, the texture's ``detail_skip`` measured from the views (:func:`make_fit`),
+    and the training views' PSNR in metrics.json."""
 
-        def checkpoint():
-            run.save_state({**trainer.state_dict(), "command": "fit", "config": to_dict(cfg)})
+    command = desc = "fit"
+    config_type = FitConfig
 
-        t_opt = time.perf_counter()
-        trainer.run(objective, on_checkpoint=checkpoint, progress=progress, desc="fit")
-        t_opt = time.perf_counter() - t_opt
+    def load_inputs(self):
+        from ..assets.envmap import load_envmap
+        from ..assets.mesh import load_mesh
+        from ..assets.views import load_views
+        from .run_folder import digest
 
-        maps = trainer.final_texture().bake()
+        self.views = views = load_views(self.inputs["views"])
+        mesh = load_mesh(self.inputs["mesh"])
+        envmap = load_envmap(self.inputs["envmap"])
+        digests = {
+            "views": digest(views.images, views.to_world, views.fov_x_deg),
+            "mesh": mesh.key,
+            "envmap": digest(envmap),
+        }
+        return mesh, envmap, digests
+
+    def build(self, renderer, mesh):
+        from ..render.camera import Camera
+
+        views, cfg = self.views, self.cfg
+        self.targets = resample_targets(premultiplied_targets(views.images), cfg.render.res)
+        h, w = self.targets.shape[1:3]
+        self.cameras = [Camera(m, views.fov_x_deg, w, h) for m in views.to_world]
+        trainer, objective, self.lod = make_fit(cfg, renderer, self.cameras, self.targets, mesh)
+        return trainer, objective
+
+    def metrics(self, renderer, trainer, maps) -> dict:
+        from ..tensors import to_numpy
+
+        cameras, spp = self.cameras, max(16, self.cfg.render.spp)
         # how well the maps explain the training views (a few, at higher spp)
         train_psnr = []
         for i in np.linspace(0, len(cameras) - 1, min(4, len(cameras))).astype(int):
-            img = renderer.render_image(maps, cameras[i], spp=max(16, cfg.render.spp), seed=7 + i)
-            train_psnr.append(psnr_foreground(img, to_numpy(targets[i])))
+            img = renderer.render_image(maps, cameras[i], spp=spp, seed=7 + i)
+            train_psnr.append(psnr_foreground(img, to_numpy(self.targets[i])))
         curve = trainer.curve
-        metrics = {
-            "command": "fit",
+        return {
             "final_loss": curve[-1]["loss"] if curve else float("nan"),
             "train_psnr_db": float(np.mean(train_psnr)),
             # e.g. the pyramid's finest level: res / 2**detail_skip
             **trainer.texture.metrics(),
-            "texel_lod": lod,  # the views' mip level
-            "curve": curve,
-            "timings": {"load_s": t_load, "optimize_s": t_opt, **trainer.timings.as_dict()},
+            "texel_lod": self.lod,  # the views' mip level
         }
-        run.finalize(renderer, mesh, maps, cfg, metrics, envmap_path=envmap_path, t_start=t_start)
-        return metrics
 
 
 def psnr_foreground(render: np.ndarray, target: np.ndarray) -> float:
