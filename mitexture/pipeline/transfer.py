@@ -13,13 +13,13 @@ Everything a step draws (camera, timestep, noise, Monte Carlo seed) is a functio
 
 from __future__ import annotations
 
-import time
 from pathlib import Path
 
 import numpy as np
 
-from ..config import TransferConfig, to_dict
+from ..config import TransferConfig
 from ..errors import MitextureError
+from .run_template import RunTemplate
 
 PHASES = (
     "render",
@@ -329,56 +329,69 @@ def run_transfer(
     ``cfg`` None: the defaults, or with ``resume`` the run's own configuration (a resumed run
     may change only ``optim.steps``; see :class:`~mitexture.pipeline.run_folder.RunFolder`).
     """
-    from ..assets.envmap import load_envmap, save_envmap_exr, studio_envmap
-    from ..assets.mesh import load_mesh
-    from ..assets.photos import load_photos
-    from ..config import load_transfer_config
-    from ..render import init as render_init
-    from ..render.bridge import make_renderer
-    from .run_folder import RunFolder, check_in_view, digest
-
-    t_start = time.perf_counter()
-    run = RunFolder(out, "transfer")
-    run.check(
-        resume=resume, overwrite=overwrite, inputs=[images_dir, masks_dir, mesh_path, envmap_path]
+    inputs = {"images": images_dir, "masks": masks_dir, "mesh": mesh_path, "envmap": envmap_path}
+    run = TransferRun(
+        out, cfg, inputs, models=models, resume=resume, overwrite=overwrite, progress=progress
     )
-    if cfg is None:
-        cfg = (run.saved_config(TransferConfig) if resume else None) or load_transfer_config()
-    cfg.check_backend()  # e.g. a diffusers preset forced onto the tiny backend: one line
-    # the variant and the thread cap now, not when the renderer is built: the prior's
-    # training comes first and must keep to render.threads too (a sweep's runs share cores)
-    render_init(cfg.render.variant, cfg.render.threads)
-    # every input is read and checked, and the models found, before anything is written
-    photos = load_photos(images_dir, masks_dir)
-    mesh = load_mesh(mesh_path)
-    envmap = load_envmap(envmap_path) if envmap_path else studio_envmap()
-    if models is None and cfg.model.resolved_backend == "diffusers":
-        models = load_models(cfg)
-    digests = {"images": photos.digest(), "mesh": mesh.key, "envmap": digest(envmap)}
-    t_load = time.perf_counter() - t_start
+    return run.execute()
 
-    with run.writing(overwrite=overwrite and not resume):
-        if envmap_path is None:
-            envmap_path = run.ckpt / "envmap.exr"
-            if not envmap_path.is_file():
-                save_envmap_exr(envmap_path, envmap)
-        paths = {
-            "images": str(Path(images_dir).resolve()),
-            "masks": str(Path(masks_dir).resolve()) if masks_dir else None,
-            "mesh": str(Path(mesh_path).resolve()),
-            "envmap": str(Path(envmap_path).resolve()),
-        }
-        state = run.start(cfg, mesh, paths, digests, resume=resume)
-        renderer = make_renderer(mesh, envmap, cfg.render, cfg.envmap, texture_res=cfg.texture.res)
-        check_in_view(renderer, mesh)
-        # the masks as used, for the user to check (automatic ones above all)
+
+class TransferRun(RunTemplate):
+    """``transfer`` in the run template: photos and masks (their report in ``OUT/inputs/``),
+    the diffusion models found before anything is written, the envmap (the default studio
+    one saved in ``checkpoints/``), the personalisation stage (``personalize_s``), then the
+    :class:`Distiller` tied to the photos' mean colour."""
+
+    command, desc = "transfer", "distil"
+    config_type = TransferConfig
+
+    def __init__(self, out, cfg, inputs: dict, *, models=None, **flags):
+        super().__init__(out, cfg, inputs, **flags)
+        self.models = models
+
+    def default_config(self):
+        from ..config import load_transfer_config
+
+        return load_transfer_config()
+
+    def load_inputs(self):
+        from ..assets.envmap import load_envmap, studio_envmap
+        from ..assets.mesh import load_mesh
+        from ..assets.photos import load_photos
+        from ..render import init as render_init
+        from .run_folder import digest
+
+        cfg, paths = self.cfg, self.inputs
+        cfg.check_backend()  # e.g. a diffusers preset forced onto the tiny backend: one line
+        # the variant and the thread cap now, not when the renderer is built: the prior's
+        # training comes first and must keep to render.threads too (a sweep's runs share cores)
+        render_init(cfg.render.variant, cfg.render.threads)
+        # the models are found, too, before anything is written
+        self.photos = load_photos(paths["images"], paths["masks"])
+        mesh = load_mesh(paths["mesh"])
+        envmap = load_envmap(paths["envmap"]) if paths["envmap"] else studio_envmap()
+        if self.models is None and cfg.model.resolved_backend == "diffusers":
+            self.models = load_models(cfg)
+        digests = {"images": self.photos.digest(), "mesh": mesh.key, "envmap": digest(envmap)}
+        return mesh, envmap, digests
+
+    def prepare_folder(self, run, envmap) -> None:
+        from ..assets.envmap import save_envmap_exr
+
+        if self.inputs["envmap"] is None:  # the default light, kept with the run
+            self.inputs["envmap"] = run.ckpt / "envmap.exr"
+            if not self.inputs["envmap"].is_file():
+                save_envmap_exr(self.inputs["envmap"], envmap)
+
+    def build(self, renderer, mesh):
         from ..assets.masks import write_mask_report
 
-        write_mask_report(run.path / "inputs", photos)
-        t0 = time.perf_counter()
-        psi, models = personalize_stage(cfg, photos, models, progress=progress)
-        t_personalize = time.perf_counter() - t0
-        prompt = cfg.guidance.prompt or psi.prompt
+        cfg, photos = self.cfg, self.photos
+        # the masks as used, for the user to check (automatic ones above all)
+        write_mask_report(self.folder.path / "inputs", photos)
+        with self.timed("personalize_s"):
+            self.psi, models = personalize_stage(cfg, photos, self.models, progress=self.progress)
+        self.prompt = cfg.guidance.prompt or self.psi.prompt
         photo_srgb = mean_photo_colour(photos)
         init_rgb = None
         if cfg.texture.init_from_photos:
@@ -386,43 +399,20 @@ def run_transfer(
 
             init_rgb = srgb_to_linear(photo_srgb)
         trainer, dist = make_distillation(
-            cfg, renderer, mesh, models, psi.unet, prompt, init_rgb=init_rgb
+            cfg, renderer, mesh, models, self.psi.unet, self.prompt, init_rgb=init_rgb
         )
         dist.set_colour_target(photo_srgb)
-        if state is not None:
-            trainer.load_state_dict(state)
-            dist.load_state_dict(state)
+        return trainer, dist
 
-        def checkpoint():
-            run.save_state(
-                {
-                    **trainer.state_dict(),
-                    "command": "transfer",
-                    **dist.state_dict(),
-                    "config": to_dict(cfg),
-                    "personalize": psi.key,
-                }
-            )
+    def checkpoint_extras(self) -> dict:
+        return {"personalize": self.psi.key}
 
-        t_opt = time.perf_counter()
-        trainer.run(dist, on_checkpoint=checkpoint, progress=progress, desc="distil")
-        t_opt = time.perf_counter() - t_opt
-
-        maps = trainer.final_texture().bake()
-        metrics = {
-            "command": "transfer",
-            "backend": cfg.model.resolved_backend,
-            "model": cfg.model.model_id if cfg.model.resolved_backend == "diffusers" else "tiny",
-            "controlnet": cfg.model.controlnet if cfg.model.use_controlnet else None,
-            "prompt": prompt,
-            "personalize": psi.info(),
-            "curve": trainer.curve,
-            "timings": {
-                "load_s": t_load,
-                "personalize_s": t_personalize,
-                "optimize_s": t_opt,
-                **trainer.timings.as_dict(),
-            },
+    def metrics(self, renderer, trainer, maps) -> dict:
+        m = self.cfg.model
+        return {
+            "backend": m.resolved_backend,
+            "model": m.model_id if m.resolved_backend == "diffusers" else "tiny",
+            "controlnet": m.controlnet if m.use_controlnet else None,
+            "prompt": self.prompt,
+            "personalize": self.psi.info(),
         }
-        run.finalize(renderer, mesh, maps, cfg, metrics, envmap_path=envmap_path, t_start=t_start)
-        return metrics
