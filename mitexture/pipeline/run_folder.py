@@ -160,7 +160,7 @@ def check_in_view(renderer, mesh: MeshData) -> None:
 class RunFolder:
     """``OUT`` of one ``fit`` or ``transfer`` run, from its checks to its ``metrics.json``.
 
-    Use::
+    Use (the commands do it once, in :class:`~mitexture.pipeline.run_template.RunTemplate`)::
 
         run = RunFolder(out, "fit")
         run.check(resume=..., overwrite=..., inputs=[...])  # nothing written yet
