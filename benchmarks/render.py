@@ -4,8 +4,9 @@
     the Dr.Jit texture (``DrJitBitmapTexture``) -> ``Renderer.render_drjit`` -> the
     photometric loss -> ``dr.backward`` -> ``DrJitAdam``; as ``core`` (no priors, no moving
     average: the work the bare loop does) for levels 1 and 5, and with fit's defaults (TV
-    priors, metallic prior, EMA) for levels 5; and the same defaults on the torch texture
-    through the ``dr.wrap`` bridge (``torch L5``, what fit ran before);
+    priors, metallic prior, EMA) for levels 5; and the same defaults on the torch texture,
+    its maps across the ``dr.wrap`` bridge into the same step (``torch L5``, the hash-grid
+    field's path; fit's whole step was in torch before the Dr.Jit texture);
 (b) bare: the Mitsuba tutorial loop on the same mesh, two-sided principled bitmap textures,
     envmap, prb integrator, max_depth 2: mi.ad.Adam over the three texture tensors,
     mi.render(scene, params, spp, seed) -> dr.mean(dr.abs(img - ref)) -> dr.backward ->

@@ -16,7 +16,6 @@ mi = init("llvm_ad_rgb")
 import drjit as dr  # noqa: E402
 
 from mitexture.material import CHANNELS, MAPS  # noqa: E402
-from mitexture.pipeline import fit as torch_fit  # noqa: E402
 from mitexture.pipeline.drjit_optim import DrJitAdam, DrJitEMA  # noqa: E402
 from mitexture.pipeline.fit_drjit import PhotometricTarget, photometric_loss  # noqa: E402
 from mitexture.pipeline.trainer import ParamEMA  # noqa: E402
@@ -157,9 +156,9 @@ def texture_with(levels_content: str, seed: int = 0) -> DrJitBitmapTexture:
 @pytest.mark.parametrize("content, lo, hi", [("smooth", 1.0, 1.25), ("noise", 1.25, 2.0)])
 def test_material_priors_on_native_maps_value_the_written_maps(content, lo, hi):
     """The TV and metallic priors on the native 16^2 maps against the same priors on the
-    written 64^2 maps (torch, as the torch objective computes them): the TV nearly equal on
-    content coarser than the native texels, at most twice as strong on texel noise (the
-    upsampling cancels some of its differences); the mean exact."""
+    written 64^2 maps (torch's total_variation, as a torch texture's maps are valued): the TV
+    nearly equal on content coarser than the native texels, at most twice as strong on texel
+    noise (the upsampling cancels some of its differences); the mean exact."""
     from mitexture.config import OptimConfig
     from mitexture.pipeline.fit_drjit import material_priors
 
@@ -279,6 +278,25 @@ def test_a_checkpoint_of_another_layout_is_refused():
         d.load_state_dict(BitmapTexture(16, 2).state_dict())
 
 
+def torch_photometric_loss(render, target, kind):
+    """The photometric loss's formula in torch (the reference): over the union of both
+    coverages, ``srgb_mse`` the squared linear error weighted by the sRGB slope at the target
+    (floored at 0.02), ``l1`` / ``l2`` on sRGB-encoded values."""
+    from mitexture.assets.images import linear_to_srgb_torch
+
+    mask = ((render[..., 3:4].detach() > 0) | (target[..., 3:4] > 0)).float()
+    if kind == "srgb_mse":
+        x = torch.clamp(target[..., :3], min=0.02)
+        w = torch.where(
+            x <= 0.0031308, torch.full_like(x, 12.92), (1.055 / 2.4) * x ** (1.0 / 2.4 - 1.0)
+        )
+        err = (w * (render[..., :3] - target[..., :3])).square()
+    else:
+        diff = linear_to_srgb_torch(render[..., :3]) - linear_to_srgb_torch(target[..., :3])
+        err = diff.abs() if kind == "l1" else diff.square()
+    return (err * mask).sum() / torch.clamp(mask.sum() * 3, min=1.0)
+
+
 @pytest.mark.parametrize("kind", ["srgb_mse", "l1", "l2"])
 def test_photometric_loss_equals_torch(kind):
     """Value and gradient w.r.t. the render, over the union of both coverages (the render
@@ -291,7 +309,7 @@ def test_photometric_loss_equals_torch(kind):
     target[:, :3, 3] = 0.0
     target[..., :3] *= target[..., 3:]
     r_t = torch.from_numpy(render).requires_grad_(True)
-    ref = torch_fit.photometric_loss(r_t, torch.from_numpy(target), kind)
+    ref = torch_photometric_loss(r_t, torch.from_numpy(target), kind)
     ref.backward()
     r_d = mi.TensorXf(render)
     dr.enable_grad(r_d)
@@ -311,7 +329,7 @@ def test_fit_step_gradient_matches_finite_difference(sphere, spp_grad, tol):
     finite differences with the primal seed held fixed (the autodiff pass draws its own
     samples, so the two are independent estimates: the tolerance covers that noise)."""
     from mitexture.config import FitConfig
-    from mitexture.pipeline.fit_drjit import DrJitFitObjective
+    from mitexture.pipeline.fit_drjit import FitObjective
     from mitexture.render.bridge import Renderer
     from mitexture.render.camera import orbit_camera
 
@@ -331,7 +349,7 @@ def test_fit_step_gradient_matches_finite_difference(sphere, spp_grad, tol):
     }
     target = torch.from_numpy(r.render_image(truth, cam, spp=512, seed=5))[None]
     tex = DrJitBitmapTexture(T, 3, material_skip=1, init_metallic=0.2)
-    objective = DrJitFitObjective(cfg, r, tex, [cam], target)
+    objective = FitObjective(cfg, r, tex, [cam], target)
     lvl = 1
     direction = {
         k: mi.Float(rng.random(dr.width(v)).astype(np.float32)) for k, v in tex.levels[lvl].items()
@@ -353,6 +371,58 @@ def test_fit_step_gradient_matches_finite_difference(sphere, spp_grad, tol):
     print(f"level {lvl}: autodiff {ad:.5f} finite difference {fd:.5f} rel. error {rel:.4f}")
     assert abs(fd) > 1e-3
     assert rel < tol
+
+
+def test_a_torch_texture_takes_the_bridge_to_the_same_gradients(sphere):
+    """fit's one step with a torch texture: its maps cross into Dr.Jit (``TorchMaps``) and
+    ``dr.backward`` of the Dr.Jit loss lands in the torch pyramid's ``.grad``, as the Dr.Jit
+    twin's own backward lands in its levels (the same maps at every level's resolution, the
+    same samples: the same loss and gradients); a map that is not a function of the
+    parameters crosses as a constant."""
+    from mitexture.config import FitConfig
+    from mitexture.pipeline.fit_drjit import FitObjective, TorchMaps
+    from mitexture.render.bridge import Renderer
+    from mitexture.render.camera import orbit_camera
+
+    T = 16
+    r = Renderer(sphere, gradient_envmap(16, 32) * 2.0, texture_res=T)
+    cam = orbit_camera(20.0, 20.0, 3.0, width=24)
+    cfg = FitConfig()
+    cfg.render.spp, cfg.texture.res, cfg.optim.tv_roughness = 16, T, 0.03
+    t, d = twin_textures(T, 3, 0, 0)
+    target = torch.from_numpy(r.render_image(d.bake(), cam, spp=16, seed=5))[None] * 0.8
+    ours, twin = FitObjective(cfg, r, t, [cam], target), FitObjective(cfg, r, d, [cam], target)
+    assert isinstance(ours.source, TorchMaps) and twin.source is d
+    losses = []
+    for objective in (ours, twin):
+        loss = objective.view_loss(objective.source.maps(), 0, seed=11)
+        dr.backward(loss)
+        objective.source.backward()
+        losses.append(float(loss[0]))
+    assert losses[0] == pytest.approx(losses[1], rel=1e-5)
+    for lvl, p in enumerate(t.pyramid):
+        ref = level_grads(d)[lvl]
+        np.testing.assert_allclose(p.grad.numpy(), ref, rtol=1e-3, atol=1e-6 * np.abs(ref).max())
+
+    class Partly(torch.nn.Module):
+        res = T
+
+        def __init__(self):
+            super().__init__()
+            self.rgb = torch.nn.Parameter(torch.full((3,), 0.5))
+
+        def maps(self):
+            return {
+                "albedo": self.rgb.expand(T, T, 3).contiguous(),
+                "roughness": torch.full((T, T, 1), 0.5),
+                "metallic": torch.zeros(T, T, 1),
+            }
+
+    tex = Partly()
+    maps = TorchMaps(tex).maps()
+    assert not dr.grad_enabled(maps["roughness"]) and dr.grad_enabled(maps["albedo"])
+    dr.backward(dr.sum(maps["albedo"].array) + dr.sum(maps["roughness"].array))
+    np.testing.assert_allclose(tex.rgb.grad.numpy(), [T * T] * 3)
 
 
 @pytest.mark.parametrize("h, w, c", [(1, 4, 3), (3, 8, 1), (8, 4, 2), (5, 12, 4), (16, 16, 3)])

@@ -1,9 +1,11 @@
 """``mitexture fit``: recover albedo, roughness and metallic maps from calibrated views.
 
 Photometric multi-view optimisation: each step renders ``optim.batch`` training views with
-the current maps (``Renderer.render``), compares them with the photos in sRGB space
+the current maps (``Renderer.render_drjit``), compares them with the photos in sRGB space
 (coverage-premultiplied, so silhouette pixels compare like with like), adds light TV priors
-on roughness and metallic, and takes an Adam step on the texture pyramid.
+on roughness and metallic, and takes an Adam step on the texture's parameters. The step is
+one Dr.Jit objective for every texture (``fit_drjit.FitObjective``); a torch texture's maps
+cross the bridge into it.
 """
 
 from __future__ import annotations
@@ -16,42 +18,6 @@ import numpy as np
 
 from ..config import FitConfig, to_dict
 from .fit_views import FitViews
-
-
-def srgb_slope(x, floor: float = 0.02):
-    """d sRGB(x) / dx at ``max(x, floor)``: how much a linear error shows once encoded."""
-    import torch
-
-    x = torch.clamp(x, min=floor)
-    return torch.where(
-        x <= 0.0031308, torch.full_like(x, 12.92), (1.055 / 2.4) * torch.pow(x, 1.0 / 2.4 - 1.0)
-    )
-
-
-def photometric_loss(render, target, kind: str = "srgb_mse"):
-    """Loss between premultiplied linear RGB images over the union of their masks.
-
-    ``render``/``target``: (H, W, 4) linear, RGB premultiplied by A.
-
-    * ``srgb_mse`` (default): squared linear error weighted by the sRGB slope at the target,
-      i.e. the sRGB-space MSE to first order. Unlike a loss on sRGB-encoded renders, or an L1,
-      its gradient is unbiased under Monte Carlo noise (the render enters linearly and
-      Mitsuba decorrelates the primal and adjoint samples), so a few spp per step converge
-      to the right maps instead of brighter, rougher ones.
-    * ``l1``, ``l2``: on sRGB-encoded values (biased by render noise; for comparison).
-    """
-    import torch
-
-    from ..assets.images import linear_to_srgb_torch
-
-    mask = ((render[..., 3:4].detach() > 0) | (target[..., 3:4] > 0)).float()
-    if kind == "srgb_mse":
-        w = srgb_slope(target[..., :3])
-        err = (w * (render[..., :3] - target[..., :3])).square()
-    else:
-        diff = linear_to_srgb_torch(render[..., :3]) - linear_to_srgb_torch(target[..., :3])
-        err = diff.abs() if kind == "l1" else diff.square()
-    return (err * mask).sum() / torch.clamp(mask.sum() * 3, min=1.0)
 
 
 def premultiplied_targets(images: np.ndarray):
@@ -83,44 +49,6 @@ def resample_targets(targets, width: int):
     return x.permute(0, 2, 3, 1).contiguous()
 
 
-class FitObjective(FitViews):
-    """One fit step for the :class:`~mitexture.pipeline.trainer.Trainer` with a texture
-    whose ``backend`` is torch (the hash-grid field): render ``optim.batch`` training views
-    with the current maps through the bridge, the photometric loss plus the material
-    priors, backward per view (one view's graph at a time)."""
-
-    def __init__(self, cfg: FitConfig, renderer, texture, cameras, targets):
-        super().__init__(cfg, renderer, texture, cameras)
-        # the loss runs where the renders are (CUDA with cuda_ad_rgb)
-        self.targets = targets.to(renderer.device)
-
-    def compute(self, step: int, timings) -> dict:
-        from ..texture.bitmap import total_variation
-
-        oc = self.cfg.optim
-        total = 0.0
-        for b in range(oc.batch):
-            i, seed = self.view_at(step, b)
-            with timings.phase("texture"):
-                maps = self.texture.maps()
-            with timings.phase("render"):
-                rc = self.cfg.render
-                img = self.renderer.render(
-                    maps, self.cameras[i], spp=rc.spp, seed=seed, spp_grad=rc.adjoint_spp
-                )
-                loss = photometric_loss(img, self.targets[i], oc.loss)
-                if oc.tv_roughness > 0:
-                    loss = loss + oc.tv_roughness * total_variation(maps["roughness"])
-                if oc.tv_metallic > 0:
-                    loss = loss + oc.tv_metallic * total_variation(maps["metallic"])
-                if oc.metallic_prior > 0:
-                    loss = loss + oc.metallic_prior * maps["metallic"].mean()
-            with timings.phase("backward"):
-                (loss / oc.batch).backward()
-            total += float(loss.detach()) / oc.batch
-        return {"step": step, "loss": total}
-
-
 def fit_textures(renderer, cameras, targets, cfg: FitConfig, *, mesh=None, progress=True):
     """Fit a fresh texture to ``targets`` (premultiplied (N, H, W, 4)) seen from ``cameras``;
     returns the Trainer (its ``final_texture()`` is the result). For scripts and tests; the
@@ -143,18 +71,19 @@ def make_fit(cfg: FitConfig, renderer, cameras, targets, mesh=None):
 
 
 BACKEND = "drjit"
-"""The texture backend of fit's bitmaps: the pyramid, loss and Adam stay in Dr.Jit (no torch
-model is in the loop); the hash-grid field is a torch module whatever this says."""
+"""The texture backend fit asks for: the bitmap pyramid in Dr.Jit, whose levels, clamp and
+Adam stay beside the loss (no torch pass in the step). A kind without a Dr.Jit form (the
+hash-grid field, the grey-detail pyramid of ``texture.chroma_skip``) comes as a torch module
+and its maps cross the bridge into the same step."""
 
 
 def make_objective(cfg: FitConfig, renderer, texture, cameras, targets):
-    """The fit step for ``texture`` on the side of the bridge its maps live on (its
-    ``backend``, :class:`~mitexture.texture.protocol.Texture`): :class:`FitObjective`
-    through the torch bridge, or its Dr.Jit twin."""
-    if texture.backend == "drjit":
-        from .fit_drjit import DrJitFitObjective
+    """The fit step for ``texture``, whatever side of the bridge its maps live on (its
+    ``backend``, :class:`~mitexture.texture.protocol.Texture`): one Dr.Jit objective,
+    :class:`~mitexture.pipeline.fit_drjit.FitObjective`, whose loss reaches a torch
+    texture's parameters through ``dr.wrap``."""
+    from .fit_drjit import FitObjective
 
-        return DrJitFitObjective(cfg, renderer, texture, cameras, targets)
     return FitObjective(cfg, renderer, texture, cameras, targets)
 
 

@@ -1,8 +1,14 @@
-"""``fit``'s step on Dr.Jit's side of the bridge: the photometric loss and material priors
-as Dr.Jit expressions, for the :class:`~mitexture.texture.drjit_bitmap.DrJitBitmapTexture`.
+"""``fit``'s step, on Dr.Jit's side of the bridge: the render, the photometric loss and the
+material priors as Dr.Jit expressions, its backward Dr.Jit's AD, for every texture.
 
-The same loss as :func:`mitexture.pipeline.fit.photometric_loss` (value and gradient), so
-the step's render, loss, adjoint and Adam update are all Dr.Jit kernels. Call after
+A texture whose ``backend`` is ``drjit`` (the bitmap pyramid,
+:class:`~mitexture.texture.drjit_bitmap.DrJitBitmapTexture`) hands the step Dr.Jit maps and
+takes their gradients back itself (``maps()``, ``backward()``), so the step's render, loss,
+adjoint and Adam update are all Dr.Jit kernels. A torch texture (the hash-grid field, the
+grey-detail pyramid of ``texture.chroma_skip``, a registered torch module) is brought
+across the bridge by :class:`TorchMaps`: its maps enter Dr.Jit through ``dr.wrap``
+(zero-copy on the CPU) and the same ``dr.backward`` carries the loss's gradient on into
+its torch parameters, which its own torch Adam then steps. Call after
 ``mitexture.render.init()``.
 """
 
@@ -18,7 +24,7 @@ _SRGB_T = 0.0031308
 
 
 def _srgb_slope(x: np.ndarray, floor: float = 0.02) -> np.ndarray:
-    """d sRGB(x) / dx at ``max(x, floor)`` (:func:`mitexture.pipeline.fit.srgb_slope`)."""
+    """d sRGB(x) / dx at ``max(x, floor)``: how much a linear error shows once encoded."""
     x = np.maximum(x, floor)
     return np.where(x <= _SRGB_T, 12.92, (1.055 / 2.4) * x ** (1.0 / 2.4 - 1.0)).astype(np.float32)
 
@@ -47,8 +53,17 @@ class PhotometricTarget:
 
 
 def photometric_loss(render, target: PhotometricTarget, kind: str = "srgb_mse"):
-    """:func:`mitexture.pipeline.fit.photometric_loss` on a Dr.Jit (H, W, 4) render: over
-    the union of the render's and the target's coverage, a 1-element ``mi.Float``."""
+    """Loss between a premultiplied linear (H, W, 4) Dr.Jit render and its target over the
+    union of the render's and the target's coverage (RGB premultiplied by A), a 1-element
+    ``mi.Float``.
+
+    * ``srgb_mse`` (default): squared linear error weighted by the sRGB slope at the target,
+      i.e. the sRGB-space MSE to first order. Unlike a loss on sRGB-encoded renders, or an L1,
+      its gradient is unbiased under Monte Carlo noise (the render enters linearly and
+      Mitsuba decorrelates the primal and adjoint samples), so a few spp per step converge
+      to the right maps instead of brighter, rougher ones.
+    * ``l1``, ``l2``: on sRGB-encoded values (biased by render noise; for comparison).
+    """
     x = render.array
     n = dr.width(x)
     if n != dr.width(target.value):
@@ -65,9 +80,11 @@ def photometric_loss(render, target: PhotometricTarget, kind: str = "srgb_mse"):
 
 
 def material_priors(maps: dict, res: int, oc):
-    """``optim``'s TV priors on roughness and metallic and its metallic prior, for maps at
-    their native size (``DrJitBitmapTexture.maps``), valued as on the written ``res``^2 maps
-    (:class:`mitexture.pipeline.fit.FitObjective`'s priors): a 1-element ``mi.Float``.
+    """``optim``'s TV priors on roughness and metallic (the mean absolute difference of
+    neighbouring texels, :func:`mitexture.texture.bitmap.total_variation`) and its metallic
+    prior (the mean), for maps at their native size (``DrJitBitmapTexture.maps``; a torch
+    texture's are at ``res``), valued as on the written ``res``^2 maps: a 1-element
+    ``mi.Float``.
 
     TV of the bilinear upsampling of an n^2 map is TV(n^2) * n / res where the map is smooth
     (exact along a row, where the upsampling is piecewise linear); the finer the content, the
@@ -87,9 +104,53 @@ def material_priors(maps: dict, res: int, oc):
     return loss
 
 
-class DrJitFitObjective(FitViews):
-    """:class:`~mitexture.pipeline.fit.FitObjective` with the Dr.Jit texture: the same
-    views in the same order, the same loss and priors, Dr.Jit's AD for the backward.
+class TorchMaps:
+    """A torch texture's maps on Dr.Jit's side of the bridge, with the Dr.Jit texture's
+    ``maps()`` / ``backward()``: :meth:`maps` evaluates the texture's torch maps and brings
+    them into Dr.Jit through ``dr.wrap`` (zero-copy on the CPU); a ``dr.backward`` through
+    them runs the torch backward of the texture, leaving its parameters' ``.grad`` for its
+    torch optimiser, so :meth:`backward` has nothing left to do.
+
+    Only maps that depend on the parameters cross inside the wrapped function (its backward
+    is ``torch.autograd.backward`` of every float tensor it returns, which must require
+    grad); a map that does not, a constant roughness say, is imported as a constant."""
+
+    def __init__(self, texture):
+        import torch
+
+        self.texture = texture
+        self._torch = torch
+        # the wrapped function needs a differentiable Dr.Jit input for Dr.Jit's AD to
+        # record it: a zero that nothing reads
+        self._anchor = dr.zeros(mi.Float, 1)
+        dr.enable_grad(self._anchor)
+        self._across = dr.wrap(source="drjit", target="torch")(self._live_maps)
+        self._live: dict = {}
+
+    def _live_maps(self, anchor):
+        return self._live
+
+    def maps(self) -> dict:
+        """The texture's maps as Dr.Jit tensors, their gradients bound for its parameters."""
+        torch = self._torch
+        maps = {k: v.to(torch.float32).contiguous() for k, v in self.texture.maps().items()}
+        self._live = {k: v for k, v in maps.items() if v.requires_grad}
+        out = {k: mi.TensorXf(v) for k, v in maps.items() if not v.requires_grad}
+        if self._live:
+            out.update(self._across(self._anchor))
+        self._live = {}  # the wrapped call keeps its outputs for the backward pass
+        return {k: out[k] for k in maps}
+
+    def backward(self) -> None:
+        """Nothing: ``dr.backward`` already ran the torch backward into the parameters."""
+
+
+class FitObjective(FitViews):
+    """One fit step for the :class:`~mitexture.pipeline.trainer.Trainer`, for every texture:
+    render ``optim.batch`` training views with the current maps (``Renderer.render_drjit``),
+    the photometric loss plus the material priors in Dr.Jit, ``dr.backward`` per view (one
+    view's graph at a time) into the texture's parameters: the Dr.Jit texture's own, a
+    torch texture's across the bridge (:class:`TorchMaps`).
     ``targets``: premultiplied (N, H, W, 4) views (torch or numpy)."""
 
     def __init__(self, cfg, renderer, texture, cameras, targets):
@@ -97,10 +158,13 @@ class DrJitFitObjective(FitViews):
 
         super().__init__(cfg, renderer, texture, cameras)
         self.views = [PhotometricTarget(im) for im in np.asarray(to_numpy(targets))]
+        # where the step's maps come from and their gradients go
+        self.source = texture if texture.backend == "drjit" else TorchMaps(texture)
 
     def view_loss(self, maps: dict, i: int, seed: int):
-        """The loss of training view ``i`` under ``maps`` (``DrJitBitmapTexture.maps()``),
-        its render drawn with ``seed``: the photometric loss plus the material priors."""
+        """The loss of training view ``i`` under ``maps`` (Dr.Jit tensors, as
+        ``DrJitBitmapTexture.maps()`` or :meth:`TorchMaps.maps` give them), its render drawn
+        with ``seed``: the photometric loss plus the material priors."""
         oc, res = self.cfg.optim, self.texture.res
         rc = self.cfg.render
         img = self.renderer.render_drjit(
@@ -115,14 +179,14 @@ class DrJitFitObjective(FitViews):
         for b in range(oc.batch):
             i, seed = self.view_at(step, b)
             with timings.phase("texture"):
-                maps = self.texture.maps()
+                maps = self.source.maps()
                 dr.eval(maps)
             with timings.phase("render"):
                 loss = self.view_loss(maps, i, seed)
                 dr.schedule(loss)  # evaluated with the adjoint's first kernel
             with timings.phase("backward"):
                 dr.backward(loss / oc.batch)
-                self.texture.backward()
+                self.source.backward()
             losses.append(loss)
         # Read only now, when every kernel of the step is launched: reading a loss waits for
         # its kernels, and read before dr.backward it kept Python from tracing the adjoint

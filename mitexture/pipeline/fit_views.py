@@ -1,5 +1,6 @@
-"""What every fit step shares, whichever side of the bridge its texture lives on: the
-training views' order and the progress-bar loss."""
+"""What fit's step keeps of its views between steps: the training views' order and the
+progress-bar loss (:class:`~mitexture.pipeline.fit_drjit.FitObjective`'s base; the
+Trainer's phases without importing Dr.Jit)."""
 
 from __future__ import annotations
 
@@ -9,7 +10,7 @@ import numpy as np
 
 
 class FitViews:
-    """Base of fit's objectives for the :class:`~mitexture.pipeline.trainer.Trainer`: each
+    """Base of fit's objective for the :class:`~mitexture.pipeline.trainer.Trainer`: each
     step renders ``optim.batch`` training views in an order that is a function of
     (seed, step), so a resumed run continues identically."""
 

@@ -48,7 +48,8 @@ def make_texture(
     ``backend``: the side of the bridge the caller's loop would have the maps on: ``torch``
     (a torch module, for loops with a torch model in them), or ``drjit`` (``fit``'s loop;
     call after ``mitexture.render.init()``) where the kind has a Dr.Jit form; the texture's
-    own ``backend`` says which it got.
+    own ``backend`` says which it got (``fit``'s step takes either: a torch texture's maps
+    cross the bridge into it).
 
     ``checkpoint``: a texture ``state_dict`` the texture is built to load (what the
     configuration leaves to measurement, the pyramid's detail_skip, is read off it)."""
@@ -89,8 +90,8 @@ def _bitmap(cfg, *, device, mesh, detail_skip, backend, checkpoint):
         return DrJitBitmapTexture(tc.res, tc.levels, **kw)
     from .bitmap import BitmapTexture
 
-    # a grey-detail pyramid (texture.chroma_skip) exists as a torch module only: fit then
-    # runs its torch loop, as for the hash-grid field
+    # a grey-detail pyramid (texture.chroma_skip) exists as a torch module only: fit's step
+    # then brings its maps across the bridge, as the hash-grid field's
     return BitmapTexture(tc.res, tc.levels, device=device, chroma_skip=tc.chroma_skip, **kw)
 
 

@@ -19,9 +19,11 @@ class Texture(Protocol):
     """A texture parameterisation: albedo, roughness and metallic maps from parameters."""
 
     backend: Literal["torch", "drjit"]
-    """The side of the bridge :meth:`maps` lives on: ``torch`` (tensors the renderer takes
-    through ``dr.wrap``, a loss in torch) or ``drjit`` (``mi.TensorXf`` AD leaves for
-    ``Renderer.render_drjit``, a loss in Dr.Jit followed by :meth:`backward`)."""
+    """The side of the bridge :meth:`maps` lives on: ``torch`` (tensors with torch's
+    autograd; ``transfer``'s loss is in torch, ``fit``'s Dr.Jit step brings them across
+    with ``dr.wrap`` and its ``dr.backward`` reaches the parameters) or ``drjit``
+    (``mi.TensorXf`` AD leaves for ``Renderer.render_drjit``, a loss in Dr.Jit followed by
+    the texture's ``backward()``, which carries their gradients to its parameters)."""
 
     res: int
     """The resolution of the written maps (texels, square)."""
