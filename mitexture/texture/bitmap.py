@@ -64,10 +64,14 @@ class PackedTexture(torch.nn.Module, TorchTexture):
         return resample_packed(self.packed(), res)
 
 
-class BitmapTexture(PackedTexture):
-    """Albedo/roughness/metallic maps as a multi-resolution sum of bitmaps."""
+class BitmapLayout:
+    """What both bitmap pyramids are built from, :class:`BitmapTexture` (torch) and
+    :class:`~mitexture.texture.drjit_bitmap.DrJitBitmapTexture` (Dr.Jit), so that the two
+    stay one parameterisation, texel for texel: the levels and their sizes, the skips, the
+    initial values (held by the coarsest level), the maps' ranges and what ``fit``'s
+    metrics record. A mixin: :meth:`set_layout` in the texture's constructor."""
 
-    def __init__(
+    def set_layout(
         self,
         res: int = 1024,
         levels: int = 1,
@@ -79,31 +83,63 @@ class BitmapTexture(PackedTexture):
         material_skip: int = 0,
         detail_skip: int = 0,
         chroma_skip: int = 0,
-        device: str = "cpu",
-    ):
-        super().__init__()
+    ) -> None:
+        """``levels`` bitmaps at res / 2**detail_skip, then halving (the finest, level 0,
+        first): the finest ``material_skip`` levels carry albedo only (roughness and
+        metallic vary at res / 2**(detail_skip + material_skip) at most, a prior against
+        fitting Monte Carlo noise into them), the finest ``chroma_skip`` levels albedo's
+        luminance only (one grey channel)."""
         self.res = int(res)
-        self.levels = max(1, int(levels))
+        self.n_levels = max(1, int(levels))
         self.detail_skip = max(0, int(detail_skip))
-        # the finest `material_skip` levels carry albedo only: roughness and metallic vary at
-        # res / 2**material_skip at most, a prior against fitting Monte Carlo noise into them
-        self.material_skip = min(max(0, int(material_skip)), self.levels - 1)
-        # the finest `chroma_skip` levels carry albedo's luminance only (one grey channel)
-        self.chroma_skip = min(max(0, int(chroma_skip)), self.levels - 1)
+        self.material_skip = min(max(0, int(material_skip)), self.n_levels - 1)
+        self.chroma_skip = min(max(0, int(chroma_skip)), self.n_levels - 1)
+        self.sizes = [max(1, self.res >> (lvl + self.detail_skip)) for lvl in range(self.n_levels)]
+        self.initial = {
+            "albedo": init_albedo,
+            "roughness": init_roughness,
+            "metallic": init_metallic,
+        }
+        self.bounds = {
+            "albedo": (0.0, 1.0),
+            "roughness": (float(roughness_range[0]), float(roughness_range[1])),
+            "metallic": (0.0, 1.0),
+        }
+
+    def packed_values(self, values: dict) -> torch.Tensor:
+        """Per-map scalars (``initial``, a bound) as the (5, 1, 1) channels of the packed maps."""
+        return torch.tensor(
+            [float(values[k]) for k in MAPS for _ in range(SLICES[k].stop - SLICES[k].start)]
+        )[:, None, None]
+
+    def packed_bounds(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """The maps' ranges as (5, 1, 1) lower and upper bounds (``state_dict``'s lo, hi)."""
+        return tuple(self.packed_values({k: b[i] for k, b in self.bounds.items()}) for i in (0, 1))
+
+    def metrics(self) -> dict:
+        """``detail_skip``: the finest levels left out (the finest is res / 2**skip)."""
+        return {"detail_skip": int(self.detail_skip)}
+
+
+class BitmapTexture(BitmapLayout, PackedTexture):
+    """Albedo/roughness/metallic maps as a multi-resolution sum of bitmaps."""
+
+    def __init__(self, res: int = 1024, levels: int = 1, *, device: str = "cpu", **layout):
+        """``layout``: :meth:`BitmapLayout.set_layout`'s keywords (initial values, the
+        roughness range, the skips)."""
+        super().__init__()
+        self.set_layout(res, levels, **layout)
+        init = self.packed_values(self.initial)
         pyr = []
-        for lvl in range(self.levels):
-            r = max(1, self.res >> (lvl + self.detail_skip))
+        for lvl, r in enumerate(self.sizes):
             t = torch.zeros(self.level_channels(lvl), r, r)
-            if lvl == self.levels - 1:  # the coarsest level holds the initial values
-                t += torch.tensor([init_albedo] * 3 + [init_roughness, init_metallic])[
-                    :, None, None
-                ]
+            if lvl == self.n_levels - 1:  # the coarsest level holds the initial values
+                t += init
             pyr.append(torch.nn.Parameter(t.to(device)))
         self.pyramid = torch.nn.ParameterList(pyr)
-        lo = torch.tensor([0.0, 0.0, 0.0, roughness_range[0], 0.0])
-        hi = torch.tensor([1.0, 1.0, 1.0, roughness_range[1], 1.0])
-        self.register_buffer("lo", lo[:, None, None].to(device))
-        self.register_buffer("hi", hi[:, None, None].to(device))
+        lo, hi = self.packed_bounds()
+        self.register_buffer("lo", lo.to(device))
+        self.register_buffer("hi", hi.to(device))
 
     def level_channels(self, lvl: int) -> int:
         """Channels of level ``lvl``: albedo (3, or 1 grey below ``chroma_skip``), then
@@ -134,7 +170,7 @@ class BitmapTexture(PackedTexture):
         ``fit``'s renderer is given (``DrJitBitmapTexture.maps``).
         """
         total = self.pyramid[-1]
-        for lvl in range(self.levels - 2, -1, -1):
+        for lvl in range(self.n_levels - 2, -1, -1):
             if lvl == self.material_skip - 1:
                 # roughness and metallic are complete: clamp them where they vary
                 mats = _ClampST.apply(total[3:], self.lo[3:], self.hi[3:])
@@ -159,7 +195,7 @@ class BitmapTexture(PackedTexture):
         """One Adam group, or with ``optim.level_lr`` one per level at :func:`level_rates`."""
         if optim.level_lr == 1.0:
             return super().param_groups(optim)
-        rates = level_rates(self.levels, optim)
+        rates = level_rates(self.n_levels, optim)
         return [
             {"params": [p], "lr": r, "base_lr": r} for p, r in zip(self.pyramid, rates, strict=True)
         ]
@@ -171,10 +207,6 @@ class BitmapTexture(PackedTexture):
         level[:3] = torch.as_tensor(np.asarray(rgb_linear, np.float32), device=level.device)[
             :, None, None
         ]
-
-    def metrics(self) -> dict:
-        """``detail_skip``: the finest levels left out (the finest is res / 2**skip)."""
-        return {"detail_skip": int(self.detail_skip)}
 
     @torch.no_grad()
     def set_maps(self, maps: dict[str, np.ndarray]) -> None:

@@ -1,12 +1,13 @@
 """The bitmap pyramid of :class:`~mitexture.texture.bitmap.BitmapTexture`, held in Dr.Jit.
 
-``fit`` has no torch model in its loop, so its texture, loss and optimiser stay on Dr.Jit's
-side of the bridge: the pyramid's upsampling, the clamp and Adam become Dr.Jit kernels next
-to Mitsuba's own, with no torch pass and no copy between the two (the torch texture's extra
-passes cost 1.3x to 4x a bare Mitsuba step; benchmarks/render.py).
+``fit``'s step is in Dr.Jit, so with this texture its loss, texture and optimiser stay on
+Dr.Jit's side of the bridge: the pyramid's upsampling, the clamp and Adam become Dr.Jit
+kernels next to Mitsuba's own, with no torch pass and no copy between the two (the torch
+texture's extra passes cost 1.3x to 4x a bare Mitsuba step; benchmarks/render.py).
 
-The parameterisation is the same as ``BitmapTexture``'s, texel for texel: the same levels,
-``material_skip`` and ``detail_skip``, the same bilinear upsampling and straight-through
+The parameterisation is the same as ``BitmapTexture``'s, texel for texel: the same layout
+(:class:`~mitexture.texture.bitmap.BitmapLayout`: levels, ``material_skip`` and
+``detail_skip``, initial values, ranges), the same bilinear upsampling and straight-through
 clamp, and the same ``state_dict`` layout (``pyramid.<level>`` as (C, h, w) torch tensors),
 so a checkpoint of either loads into the other. Call after ``mitexture.render.init()``.
 """
@@ -18,11 +19,11 @@ import mitsuba as mi
 import numpy as np
 
 from ..material import CHANNELS, MAPS, SLICES
-from .bitmap import level_rates, resample_packed
+from .bitmap import BitmapLayout, level_rates, resample_packed
 from .drjit_ops import resize_adjoint, resize_bilinear
 
 
-class DrJitBitmapTexture:
+class DrJitBitmapTexture(BitmapLayout):
     """Albedo/roughness/metallic maps as a multi-resolution sum of Dr.Jit bitmaps.
 
     ``levels[l][name]`` is level ``l``'s flat (h, w, C) ``mi.Float`` of map ``name``
@@ -40,35 +41,19 @@ class DrJitBitmapTexture:
 
     backend = "drjit"
 
-    def __init__(
-        self,
-        res: int = 1024,
-        levels: int = 1,
-        *,
-        init_albedo: float = 0.5,
-        init_roughness: float = 0.5,
-        init_metallic: float = 0.0,
-        roughness_range: tuple[float, float] = (0.05, 1.0),
-        material_skip: int = 0,
-        detail_skip: int = 0,
-    ):
-        self.res = int(res)
-        self.n_levels = max(1, int(levels))
-        self.detail_skip = max(0, int(detail_skip))
-        self.material_skip = min(max(0, int(material_skip)), self.n_levels - 1)
-        self.sizes = [max(1, self.res >> (lvl + self.detail_skip)) for lvl in range(self.n_levels)]
-        self.bounds = {
-            "albedo": (0.0, 1.0),
-            "roughness": (float(roughness_range[0]), float(roughness_range[1])),
-            "metallic": (0.0, 1.0),
-        }
-        init = {"albedo": init_albedo, "roughness": init_roughness, "metallic": init_metallic}
+    def __init__(self, res: int = 1024, levels: int = 1, **layout):
+        """``layout``: :meth:`~mitexture.texture.bitmap.BitmapLayout.set_layout`'s keywords
+        but ``chroma_skip`` (the grey-detail pyramid is a torch module only)."""
+        if layout.get("chroma_skip"):
+            raise ValueError("the Dr.Jit bitmap has no grey-detail levels (chroma_skip)")
+        self.set_layout(res, levels, **layout)
         self.levels: list[dict] = []
         for lvl, r in enumerate(self.sizes):
-            coarsest = lvl == self.n_levels - 1
+            # the coarsest level holds the initial values
+            value = self.initial if lvl == self.n_levels - 1 else dict.fromkeys(MAPS, 0.0)
             self.levels.append(
                 {
-                    k: dr.full(mi.Float, float(init[k]) if coarsest else 0.0, r * r * CHANNELS[k])
+                    k: dr.full(mi.Float, float(value[k]), r * r * CHANNELS[k])
                     for k in self.level_maps(lvl)
                 }
             )
@@ -222,10 +207,6 @@ class DrJitBitmapTexture:
         rgb = mi.Float(np.asarray(rgb_linear, np.float32).ravel())
         self.levels[-1]["albedo"] = dr.tile(rgb, r * r)
 
-    def metrics(self) -> dict:
-        """``detail_skip``: the finest levels left out (the finest is res / 2**skip)."""
-        return {"detail_skip": int(self.detail_skip)}
-
     # -- parameters -------------------------------------------------------------------------
     def parameters(self) -> list:
         """Every level's arrays, finest level first, maps in ``MAPS`` order."""
@@ -275,10 +256,7 @@ class DrJitBitmapTexture:
 
     def state_dict(self) -> dict:
         """``BitmapTexture``'s layout: ``pyramid.<l>`` (C, h, w) and the ``lo``/``hi`` bounds."""
-        import torch
-
-        lo = torch.tensor([0.0, 0.0, 0.0, self.bounds["roughness"][0], 0.0])[:, None, None]
-        hi = torch.tensor([1.0, 1.0, 1.0, self.bounds["roughness"][1], 1.0])[:, None, None]
+        lo, hi = self.packed_bounds()
         state = {"lo": lo, "hi": hi}
         for lvl in range(self.n_levels):
             state[f"pyramid.{lvl}"] = self.level_tensor(lvl)
