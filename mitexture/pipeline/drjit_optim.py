@@ -17,6 +17,7 @@ import drjit as dr
 import mitsuba as mi
 
 from ..errors import MitextureError
+from .trainer import average_decay
 
 
 class DrJitAdam:
@@ -142,7 +143,7 @@ class DrJitEMA:
 
     def update(self, texture) -> None:
         self.steps += 1
-        d = min(self.decay, (1 + self.steps) / (10 + self.steps))
+        d = average_decay(self.decay, self.steps)
         w = dr.opaque(mi.Float, 1.0 - d)
         out = []
         for lvl, (shadow, level) in enumerate(zip(self.shadow, texture.levels, strict=True)):

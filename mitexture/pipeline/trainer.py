@@ -63,6 +63,13 @@ def load_final_texture(texture, state: dict):
     return texture
 
 
+def average_decay(decay: float, steps: int) -> float:
+    """The decay of a moving average's ``steps``-th update: ``decay``, ramped up as
+    (1+t)/(10+t) so the early, far-off iterates fade out quickly (:class:`ParamEMA` and
+    the Dr.Jit texture's ``DrJitEMA`` alike)."""
+    return min(decay, (1 + steps) / (10 + steps))
+
+
 class ParamEMA:
     """Exponential moving average of a module's parameters (Polyak averaging).
 
@@ -85,7 +92,7 @@ class ParamEMA:
         import torch
 
         self.steps += 1
-        d = min(self.decay, (1 + self.steps) / (10 + self.steps))
+        d = average_decay(self.decay, self.steps)
         with torch.no_grad():
             for s, p in zip(self.shadow, module.parameters(), strict=True):
                 s.lerp_(p.detach(), 1.0 - d)
