@@ -296,7 +296,10 @@ def test_hashgrid_export_rebakes_the_field_at_any_resolution(fit_sample, tmp_pat
     from mitexture.texture.bake import bake_texels
 
     out = tmp_path / "field"
-    code, err = run_cli(fit_args(fit_sample, out, "--texture", "hashgrid", "--steps", "30"), capsys)
+    small = ["--set", "hashgrid.log2_table=12"]  # the re-bake does not depend on the table
+    code, err = run_cli(
+        fit_args(fit_sample, out, "--texture", "hashgrid", "--steps", "30", *small), capsys
+    )
     assert code == 0, err
     coarse = read_textures(out / "textures")
     code, err = run_cli(["export", out, "--texture-res", "128"], capsys)

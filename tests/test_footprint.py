@@ -158,5 +158,5 @@ def load_fit_cfg(t, skip):
         FitConfig,
         None,
         [f"texture.res={t}", "texture.levels=3", f"texture.detail_skip={skip}",
-         "optim.steps=80", "render.spp=2", "optim.ema=0.9"],
+         "optim.steps=50", "render.spp=2", "optim.ema=0.9"],
     )  # fmt: skip

@@ -33,7 +33,7 @@ def test_a_nan_texel_stops_fit_and_keeps_the_last_good_checkpoint(
     real = Trainer.run_step
 
     def poisoned(self, objective):
-        if self.step == 27:
+        if self.step == 11:
             with torch.no_grad():
                 state = self.texture.state_dict()
                 state[f"pyramid.{self.texture.n_levels - 1}"][0, 5, 5] = float("nan")
@@ -42,14 +42,14 @@ def test_a_nan_texel_stops_fit_and_keeps_the_last_good_checkpoint(
 
     monkeypatch.setattr(Trainer, "run_step", poisoned)
     out = tmp_path / "nan"
-    code = main(fit_argv(fit_sample, out, "--steps", "40", "--set", "optim.checkpoint_every=25"))
+    code = main(fit_argv(fit_sample, out, "--steps", "16", "--set", "optim.checkpoint_every=8"))
     err = capsys.readouterr().err.strip()
     assert code == 2, err
     assert len(err.splitlines()) == 1 and "diverged" in err
     assert "non-finite" in err or "loss is nan" in err, err
     assert not (out / "metrics.json").exists() and not (out / "textures").exists()
     state = load_state(out / "checkpoints" / "state.pt")
-    assert state["step"] == 25
+    assert state["step"] == 8
     assert all(bool(np.isfinite(v.numpy()).all()) for v in state["texture"].values())
 
 

@@ -127,7 +127,7 @@ def test_ctrl_c_checkpoints_the_step_in_flight(fit_sample, tmp_path, capsys, mon
     monkeypatch.setattr(Trainer, "run_step", interrupted)
     out = tmp_path / "r"
     code, err = run(
-        fit_argv(fit_sample, out, "--steps", "40", "--set", "optim.checkpoint_every=25"), capsys
+        fit_argv(fit_sample, out, "--steps", "12", "--set", "optim.checkpoint_every=10"), capsys
     )
     assert code == 130 and "--resume" in err
     assert load_state(out / "checkpoints" / "state.pt")["step"] == 6  # not 0: the step was kept
