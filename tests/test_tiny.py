@@ -254,7 +254,7 @@ def test_colour_anchor_pulls_the_renders_to_the_photos_mean_colour(tmp_path, mon
     def run(out, anchor):
         a = [
             "transfer", "--images", photos, "--mesh", mesh, "--out", tmp_path / out,
-            "--steps", "30", "--res", "48", "--texture-res", "32", "--quiet",
+            "--steps", "20", "--set", "optim.warmup=4", "--res", "48", "--texture-res", "32", "--quiet",
             "--set", "tiny.size=16", "--set", "tiny.channels=[8, 16]", "--set", "tiny.steps=3",
             "--set", "tiny.photo_res=40", "--set", "texture.levels=2",
             "--set", "texture.init_from_photos=false", "--set", "optim.lr=0.1",
