@@ -25,8 +25,9 @@ class Flag:
     help: str
     min: int | None = 1
     """Smallest number accepted (a one-line error below it), or None."""
-    choices: tuple[str, ...] | None = None
-    """The choices offered (default: the field's Literal choices)."""
+    choices: tuple[str, ...] | Callable[[], tuple[str, ...]] | None = None
+    """The choices offered, or a function giving them when the parser is built (default:
+    the field's Literal choices)."""
     also: Callable[[Any], tuple[str, ...]] | None = None
     """Further ``key=value`` the flag's value stands for, applied before every flag's own."""
 
@@ -49,6 +50,7 @@ RUN_FLAGS = {
             "--texture",
             "texture.kind",
             "texture parameterisation: bitmap pyramid (default) or hash-grid neural field",
+            choices=lambda: _texture_kinds(),
         ),
         Flag("--max-depth", "render.max_depth", "path depth (2 = direct light)"),
         Flag("--batch", "optim.batch", "views rendered per step"),
@@ -101,12 +103,21 @@ RUN_FLAGS = {
         ),
         Flag("--res", "render.res", "render resolution during distillation"),
         Flag("--texture-res", "texture.res", "texture resolution"),
-        Flag("--texture", "texture.kind", "texture parameterisation"),
+        Flag(
+            "--texture", "texture.kind", "texture parameterisation", choices=lambda: _texture_kinds()
+        ),
     ),
     "personalize": (Flag("--steps", "personalize.steps", "DreamBooth steps"),),
 }
 """The flags of fit, transfer and personalize that set configuration keys (model: the
 denoiser flags of transfer and personalize)."""
+
+
+def _texture_kinds() -> tuple[str, ...]:
+    """The registered texture parameterisations (the registry imports no torch)."""
+    from .texture import texture_kinds
+
+    return texture_kinds()
 
 
 def _add_flags(p: argparse.ArgumentParser, command: str, flags) -> None:
@@ -116,7 +127,8 @@ def _add_flags(p: argparse.ArgumentParser, command: str, flags) -> None:
     for f in flags:
         tp = key_type(cls, f.key) if f.key else str
         literal = typing.get_origin(tp) is typing.Literal
-        choices = f.choices or (typing.get_args(tp) if literal else None)
+        choices = f.choices() if callable(f.choices) else f.choices
+        choices = choices or (typing.get_args(tp) if literal else None)
         kind = tp if tp in (int, float) else None
         p.add_argument(f.name, type=kind, choices=choices, help=f.help)
     p.set_defaults(config_flags=(*(p.get_default("config_flags") or ()), *flags))

@@ -96,9 +96,10 @@ class TextureConfig:
 
     res: int = 1024
     """Texture resolution in texels (square maps)."""
-    kind: Literal["bitmap", "hashgrid"] = "bitmap"
-    """Parameterisation: bitmap (texels optimised directly) or hashgrid (a neural BRDF field,
-    hash encoding + MLP, queried at every texel's 3D point; see the hashgrid section)."""
+    kind: str = "bitmap"
+    """Parameterisation, a registered one (``mitexture.texture.texture_kinds()``): bitmap
+    (texels optimised directly) or hashgrid (a neural BRDF field, hash encoding + MLP,
+    queried at every texel's 3D point; see the hashgrid section)."""
     levels: int = 5
     """Multi-resolution levels of the bitmap parameterisation: the map is the sum of
     upsampled levels at res, res/2, ...; coarse levels fill texels that few pixels see
@@ -132,6 +133,12 @@ class TextureConfig:
     """Upper bound of roughness."""
 
     def validate(self) -> None:
+        from .texture import texture_kinds  # the registry: import-light, no torch
+
+        if self.kind not in texture_kinds():
+            raise MitextureError(
+                f"texture.kind must be one of {', '.join(texture_kinds())}, got {self.kind!r}"
+            )
         _positive(self, "res", "levels")
         _positive(self, "material_skip", "chroma_skip", zero=True)
         if self.detail_skip != "auto" and self.detail_skip < 0:

@@ -4,6 +4,7 @@ texture defined here runs through fit's loop and a tiny-backend transfer unchang
 from __future__ import annotations
 
 import numpy as np
+import pytest
 import torch
 from conftest import constant_maps, write_photos
 
@@ -45,12 +46,6 @@ register_texture(
 )
 
 
-def constant_kind(cfg):
-    """``cfg`` with ``texture.kind`` constant (config files know the built-in kinds only)."""
-    cfg.texture.kind = "constant"
-    return cfg
-
-
 def test_the_registry_builds_every_kind():
     from mitexture.config import FitConfig, load_config
     from mitexture.errors import MitextureError
@@ -59,9 +54,15 @@ def test_the_registry_builds_every_kind():
     assert {"bitmap", "hashgrid", "constant"} <= set(texture_kinds())
     cfg = load_config(FitConfig, None, ["texture.res=16", "texture.levels=2"])
     assert isinstance(make_texture(cfg), BitmapTexture)
-    tex = make_texture(constant_kind(cfg))
+    # the registered kind is a configuration value like the built-in ones (--set, YAML)
+    cfg = load_config(
+        FitConfig, None, ["texture.res=16", "texture.levels=2", "texture.kind=constant"]
+    )
+    tex = make_texture(cfg)
     assert isinstance(tex, ConstantTexture) and tex.backend == "torch"
-    cfg.texture.kind = "nothing"
+    with pytest.raises(MitextureError, match="texture.kind must be one of .*constant"):
+        load_config(FitConfig, None, ["texture.kind=nothing"])
+    cfg.texture.kind = "nothing"  # past the configuration's check: the registry still says
     try:
         make_texture(cfg)
     except MitextureError as exc:
@@ -94,9 +95,10 @@ def test_a_registered_texture_fits_towards_the_target_colour(sphere, grad_env):
             "optim.lr=0.05",
             "render.spp=2",
             "optim.batch=1",
+            "texture.kind=constant",
         ],
     )
-    trainer = fit_textures(r, cams, targets, constant_kind(cfg), progress=False)
+    trainer = fit_textures(r, cams, targets, cfg, progress=False)
     rgb = trainer.final_texture().bake()["albedo"][0, 0]
     assert np.abs(rgb - target).max() < 0.5 * np.abs(0.5 - target).max(), rgb
 
@@ -116,9 +118,10 @@ def test_a_registered_texture_runs_a_transfer(tmp_path, monkeypatch):
             "optim.steps=3", "optim.lr=0.05", "render.res=48", "texture.res=8", "texture.levels=1",
             "tiny.size=16", "tiny.channels=[8, 16]", "tiny.steps=3", "tiny.photo_res=40",
             "render.views_res=32", "render.views_spp=2", "texture.init_from_photos=false",
+            "texture.kind=constant",
         ],
     )  # fmt: skip
-    metrics = run_transfer(photos, mesh, None, tmp_path / "r", constant_kind(cfg), progress=False)
+    metrics = run_transfer(photos, mesh, None, tmp_path / "r", cfg, progress=False)
     assert metrics["timings"]["steps"] == 3
     assert (tmp_path / "r" / "metrics.json").is_file()
     albedo = read_textures(tmp_path / "r" / "textures")["albedo"]
