@@ -104,7 +104,10 @@ RUN_FLAGS = {
         Flag("--res", "render.res", "render resolution during distillation"),
         Flag("--texture-res", "texture.res", "texture resolution"),
         Flag(
-            "--texture", "texture.kind", "texture parameterisation", choices=lambda: _texture_kinds()
+            "--texture",
+            "texture.kind",
+            "texture parameterisation",
+            choices=lambda: _texture_kinds(),
         ),
     ),
     "personalize": (Flag("--steps", "personalize.steps", "DreamBooth steps"),),

@@ -134,7 +134,9 @@ def test_every_result_file_has_an_ordinary_mode(fit_sample, tmp_path):
 def test_a_run_killed_before_its_first_checkpoint_leaves_nothing(fit_sample, tmp_path, kill_at):
     out = tmp_path / "early"
     kill_at(1)
-    assert main(fit_argv(fit_sample, out, "--steps", "5", "--set", "optim.checkpoint_every=3")) == 130
+    assert (
+        main(fit_argv(fit_sample, out, "--steps", "5", "--set", "optim.checkpoint_every=3")) == 130
+    )
     assert not out.exists()
 
 
