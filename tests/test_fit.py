@@ -47,8 +47,14 @@ def spot_small(tmp_path_factory):
     [
         ("bitmap", ["texture.levels=4", "optim.steps=90"]),
         # the field needs more steps; a 2^14 table is plenty for 128^2 texels (measured
-        # 21.2 dB relit, 20.5 with the default 2^19 table, 1/32 of its size)
-        ("hashgrid", ["texture.kind=hashgrid", "hashgrid.log2_table=14", "optim.steps=150"]),
+        # 21.2 dB relit, 20.5 with the default 2^19 table, 1/32 of its size). Its 33 s run
+        # with CI's e2e tests: the quick loop keeps the field's fit, resume and re-bake
+        # checks (tests/test_cli.py) and the bitmap's known answer here
+        pytest.param(
+            "hashgrid",
+            ["texture.kind=hashgrid", "hashgrid.log2_table=14", "optim.steps=150"],
+            marks=pytest.mark.e2e,
+        ),
     ],
 )
 def test_spot_fit_recovers_maps_and_relights(spot_small, kind, extra):

@@ -167,11 +167,11 @@ def test_tiny_transfer_resumes_exactly(tmp_path, monkeypatch, kill_at, restore_t
     def args(out, *extra):
         a = [
             "transfer", "--images", photos, "--mesh", mesh, "--out", out,
-            "--steps", "16", "--res", "48", "--texture-res", "32", "--quiet",
+            "--steps", "12", "--res", "48", "--texture-res", "32", "--quiet",
             "--set", "tiny.size=16", "--set", "tiny.channels=[8, 16]", "--set", "tiny.steps=3",
             "--set", "tiny.photo_res=40", "--set", "texture.levels=2",
             "--set", "render.views_res=32", "--set", "render.views_spp=2",
-            "--set", "optim.checkpoint_every=8", "--set", "optim.warmup=4",
+            "--set", "optim.checkpoint_every=6", "--set", "optim.warmup=2",
             # one render thread: the gradient's scatter-adds then sum in one order, so the
             # uninterrupted run is a single reference to compare with (with two, their
             # order, and so the last bits of every step, vary from run to run)
@@ -180,7 +180,7 @@ def test_tiny_transfer_resumes_exactly(tmp_path, monkeypatch, kill_at, restore_t
         return [str(x) for x in a]
 
     assert main(args(tmp_path / "full")) == 0
-    kill_at(12)  # past the 4-step warm-up and the checkpoint at 8
+    kill_at(9)  # past the 2-step warm-up and the checkpoint at 6
     assert main(args(tmp_path / "cut")) == 130
     kill_at(None)
     at_kill = state_maps(tmp_path / "cut")
@@ -190,7 +190,7 @@ def test_tiny_transfer_resumes_exactly(tmp_path, monkeypatch, kill_at, restore_t
     )
     a = load_state(tmp_path / "full" / "checkpoints" / "state.pt")
     b = load_state(tmp_path / "cut" / "checkpoints" / "state.pt")
-    assert b["step"] == 16 and [c["t"] for c in b["curve"]] == [c["t"] for c in a["curve"]]
+    assert b["step"] == 12 and [c["t"] for c in b["curve"]] == [c["t"] for c in a["curve"]]
     for k in a["guidance"]["phi"]:  # the renders it trains on carry the same tiny noise
         torch.testing.assert_close(
             a["guidance"]["phi"][k], b["guidance"]["phi"][k], rtol=1e-3, atol=1e-6

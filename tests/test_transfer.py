@@ -138,16 +138,16 @@ def test_resume_continues_exactly(inputs, tiny_sd_dirs, cache, tmp_path, kill_at
     full = tmp_path / "full"
     # one render thread: the gradient's scatter-adds then sum in one order, so the whole run
     # is a single reference (with two, the order and so every step's last bits vary)
-    sets = ["optim.steps=14", "optim.warmup=4", "optim.checkpoint_every=8", "render.threads=1"]
+    sets = ["optim.steps=10", "optim.warmup=2", "optim.checkpoint_every=5", "render.threads=1"]
     assert main(transfer_args(inputs, tiny_sd_dirs, full, sets=sets)) == 0
 
     cut = tmp_path / "cut"
-    kill_at(11)  # 7 steps past the warm-up, 3 past the checkpoint at 8
+    kill_at(8)  # 6 steps past the warm-up, 3 past the checkpoint at 5
     assert main(transfer_args(inputs, tiny_sd_dirs, cut, sets=sets)) == 130
     kill_at(None)
     assert not (cut / "metrics.json").exists()
     at_kill = load_state(cut / "checkpoints" / "state.pt")
-    assert at_kill["step"] == 8
+    assert at_kill["step"] == 5
     at_kill_maps = state_maps(cut)
     assert main(transfer_args(inputs, tiny_sd_dirs, cut, "--resume", sets=sets)) == 0
     assert_resumed_like_whole(state_maps(cut), state_maps(full), at_kill_maps, rel=1e-2)
@@ -158,7 +158,7 @@ def test_resume_continues_exactly(inputs, tiny_sd_dirs, cache, tmp_path, kill_at
         moved, diff = float((ra - r0).abs().max()), float((ra - rb).abs().max())
         print("rho", k, diff, moved)
         assert diff <= 1e-2 * moved, k
-    assert b["step"] == 14 and len(b["curve"]) == 14
+    assert b["step"] == 10 and len(b["curve"]) == 10
     assert [r["t"] for r in a["curve"]] == [r["t"] for r in b["curve"]]
 
 
