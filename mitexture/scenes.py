@@ -32,11 +32,11 @@ PHOTO_CREDIT = (
 the notebooks); sources in ``scenes/README.md``."""
 MESHES = {
     "spot": "meshes/spot/spot.obj",
-    "teapot": "meshes/teapot/teapot.obj",
+    "pitcher": "meshes/pitcher/pitcher.obj",
     "evo_bowl": "meshes/evo_bowl/evo_bowl.gltf",
 }
-"""Spot (closed, UVs, ground-truth albedo), the Utah teapot (open, no UVs, no normals), the
-EVO bowl (glTF 2.0, UVs, metres)."""
+"""Spot (closed, UVs, ground-truth albedo), a pitcher made by ``scripts/make_scenes.py`` (open,
+three parts, no UVs, no normals: the xatlas path), the EVO bowl (glTF 2.0, UVs, metres)."""
 ENVMAPS = {
     "mud_road_puresky": "envmaps/mud_road_puresky.hdr",
     "studio_small_03": "envmaps/studio_small_03.hdr",
@@ -88,13 +88,13 @@ SETUPS = {
             envmap_scale=0.4,
         ),
         Setup(
-            "teapot_window",
-            "teapot",
+            "pitcher_window",
+            "pitcher",
             "st_fagans_interior",
             (0.80, 0.55, 0.20),
             0.3,
             1.0,
-            "a brass Utah teapot (open, no UVs) by a window: metallic, seen inside its lid",
+            "a brass pitcher (open, no UVs) by a window: metallic, seen inside its mouth",
         ),
     )
 }

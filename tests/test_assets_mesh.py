@@ -198,11 +198,11 @@ def test_evo_bowl_uv_equals_raw_gltf_texcoords(cache):
 # ------------------------------------------------------------------------------ xatlas
 
 
-def test_teapot_gets_full_atlas_and_keeps_coordinates(cache):
-    path = scenes.mesh("teapot")
+def test_pitcher_gets_full_atlas_and_keeps_coordinates(cache):
+    path = scenes.mesh("pitcher")
     m = load_mesh(path, cache_dir=cache)
     assert_full_atlas(m)
-    assert len(m.faces) == 6320
+    assert len(m.faces) == 6080
     assert any("xatlas" in n and "no uvs" in n for n in m.notes)
     raw = np.array(
         [ln.split()[1:4] for ln in path.read_text().splitlines() if ln.startswith("v ")], np.float64

@@ -35,6 +35,14 @@ def test_every_file_is_credited_in_the_readme():
     # and each section says whose it is and under which licence
     for text in ("CC-BY-4.0", "Nataniel Ruiz", "CC0", "BSD-3-Clause", "Keenan Crane", "Poly Haven"):
         assert text in readme
+    # every mesh and envmap row ends in an explicit licence (photos and set-ups: their section)
+    licences = ("CC0 1.0", "BSD-3-Clause", "MIT")
+    tables = ("| `meshes/", "| `envmaps/")
+    rows = [ln for ln in readme.splitlines() if ln.startswith(tables)]
+    in_tables = [p for p in FILES if p.relative_to(scenes.ROOT).parts[0] in ("meshes", "envmaps")]
+    assert len(rows) == len(in_tables)
+    for row in rows:
+        assert any(lic in row.rstrip(" |").rsplit("|", 1)[-1] for lic in licences), row
 
 
 def test_size_and_contents():
@@ -62,10 +70,37 @@ def test_meshes_are_what_the_readme_says():
 
     spot = load_mesh(scenes.mesh("spot"))
     assert len(spot.faces) == 5856 and spot.notes == []  # its own UVs and normals
-    teapot_text = scenes.mesh("teapot").read_text()
-    assert "\nvt " not in teapot_text and "\nvn " not in teapot_text  # no UVs, no normals
+    pitcher = load_mesh(scenes.mesh("pitcher"))
+    assert len(pitcher.faces) == 6080
+    assert any("no vertex normals" in n for n in pitcher.notes)
+    assert any("xatlas" in n and "no uvs" in n for n in pitcher.notes)
     bowl = load_mesh(scenes.mesh("evo_bowl"))
     assert len(bowl.faces) == 7910 and np.ptp(bowl.vertices[:, 0]) == pytest.approx(0.147, 0.01)
+
+
+def test_pitcher_is_what_make_scenes_writes_and_is_open_in_three_parts():
+    """The committed pitcher is the script's output (no source file behind it), and it keeps
+    the shape it is there for: no UVs or normals, three separate parts, open edges, each part
+    wound consistently (smooth normals) and the body's outwards."""
+    import trimesh
+
+    text = scenes.mesh("pitcher").read_text()
+    assert text == _make_scenes().pitcher_obj(), "run scripts/make_scenes.py"
+    assert "\nvt " not in text and "\nvn " not in text  # no UVs, no normals
+    m = trimesh.load(scenes.mesh("pitcher"), process=False, force="mesh")
+    parts = trimesh.graph.connected_components(m.face_adjacency, nodes=np.arange(len(m.faces)))
+    assert sorted(len(p) for p in parts) == [640, 768, 4672]  # spout, handle, body
+    _, uses = np.unique(np.sort(m.edges, axis=1), axis=0, return_counts=True)
+    # open: the mouth's rim (64 edges), the handle's and the spout's ends (2 x 12, 2 x 16)
+    assert (uses == 1).sum() == 64 + 24 + 32 and uses.max() == 2
+    assert np.all(m.area_faces > 1e-4)  # nothing the loader would drop as degenerate
+    for p in parts:
+        assert m.submesh([p], append=True).is_winding_consistent
+    body = max(parts, key=len)
+    n, c = m.face_normals[body], m.triangles_center[body]
+    side = np.abs(n[:, 1]) < 0.9
+    assert np.all(np.einsum("ij,ij->i", n[side][:, [0, 2]], c[side][:, [0, 2]]) > 0)
+    assert np.all(n[~side][:, 1] < 0)  # the base faces down
 
 
 def test_names_are_checked():
@@ -133,7 +168,7 @@ def test_setup_xml_is_current_and_renders_as_the_project_does(name, tmp_path):
     again = blocks(r.render_image(maps, scenes.setup_camera(s), spp=spp, seed=2))
     noise = np.abs(again - b)[lit].mean() / b[lit].mean()
     print(f"{name}: xml vs renderer {err:.4f}, renderer vs itself {noise:.4f}")
-    # measured: 0.014 / 0.013 (spot_sky), 0.027 / 0.028 (spot_studio), 0.048 / 0.041 (teapot)
+    # measured: 0.014 / 0.013 (spot_sky), 0.027 / 0.028 (spot_studio), 0.044 / 0.033 (pitcher)
     assert err < 2 * noise + 0.01 and err < 0.1
 
 

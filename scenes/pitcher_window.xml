@@ -7,7 +7,7 @@
     <float name="fov" value="40.0" />
     <string name="fov_axis" value="x" />
     <transform name="to_world">
-      <matrix value="-0.7071067811865476 0.18301270189221924 0.6830127018922193 -7.119867380824704 0.0 0.9659258262890683 -0.2588190451025207 4.355213317099534 -0.7071067811865475 -0.18301270189221927 -0.6830127018922194 7.336867380824706 0.0 0.0 0.0 1.0" />
+      <matrix value="-0.7071067811865477 0.18301270189221924 0.6830127018922192 -4.2040001688242326 0.0 0.9659258262890683 -0.2588190451025207 2.7185342725277266 -0.7071067811865475 -0.1830127018922193 -0.6830127018922194 4.271244668824234 0.0 0.0 0.0 1.0" />
     </transform>
     <sampler type="independent">
       <integer name="sample_count" value="64" />
@@ -27,7 +27,7 @@
     </transform>
   </emitter>
   <shape type="obj" id="mesh">
-    <string name="filename" value="meshes/teapot/teapot.obj" />
+    <string name="filename" value="meshes/pitcher/pitcher.obj" />
     <boolean name="flip_tex_coords" value="true" />
     <bsdf type="twosided" id="bsdf">
       <bsdf type="principled">
