@@ -261,6 +261,14 @@ def build_parser() -> argparse.ArgumentParser:
         help="also render and score under this envmap (repeatable): relighting evaluation",
     )
     p.add_argument(
+        "--relight-envmap",
+        default="auto",
+        metavar="PATH",
+        help="the second light every result is scored under, its scores 'relit' (default: "
+        "the bundled soft sky scenes/envmaps/mud_road_puresky.hdr, the studio "
+        "studio_small_03.hdr for a run lit by that sky); none to skip",
+    )
+    p.add_argument(
         "--clip",
         default=None,
         help="CLIP model, hub id or folder (default: openai/clip-vit-base-patch32 when its "

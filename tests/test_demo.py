@@ -281,6 +281,12 @@ def test_demo_runs_the_bundled_photos_and_writes_the_report(tmp_path, monkeypatc
     assert page.count("<svg") == 3
     for row in ("result", "mean-colour texture (baseline)", "block copy of a photo (baseline)"):
         assert f">{row}</td>" in page, row
+    # the metric under the run's envmap and relit under the second one, with its views
+    assert "mud_road_puresky.hdr (the run&#x27;s envmap)" in page
+    assert "studio_small_03.hdr (relit)" in page and page.count("<tr class='light'>") == 2
+    for label in ("own", "relit"):
+        assert sum(f"/evaluation_views/{label}/" in s for s in srcs) == 4, label
+    assert done["evaluation"]["relit"]["envmap"].endswith("studio_small_03.hdr")
     assert "relight_s" in page and "evaluate_s" in page and "personalize_s" in page
     scores = done["scores"]
     assert scores["colour_ratio"] > 0 and scores["baseline_block_copy"]["patch_ratio"] > 0

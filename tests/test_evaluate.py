@@ -22,10 +22,12 @@ from mitexture.evaluate import (
     detail_sums,
     erode,
     evaluate_appearance,
+    exposure_factor,
     extract_patches,
     foreground_crop,
     mean_colour_maps,
     patch_swd,
+    photo_luminance,
     sliced_wasserstein,
 )
 from mitexture.evaluate.suite import evaluate_run
@@ -323,6 +325,60 @@ def test_true_texture_beats_the_mean_colour(sphere, grad_env, sphere_photos):
 
     plain = evaluate_appearance(sphere, green, sphere_photos, grad_env, baselines=False, **kw)
     assert "colour_ratio" not in plain and plain["colour_swd"] == wrong["colour_swd"]
+
+
+def test_exposure_factor_meets_the_photos_median():
+    rng = np.random.default_rng(7)
+    rgb = rng.uniform(0.01, 0.4, (2, 16, 16, 3)).astype(np.float32)
+    alpha = np.zeros((2, 16, 16, 1), np.float32)
+    alpha[:, 4:12, 4:12] = 1.0
+    alpha[:, 3, 4:12] = 0.7  # partly covered: premultiplied, counted un-premultiplied
+    renders = list(np.concatenate([rgb * alpha, alpha], -1))
+    k = exposure_factor(renders, 0.3)
+    fg = alpha[..., 0] > 0.5
+    lum = rgb[fg] @ np.array([0.2126, 0.7152, 0.0722])
+    assert np.median(lum * k) == pytest.approx(0.3, rel=1e-5)
+    # a brighter light (or an envmap x4) only changes the factor
+    assert exposure_factor([r * [4, 4, 4, 1] for r in renders], 0.3) == pytest.approx(k / 4)
+    black = [np.concatenate([np.zeros_like(rgb[0]), alpha[0]], -1)]
+    assert exposure_factor(black, 0.3) == 1.0  # nothing to expose: left as it is
+    # the photos' side: the median linear luminance of their sRGB foreground colours
+    grey = np.full((10, 3), 0.5)
+    assert photo_luminance(grey) == pytest.approx(float(srgb_to_linear(np.float64(0.5))))
+
+
+def test_the_metric_does_not_see_the_envmap_brightness(sphere, grad_env, sphere_photos):
+    """The same maps under the photos' envmap x0.25 / x4 score as under x1 once every
+    texture is exposed to the photos; scored at the envmap's own brightness they do not."""
+    from mitexture.evaluate.appearance import AppearanceScorer
+
+    keys = ("colour_ratio", "patch_ratio", "luminance_detail_ratio", "chroma_detail_ratio")
+    scorers = {
+        match: AppearanceScorer(
+            sphere, sphere_photos, grad_env, texture_res=T, match_exposure=match
+        )
+        for match in (True, False)
+    }
+
+    def scores(match: bool, scale: float, baselines: bool = True) -> dict:
+        scorers[match].set_envmap(grad_env, scale=scale)
+        # small views: the property holds at any size, and the test stays quick
+        return scorers[match].score(striped_maps(), res=64, spp=4, baselines=baselines)
+
+    ref = scores(True, 1.0)
+    for scale in (0.25, 4.0):
+        scaled = scores(True, scale)
+        for k in keys:
+            assert scaled[k] == pytest.approx(ref[k], rel=1e-3), (scale, k)
+        assert scaled["exposure"] == pytest.approx(ref["exposure"] / scale, rel=1e-4)
+        assert scaled["baseline_mean_colour"]["exposure"] == pytest.approx(
+            ref["baseline_mean_colour"]["exposure"] / scale, rel=1e-4
+        )
+        # unexposed, a dim or a bright light is far from the photos whatever the texture
+        raw = scores(False, scale, baselines=False)
+        assert raw["exposure"] == 1.0 and not raw["exposure_matched"]
+        assert raw["colour_swd"] > 10 * ref["colour_swd"], (scale, raw, ref)
+        assert raw["patch_swd"] > 10 * ref["patch_swd"], (scale, raw, ref)
 
 
 # --------------------------------------------------------------------------- a result folder

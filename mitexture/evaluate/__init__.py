@@ -1,6 +1,7 @@
 """Evaluation of results.
 
-``appearance`` scores how well a textured mesh's renders match the object's photos: sliced
+``appearance`` scores how well a textured mesh's renders, exposed to the photos (each
+texture's renders scaled to the photos' median luminance), match the object's photos: sliced
 Wasserstein distances between their foreground colours and between their 7x7 patches, each
 reported as a ratio to a flat mean-colour texture on the same mesh, and the renders' fine
 detail (mean |Laplacian| of luminance and of opponent chroma) as a ratio to the photos'
@@ -20,10 +21,12 @@ from .appearance import (
     detail_sums,
     erode,
     evaluate_appearance,
+    exposure_factor,
     extract_patches,
     foreground_crop,
     mean_colour_maps,
     patch_swd,
+    photo_luminance,
     render_standard_views,
     sliced_wasserstein,
 )
@@ -35,10 +38,12 @@ __all__ = [
     "detail_sums",
     "erode",
     "evaluate_appearance",
+    "exposure_factor",
     "extract_patches",
     "foreground_crop",
     "mean_colour_maps",
     "patch_swd",
+    "photo_luminance",
     "render_standard_views",
     "sliced_wasserstein",
 ]

@@ -3,8 +3,14 @@
 Nothing learned is involved, so the number is cheap, deterministic and comparable across runs:
 
 1. Render the 4 standard views (left/right front/back, elevation 15 deg, fov 40 deg, framing
-   the mesh's bounding sphere) under the run's envmap and composite them over white, as the
-   photos are.
+   the mesh's bounding sphere) under the run's envmap, **exposed to the photos**: the linear
+   renders of each texture (the result's, each baseline's) are scaled by one factor, so that
+   their median object luminance equals the photos' median foreground luminance (linear
+   Rec. 709), then clipped and composited over white, as the photos are. Auto-exposed photos
+   fix an albedo only up to a brightness scale, and an envmap's file comes at any exposure:
+   without this a dim envmap darkens every render, a sunlit one clips it, and the score
+   measures the light's brightness instead of the texture. An envmap x4 (or x0.25) gives the
+   same views: the same samples, scaled, then exposed back (the clipping comes after).
 2. Crop every image, photos and renders alike, to its foreground and resize it so that the
    foreground's longest side is 128 px: photos taken from any distance and renders of any
    size are compared at one scale.
@@ -13,11 +19,12 @@ Nothing learned is involved, so the number is cheap, deterministic and comparabl
    **patch SWD**: the same between the 7x7 patches that lie fully inside the foreground
    (stride 2) at the 128 px and 64 px scales, averaged (local texture: stripes, dots, grain).
 4. Each is divided by the same metric for a flat texture of the photos' mean foreground
-   colour (roughness 0.6, metallic 0) on the same mesh under the same light: < 1 is better
-   than painting the object one colour, 1 is as good, > 1 worse. A second, naive baseline
-   tiles random 32x32 foreground blocks of one photo into the texture (real colours and
-   patterns, no placement, shading baked in twice); its ratios tell how far below 1 a
-   method that merely copies the photos gets.
+   colour (roughness 0.6, metallic 0) on the same mesh under the same light, exposed to the
+   photos in the same way (by its own factor): < 1 is better than painting the object one
+   colour, 1 is as good, > 1 worse. A second, naive baseline tiles random 32x32 foreground
+   blocks of one photo into the texture (real colours and patterns, no placement, shading
+   baked in twice); its ratios tell how far below 1 a method that merely copies the photos
+   gets.
 
 5. **detail ratios**: the mean |Laplacian| (4-neighbour) of the renders over that of the
    photos, inside the foreground eroded by 3 px (so no stencil reaches the silhouette), on
@@ -55,6 +62,8 @@ DETAIL_ERODE = 3
 """Pixels of foreground a detail measurement keeps away from the background."""
 BASELINE_ROUGHNESS = 0.6
 BASELINE_METALLIC = 0.0
+EXPOSURE_FLOOR = 1e-8
+"""A median object luminance at or below this is a black render: it is left unexposed."""
 
 Pair = tuple[np.ndarray, np.ndarray]
 """(image (H, W, 3) sRGB over white in [0, 1], mask (H, W) in [0, 1], > 0.5 = foreground)."""
@@ -437,6 +446,46 @@ def block_copy_maps(photos, res, block: int = 32, seed: int = 0) -> dict[str, np
     return _flat_maps(srgb_to_linear(tiled))
 
 
+# --------------------------------------------------------------------------- exposure
+def _luminance(rgb: np.ndarray) -> np.ndarray:
+    return np.asarray(rgb, np.float64)[..., :3] @ np.asarray(REC709_LUMINANCE, np.float64)
+
+
+def photo_luminance(colours: np.ndarray) -> float:
+    """The median linear (Rec. 709) luminance of foreground sRGB ``colours`` (N, 3): the
+    brightness the photos' auto exposure gave the object, which renders are exposed to."""
+    from ..assets.images import srgb_to_linear
+
+    colours = np.asarray(colours, np.float64)
+    if colours.ndim != 2 or colours.shape[1] < 3 or len(colours) == 0:
+        raise MitextureError(f"expected (N, 3) foreground colours, got shape {colours.shape}")
+    return float(np.median(_luminance(srgb_to_linear(colours[:, :3]))))
+
+
+def exposure_factor(renders: Sequence[np.ndarray], target: float) -> float:
+    """The factor that scales linear premultiplied RGBA ``renders`` (H, W, 4) so that the
+    median luminance of their object pixels (coverage > 0.5, un-premultiplied), all renders
+    together, is ``target``. 1.0 when the object is black (nothing to expose)."""
+    lum = []
+    for rgba in renders:
+        rgba = np.asarray(rgba, np.float32)
+        a = rgba[..., 3]
+        fg = a > 0.5
+        lum.append(_luminance(rgba[fg][:, :3] / a[fg][:, None]))
+    lum = np.concatenate(lum) if lum else np.zeros(0)
+    if lum.size == 0:
+        raise MitextureError("the renders show no foreground to expose")
+    median = float(np.median(lum))
+    return float(target) / median if median > EXPOSURE_FLOOR else 1.0
+
+
+def _exposed(rgba: np.ndarray, k: float) -> np.ndarray:
+    """A linear premultiplied RGBA render with its colour (not its coverage) scaled by k."""
+    out = np.array(rgba, np.float32, copy=True)
+    out[..., :3] *= np.float32(k)
+    return out
+
+
 # --------------------------------------------------------------------------- rendering
 def _make_renderer(
     mesh, texture_res, envmap, envmap_scale, envmap_rotation_deg, max_depth, variant
@@ -459,9 +508,8 @@ def _texture_res(maps: dict) -> tuple[int, int]:
     return tuple(np.asarray(maps["albedo"]).shape[:2])
 
 
-def _render_views(renderer, mesh: MeshData, maps: dict, res: int, spp: int) -> list[Pair]:
-
-    from ..display import to_display
+def _render_linear(renderer, mesh: MeshData, maps: dict, res: int, spp: int) -> list:
+    """The 4 standard views' linear premultiplied RGBA renders of ``maps``."""
     from ..render.camera import standard_views
 
     missing = [k for k in MAPS if k not in maps]
@@ -472,11 +520,27 @@ def _render_views(renderer, mesh: MeshData, maps: dict, res: int, spp: int) -> l
     for i, (name, cam) in enumerate(standard_views(mesh.center, mesh.radius, res=res).items()):
         # a fixed seed per view: a result and its baselines see the same sample pattern
         rgba = renderer.render_image(maps, cam, spp=spp, seed=i)
-        mask = np.clip(rgba[..., 3], 0.0, 1.0).astype(np.float32)
-        if not (mask > 0.5).any():
+        if not (rgba[..., 3] > 0.5).any():
             raise MitextureError(f"the {name} render shows no foreground: the mesh is not in view")
-        out.append((to_display(rgba).astype(np.float32), mask))
+        out.append(rgba)
     return out
+
+
+def _display_pairs(renders: Sequence[np.ndarray], k: float = 1.0) -> list[Pair]:
+    """Linear renders exposed by ``k``, clipped, sRGB-encoded over white, with their masks."""
+    from ..display import to_display
+
+    return [
+        (
+            to_display(_exposed(rgba, k) if k != 1.0 else rgba).astype(np.float32),
+            np.clip(rgba[..., 3], 0.0, 1.0).astype(np.float32),
+        )
+        for rgba in renders
+    ]
+
+
+def _render_views(renderer, mesh: MeshData, maps: dict, res: int, spp: int) -> list[Pair]:
+    return _display_pairs(_render_linear(renderer, mesh, maps, res, spp))
 
 
 def render_standard_views(
@@ -492,9 +556,9 @@ def render_standard_views(
     variant: str = "llvm_ad_rgb",
 ) -> list[Pair]:
     """The 4 standard views of ``mesh`` with ``maps`` (linear albedo, roughness, metallic)
-    under ``envmap``: [(image sRGB over white (res, res, 3), mask (res, res))] in the order
-    left_front, right_front, left_back, right_back. Raises MitextureError when a view shows
-    no foreground."""
+    under ``envmap`` at its given brightness (not exposed to any photos): [(image sRGB over
+    white (res, res, 3), mask (res, res))] in the order left_front, right_front, left_back,
+    right_back. Raises MitextureError when a view shows no foreground."""
     r = _make_renderer(
         mesh, _texture_res(maps), envmap, envmap_scale, envmap_rotation_deg, max_depth, variant
     )
@@ -510,10 +574,11 @@ class AppearanceScorer:
     """The appearance metric of maps on one mesh against one photo set, under one envmap at a
     time (``set_envmap`` swaps it).
 
-    The photos' features (crops, patches and their sorted projections) and the renderer are
-    built once, so scoring a result under several envmaps, or several results on the same
-    mesh, pays for them once. ``render`` gives the standard views that ``score`` accepts,
-    so other metrics (CLIP) can use the very renders the appearance metric scored.
+    The photos' features (crops, patches and their sorted projections, their median
+    luminance) and the renderer are built once, so scoring a result under several envmaps,
+    or several results on the same mesh, pays for them once. ``render`` gives the standard
+    views, exposed to the photos, that ``score`` accepts, so other metrics (CLIP) can use the
+    very renders the appearance metric scored.
     """
 
     def __init__(
@@ -530,14 +595,19 @@ class AppearanceScorer:
         n_proj: int = 256,
         seed: int = 0,
         renderer=None,
+        match_exposure: bool = True,
     ):
         """``renderer``: a Renderer of ``mesh`` lit as wanted (e.g. a result's own,
         :meth:`~mitexture.pipeline.result.Result.renderer`); built from ``envmap`` and the
-        lighting arguments when None."""
+        lighting arguments when None. ``match_exposure``: expose every texture's renders to
+        the photos (module docstring, 1); False renders the envmap as given."""
         self.mesh = mesh
         self.pairs = _pairs(photos)
         self.n_proj, self.seed = int(n_proj), int(seed)
+        self.match_exposure = bool(match_exposure)
         self._photo_feats = _features(self.pairs, what="photos")
+        self.photo_luminance = photo_luminance(self._photo_feats.colours)
+        """The photos' median foreground luminance (linear): what renders are exposed to."""
         self.renderer = renderer or _make_renderer(
             mesh,
             _resolution(texture_res),
@@ -555,10 +625,19 @@ class AppearanceScorer:
         rotation about +Y, without rebuilding the scene."""
         self.renderer.set_envmap(np.asarray(envmap, np.float32), scale, rotation_deg)
 
+    def render_exposed(
+        self, maps: dict, *, res: int = 256, spp: int = 64
+    ) -> tuple[list[Pair], float]:
+        """The 4 standard views of ``maps`` under the current envmap, exposed to the photos,
+        and the factor their linear renders were scaled by (1.0 when matching is off)."""
+        renders = _render_linear(self.renderer, self.mesh, maps, res, spp)
+        k = exposure_factor(renders, self.photo_luminance) if self.match_exposure else 1.0
+        return _display_pairs(renders, k), k
+
     def render(self, maps: dict, *, res: int = 256, spp: int = 64) -> list[Pair]:
-        """The 4 standard views of ``maps`` under the current envmap (as
-        ``render_standard_views`` gives them)."""
-        return _render_views(self.renderer, self.mesh, maps, res, spp)
+        """The 4 standard views of ``maps`` under the current envmap, exposed to the photos
+        (``render_exposed`` without the factor)."""
+        return self.render_exposed(maps, res=res, spp=spp)[0]
 
     def _score_views(self, views: Sequence[Pair]) -> dict:
         feats = _features(views, what="renders")
@@ -570,6 +649,10 @@ class AppearanceScorer:
             "detail": feats.detail,
         }
 
+    def _score_baseline(self, maps: dict, res: int, spp: int) -> dict:
+        views, k = self.render_exposed(maps, res=res, spp=spp)
+        return {**self._score_views(views), "exposure": k}
+
     def score(
         self,
         maps: dict,
@@ -577,33 +660,43 @@ class AppearanceScorer:
         res: int = 256,
         spp: int = 64,
         views: Sequence[Pair] | None = None,
+        exposure: float | None = None,
         baselines: bool = True,
     ) -> dict:
         """The scores of ``maps`` (keys as ``evaluate_appearance`` returns them).
 
-        ``views``: the standard views of ``maps`` already rendered by ``render`` at ``res``
-        and ``spp`` under the current envmap; rendered here when None. The baselines are
-        always rendered here, at the maps' resolution, with the same seeds and projections.
+        ``views``: the standard views of ``maps`` already rendered by ``render_exposed`` at
+        ``res`` and ``spp`` under the current envmap, ``exposure`` the factor it gave
+        (recorded only); both come from here when ``views`` is None. The baselines are always
+        rendered here, at the maps' resolution, with the same seeds and projections, each
+        exposed on its own (a flat colour's median is not the result's).
         """
         t0 = time.perf_counter()
         if views is None:
-            views = self.render(maps, res=res, spp=spp)
+            views, exposure = self.render_exposed(maps, res=res, spp=spp)
         elif len(views) != 4:
             raise MitextureError(f"expected the 4 standard views, got {len(views)} images")
         out: dict = self._score_views(views)
+        out["exposure"] = None if exposure is None else float(exposure)
         out["photo_detail"] = dict(self._photo_feats.detail)
         if baselines:
             tex_res = _texture_res(maps)
             mean_maps = _mean_colour_from(self._photo_feats.colours, tex_res)
-            mc = self._score_views(self.render(mean_maps, res=res, spp=spp))
+            mc = self._score_baseline(mean_maps, res, spp)
             block = block_copy_maps(self.pairs, tex_res, seed=self.seed)
-            bc = self._score_views(self.render(block, res=res, spp=spp))
+            bc = self._score_baseline(block, res, spp)
             for d in (out, bc):
                 d["colour_ratio"] = _ratio(d["colour_swd"], mc["colour_swd"])
                 d["patch_ratio"] = _ratio(d["patch_swd"], mc["patch_swd"])
             out["baseline_mean_colour"] = mc
             out["baseline_block_copy"] = bc
-        out.update(n_photos=len(self.pairs), res=int(res), spp=int(spp))
+        out.update(
+            exposure_matched=self.match_exposure,
+            photo_luminance=self.photo_luminance,
+            n_photos=len(self.pairs),
+            res=int(res),
+            spp=int(spp),
+        )
         out["seconds"] = time.perf_counter() - t0
         return out
 
@@ -624,6 +717,7 @@ def evaluate_appearance(
     n_proj: int = 256,
     seed: int = 0,
     views: Sequence[Pair] | None = None,
+    match_exposure: bool = True,
 ) -> dict:
     """Score ``maps`` on ``mesh`` against ``photos`` (``Photos`` or (image, mask) pairs).
 
@@ -632,10 +726,15 @@ def evaluate_appearance(
     own fine detail), ``detail`` and ``photo_detail`` (those means) and, with ``baselines``,
     ``colour_ratio`` and ``patch_ratio`` (each divided by the mean-colour baseline's; < 1 is
     better than a flat colour), ``baseline_mean_colour`` {colour_swd, patch_swd, the detail
-    ratios, detail} and ``baseline_block_copy`` (the same plus colour_ratio, patch_ratio);
-    also ``n_photos``, ``res``, ``spp`` and ``seconds``. The baselines use the maps' resolution and the same renderer, seeds and
-    projections as the result. ``views``: the result's standard views, when already rendered
-    (``render_standard_views`` with the same envmap, res and spp).
+    ratios, detail, exposure} and ``baseline_block_copy`` (the same plus colour_ratio,
+    patch_ratio); ``exposure`` (the factor the linear renders were scaled by to meet the
+    photos' median luminance ``photo_luminance``; each baseline has its own) and
+    ``exposure_matched``; also ``n_photos``, ``res``, ``spp`` and ``seconds``. The baselines
+    use the maps' resolution and the same renderer, seeds and projections as the result.
+    ``views``: the result's standard views, when already rendered
+    (``AppearanceScorer.render_exposed`` with the same envmap, res and spp;
+    ``render_standard_views`` when ``match_exposure`` is False). ``match_exposure``: False
+    scores the renders at the envmap's own brightness.
     """
     t0 = time.perf_counter()
     scorer = AppearanceScorer(
@@ -649,6 +748,7 @@ def evaluate_appearance(
         variant=variant,
         n_proj=n_proj,
         seed=seed,
+        match_exposure=match_exposure,
     )
     out = scorer.score(maps, res=res, spp=spp, views=views, baselines=baselines)
     out["seconds"] = time.perf_counter() - t0  # with the scene build and the photos' features

@@ -1,8 +1,10 @@
-"""``mitexture evaluate RESULT --images DIR [--envmap E ...] [--clip MODEL] [--out FILE]``.
+"""``mitexture evaluate RESULT --images DIR [--relight-envmap E] [--envmap E ...] [--clip MODEL]
+[--out FILE]``.
 
 Runs :func:`mitexture.evaluate.suite.evaluate_run`, prints one table row per envmap (the
-run's own first, then each relight envmap) and writes every number to a JSON file
-(``RESULT/evaluation.json`` unless ``--out``), atomically and only once everything is scored.
+run's own first, then the relight envmap, then each extra envmap) and writes every number to
+a JSON file (``RESULT/evaluation.json`` unless ``--out``), atomically and only once everything
+is scored, with the scored views (exposed to the photos) beside it in ``<name>_views/``.
 """
 
 from __future__ import annotations
@@ -13,6 +15,9 @@ from pathlib import Path
 from ..errors import MitextureError
 
 LEGEND = (
+    "every texture's renders are exposed to the photos (scaled to their median luminance), "
+    "so an envmap's brightness does not count; 'relit': the relight envmap, a light the "
+    "texture was not made under. "
     "ratios: sliced Wasserstein distance to the photos (colours; 7x7 patches) divided by that "
     "of a flat mean-colour texture under the same light: < 1 beats one colour; 'block copy' "
     "tiles blocks of a photo into the texture (a naive copy). "
@@ -29,6 +34,12 @@ def _out_path(args) -> Path:
     return out
 
 
+def views_dir_for(out: Path) -> Path:
+    """Where the scored views of the evaluation written to ``out`` go: ``<stem>_views/``
+    beside it (``RESULT/evaluation_views/`` for the default)."""
+    return out.with_name(f"{out.stem}_views")
+
+
 def _fmt(value, digits: int = 3) -> str:
     if value is None:
         return "-"
@@ -39,7 +50,11 @@ def _fmt(value, digits: int = 3) -> str:
 def format_table(ev: dict) -> str:
     """The evaluation ``ev`` (``evaluate_run``'s dict) as a small fixed-width text table."""
     app = ev["appearance"]
-    rows = [(f"{Path(app['envmap']).name} (own)", app, ev.get("clip"))]
+    own = Path(app.get("envmap_source") or app["envmap"]).name
+    rows = [(f"{own} (own)", app, ev.get("clip"))]
+    relit = ev.get("relit")
+    if relit:
+        rows.append((f"{Path(relit['envmap']).name} (relit)", relit["appearance"], relit["clip"]))
     rows += [
         (Path(r["envmap"]).name, r["appearance"], r.get("clip")) for r in ev["relight"].values()
     ]
@@ -75,10 +90,12 @@ def run_evaluate(args) -> int:
         args.images,
         masks_dir=args.masks,
         envmaps=list(args.envmap or []),
+        relight_envmap=args.relight_envmap,
         # the CLI's default (no --clip) is the default model when its weights are on disk
         clip="auto" if args.clip is None else args.clip,
         res=args.res,
         spp=args.spp,
+        views_dir=views_dir_for(out),
         progress=True,
     )
     app = ev["appearance"]
@@ -93,5 +110,5 @@ def run_evaluate(args) -> int:
     for note in ev["notes"]:
         print(f"note: {note}")
     write_json(out, ev)
-    print(f"wrote {out}")
+    print(f"wrote {out} (the scored views in {views_dir_for(out)})")
     return 0

@@ -4,7 +4,8 @@ Everything it reads ships in ``scenes/`` (:mod:`mitexture.scenes`): the photos a
 ``OUT/inputs/photos``, the transfer runs with the tiny backend's defaults into
 ``OUT/result`` (only the step counts are the demo's own, to keep a cold run inside its time
 budget, see :data:`DEMO`), the result is relit under a second envmap with a turntable, scored
-with the appearance metric and both baselines, and ``OUT/report.html`` shows it all.
+with the appearance metric and both baselines under the run's envmap and relit under the
+second one, and ``OUT/report.html`` shows it all.
 """
 
 from __future__ import annotations
@@ -86,8 +87,10 @@ def run_demo(
     steps: int | None = None,
     progress: bool = True,
 ) -> dict:
-    """Run the demo into ``out``; returns {'report', 'result', 'metrics', 'scores',
-    'seconds'} (``scores`` None when the metric failed: the report is written without it)."""
+    """Run the demo into ``out``; returns {'report', 'result', 'metrics', 'evaluation',
+    'scores', 'seconds'}: ``evaluation`` is ``evaluate_run``'s dict (the metric under the
+    run's envmap and relit under the second one), ``scores`` its ``appearance`` (both None
+    when the metric failed: the report is written without it)."""
     from ..assets.envmap import envmap_mean_luminance, load_envmap
     from ..config import load_transfer_config
     from ..scenes import MESHES, PHOTO_CREDIT, envmap, mesh
@@ -119,18 +122,20 @@ def run_demo(
         progress=progress,
     )
     t2 = time.perf_counter()
-    scores = None
+    evaluation = None
     try:
         from ..evaluate.suite import evaluate_run
 
-        scores = evaluate_run(
+        evaluation = evaluate_run(
             res,
             photos,
             masks_dir=res / "inputs" / "masks",
+            relight_envmap=relight_path,  # the second light, at any brightness: exposed
             clip=None,  # the report shows the offline metric only
             res=settings.eval_res,
             spp=settings.eval_spp,
-        )["appearance"]
+            views_dir=res / "evaluation_views",
+        )
     except MitextureError as exc:  # the report is still useful without the metric
         print(f"(appearance metric skipped: {exc})")
     t3 = time.perf_counter()
@@ -145,13 +150,14 @@ def run_demo(
         "settings": ", ".join(overrides) or "(defaults)",
     }
     report = write_report(
-        out, res, photos, relit, metrics, scores, extra_timings=timings, about=notes,
+        out, res, photos, relit, metrics, evaluation, extra_timings=timings, about=notes,
         credit=PHOTO_CREDIT,
     )  # fmt: skip
     return {
         "report": report,
         "result": res,
         "metrics": metrics,
-        "scores": scores,
+        "evaluation": evaluation,
+        "scores": evaluation["appearance"] if evaluation else None,
         "seconds": time.perf_counter() - t0,
     }

@@ -45,8 +45,50 @@ def _img(src: Path, base: Path, width: int = 192, title: str = "") -> str:
     return f'<figure><img src="{html.escape(rel)}" width="{width}">{cap}</figure>'
 
 
+def _cell(x, digits: int = 3) -> str:
+    return f"{x:.{digits}f}" if isinstance(x, (int, float)) and np.isfinite(x) else "-"
+
+
+def _lights(evaluation: dict) -> list[tuple[str, str, dict]]:
+    """(heading, envmap file name, appearance scores) of each envmap an evaluation scored:
+    the run's own, the relight envmap, then any others."""
+    app = evaluation.get("appearance") or {}
+    own = Path(app.get("envmap_source") or app.get("envmap", "")).name
+    out = [("the run's envmap", own, app)] if app else []
+    relit = evaluation.get("relit")
+    if relit and relit.get("appearance"):
+        out.append(("relit", Path(relit["envmap"]).name, relit["appearance"]))
+    for stem, r in (evaluation.get("relight") or {}).items():
+        if r.get("appearance"):
+            out.append((f"also relit ({stem})", Path(r["envmap"]).name, r["appearance"]))
+    return out
+
+
+def _summary_table(lights) -> list[str]:
+    """One row per envmap: the result's ratios, the block copy's, the exposure."""
+    out = [
+        "<table><tr><th>envmap</th><th>colour ratio</th><th>patch ratio</th>"
+        "<th>luminance detail</th><th>chroma detail</th><th>block copy: colour</th>"
+        "<th>block copy: patch</th><th>exposure</th></tr>"
+    ]
+    for head, name, a in lights:
+        b = a.get("baseline_block_copy") or {}
+        out.append(
+            f"<tr class='light'><td style='text-align:left'>{html.escape(name)} "
+            f"({html.escape(head)})</td><td>{_cell(a.get('colour_ratio'))}</td>"
+            f"<td>{_cell(a.get('patch_ratio'))}</td>"
+            f"<td>{_cell(a.get('luminance_detail_ratio'), 2)}</td>"
+            f"<td>{_cell(a.get('chroma_detail_ratio'), 2)}</td>"
+            f"<td>{_cell(b.get('colour_ratio'))}</td><td>{_cell(b.get('patch_ratio'))}</td>"
+            f"<td>x{_cell(a.get('exposure'), 3)}</td></tr>"
+        )
+    out.append("</table>")
+    return out
+
+
 def _scores_table(scores: dict) -> list[str]:
-    """The appearance metric: the result against both baselines, as SWDs and as ratios."""
+    """The appearance metric under one envmap: the result against both baselines, as SWDs
+    and as ratios."""
     mc = scores.get("baseline_mean_colour", {})
     bc = scores.get("baseline_block_copy", {})
     rows = [
@@ -54,33 +96,57 @@ def _scores_table(scores: dict) -> list[str]:
         ("mean-colour texture (baseline)", mc, 1.0 if mc else None, 1.0 if mc else None),
         ("block copy of a photo (baseline)", bc, bc.get("colour_ratio"), bc.get("patch_ratio")),
     ]
-
-    def cell(x) -> str:
-        return f"{x:.3f}" if isinstance(x, (int, float)) and np.isfinite(x) else "-"
-
     out = [
-        "<h2>Appearance metric</h2><p>Sliced Wasserstein distances (SWD) between the photos' "
-        "and the 4 views' foreground colours and 7x7 patches, and the same as ratios to the "
-        "mean-colour texture's (&lt; 1 is better than painting the object one colour). A "
-        "method should beat both baselines on both ratios. Detail: the views' mean "
-        "|Laplacian| of luminance and of opponent chroma over the photos' (1 = the photos' "
-        "own fine detail; a chroma ratio far above the luminance one is colour grain the "
-        "photos do not have; below 1, blur).</p><table>",
-        "<tr><th></th><th>colour SWD</th><th>patch SWD</th><th>colour ratio</th>"
-        "<th>patch ratio</th><th>luminance detail</th><th>chroma detail</th></tr>",
+        "<table><tr><th></th><th>colour SWD</th><th>patch SWD</th><th>colour ratio</th>"
+        "<th>patch ratio</th><th>luminance detail</th><th>chroma detail</th>"
+        "<th>exposure</th></tr>"
     ]
     for name, d, cr, pr in rows:
         if not d:
             continue
         out.append(
             f"<tr><td style='text-align:left'>{html.escape(name)}</td>"
-            f"<td>{cell(d.get('colour_swd'))}</td><td>{cell(d.get('patch_swd'))}</td>"
-            f"<td>{cell(cr)}</td><td>{cell(pr)}</td>"
-            f"<td>{cell(d.get('luminance_detail_ratio'))}</td>"
-            f"<td>{cell(d.get('chroma_detail_ratio'))}</td></tr>"
+            f"<td>{_cell(d.get('colour_swd'))}</td><td>{_cell(d.get('patch_swd'))}</td>"
+            f"<td>{_cell(cr)}</td><td>{_cell(pr)}</td>"
+            f"<td>{_cell(d.get('luminance_detail_ratio'))}</td>"
+            f"<td>{_cell(d.get('chroma_detail_ratio'))}</td>"
+            f"<td>x{_cell(d.get('exposure'))}</td></tr>"
         )
     out.append("</table>")
     return out
+
+
+def _evaluation_section(evaluation: dict, out: Path) -> list[str]:
+    """The appearance metric under every envmap scored: a summary, each envmap's table
+    against the baselines and the very views it scored (when they were written)."""
+    if "appearance" not in evaluation:  # the appearance scores alone
+        evaluation = {"appearance": evaluation}
+    lights = _lights(evaluation)
+    if not lights:
+        return []
+    parts = [
+        "<h2>Appearance metric</h2><p>The 4 standard views under each envmap, <b>exposed to "
+        "the photos</b>: every texture's linear renders (the result's and each baseline's) "
+        "are scaled so that their median object luminance is the photos' (the factor is "
+        "the table's <i>exposure</i>), then clipped and composited over white, so an "
+        "envmap's brightness does not enter the score. Sliced Wasserstein distances (SWD) "
+        "between the photos' and the views' foreground colours and 7x7 patches, and the "
+        "same as ratios to the mean-colour texture's (&lt; 1 is better than painting the "
+        "object one colour). A method should beat both baselines on both ratios, under the "
+        "run's envmap and <b>relit</b>, under a light the texture was not made under. "
+        "Detail: the views' mean |Laplacian| of luminance and of opponent chroma over the "
+        "photos' (1 = the photos' own fine detail; a chroma ratio far above the luminance "
+        "one is colour grain the photos do not have; below 1, blur).</p>",
+    ]
+    parts += _summary_table(lights)
+    for head, name, a in lights:
+        parts.append(f"<h3>{html.escape(name)} ({html.escape(head)})</h3>")
+        parts += _scores_table(a)
+        views = [Path(v) for v in a.get("views") or []]
+        shown = [v for v in views if v.is_file() and v.resolve().is_relative_to(out.resolve())]
+        if shown:
+            parts.append("".join(_img(v.resolve(), out.resolve(), 200, v.stem) for v in shown))
+    return parts
 
 
 def write_report(
@@ -89,7 +155,7 @@ def write_report(
     photos_dir: Path,
     relight_dir: Path | None,
     metrics: dict,
-    scores: dict | None = None,
+    evaluation: dict | None = None,
     *,
     extra_timings: dict | None = None,
     about: dict | None = None,
@@ -97,7 +163,9 @@ def write_report(
 ) -> Path:
     """Write ``out/report.html`` for the transfer in ``result`` (paths inside ``out``).
 
-    ``extra_timings``: more ``name_s`` seconds for the timings table (relight, evaluation);
+    ``evaluation``: :func:`~mitexture.evaluate.suite.evaluate_run`'s dict (the appearance
+    metric under the run's envmap and relit; the scored views shown when it wrote them
+    inside ``out``), or its ``appearance`` scores alone. ``extra_timings``: more ``name_s`` seconds for the timings table (relight, evaluation);
     ``about``: what went in (name -> text), listed at the top; ``credit``: the photos'
     attribution, shown under them (CC BY photos must carry it wherever they are shown)."""
     from ..assets.photos import image_files
@@ -170,8 +238,8 @@ def write_report(
             color="#2ca02c",
         ),
     ]
-    if scores:
-        parts += _scores_table(scores)
+    if evaluation:
+        parts += _evaluation_section(evaluation, out)
     t = {**metrics.get("timings", {}), **(extra_timings or {})}
     rows = "".join(
         f"<tr><td style='text-align:left'>{html.escape(k)}</td><td>{v:.1f}</td></tr>"

@@ -48,7 +48,7 @@ OWNED = (
     CKPT, INPUTS, CONFIG, "textures", "model.glb", "model.obj", "model.mtl", "scene.xml",
     "mesh.ply", "envmap.hdr", "envmap.exr", RENDERS, METRICS, LOCK,
     # what the result commands derive beside the run's own files
-    "relight", "exports", "evaluation.json",
+    "relight", "exports", "evaluation.json", "evaluation_views",
 )  # fmt: skip
 """What the result contract owns in ``OUT``: the only names ``--overwrite`` removes."""
 

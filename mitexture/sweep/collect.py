@@ -87,7 +87,9 @@ def summary_markdown(records: list[dict], title: str = "Sweep results") -> str:
     n_fail = sum(r.get("status") != "done" for r in records)
     lines.append(
         f"{len(records)} runs, {len(records) - n_fail} done, {n_fail} failed. Ratios are to a "
-        "texture of the photos' mean colour (lower is better); CLIP is the mean cosine "
+        "texture of the photos' mean colour (lower is better), on renders exposed to the "
+        "photos; 'relit' is the relight envmap's, a light the texture was not made under; "
+        "CLIP is the mean cosine "
         "similarity of photos and views (higher is better)."
     )
     lines += ["", "| preset | runs | failed | " + " | ".join(cols) + " | minutes |"]
@@ -110,9 +112,10 @@ def summary_markdown(records: list[dict], title: str = "Sweep results") -> str:
             lines.append(f"| {p} | " + " | ".join(cells) + " |")
     lines += ["", "## Runs", ""]
     lines.append(
-        "| run | status | colour | patch | lum. detail | chroma detail | minutes | error |"
+        "| run | status | colour | patch | lum. detail | chroma detail | relit colour | "
+        "relit patch | minutes | error |"
     )
-    lines.append("|---|---|---|---|---|---|---|---|")
+    lines.append("|---" * 10 + "|")
     for r in records:
         s = r.get("scores") or {}
 
@@ -123,6 +126,7 @@ def summary_markdown(records: list[dict], title: str = "Sweep results") -> str:
         lines.append(
             f"| {r['run_id']} | {r.get('status')} | {g('colour_ratio')} | {g('patch_ratio')} | "
             f"{g('luminance_detail_ratio')} | {g('chroma_detail_ratio')} | "
+            f"{g('relit.colour_ratio')} | {g('relit.patch_ratio')} | "
             f"{r.get('seconds', 0.0) / 60:.1f} | {err} |"
         )
     return "\n".join(lines) + "\n"
