@@ -1,23 +1,28 @@
-"""Known-answer fit benchmark on Spot (issue 2's quality bar).
+"""The fit on Spot: one cell of ``fit_grid.py``, on ground truth the fit did not make.
 
-Renders 24 views (256 px) of Spot with its albedo, a striped roughness map and metallic 0
-under one normalised envmap, runs ``mitexture fit`` with the default settings, then relights
-the fitted maps and the ground truth under another normalised envmap at the 4 standard
-(unseen) views and reports the foreground sRGB PSNR, next to the PSNR of the ground truth
-re-rendered with new noise (the ceiling) and of the box-filtered ground truth albedo at the
-fit's texture size.
+Spot with its own albedo, the uv-striped roughness (0.25 / 0.80) and metallic 0, rendered by
+``ground_truth.py`` (Mitsuba's ``path`` integrator with one bounce of interreflection, smooth
+normals, 256 spp, exposed envmaps, 8-bit views with alpha) under st_fagans_interior and relit
+under mud_road_puresky at 4 unseen views: the held-out protocol's own example case
+(``../shared/protocol/README.md``), so its numbers compare with ``make_fit_case.py`` /
+``score_fit.py``. Prints relit and train PSNR, roughness MAE, metallic, fit wall time, the
+noise floor and the 512^2 / 1024^2 ceilings; ``fit_grid.py`` does the work.
 
-    .venv/bin/python benchmarks/fit_spot.py [--steps N] [--set key=value ...] [--work DIR]
+    .venv/bin/python benchmarks/fit_spot.py [--steps N] [--set key=value ...]
+        [--train-env st_fagans] [--test-env mud_road] [--out spot.json] [--inverse-crime]
+
+``--inverse-crime`` runs fit_grid's sanity row for the same cell instead. ``spot_case`` below
+is the previous benchmark's case (ground truth by the project's own Renderer at max_depth 2,
+the fit's texture resolution: an inverse crime), kept for ``hashgrid.py``.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import sys
-import tempfile
-import time
 from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import numpy as np
 
@@ -34,7 +39,8 @@ def spot_case(
     test_env="studio_small_03_1k.hdr",
     gt_spp=128,
 ):
-    """Write the training views; return (mesh path, envmap paths, gt maps)."""
+    """The previous, inverse-crime case (mitexture's own Renderer made it): write the training
+    views; return (mesh path, envmap paths, gt maps)."""
     from mitexture.assets.envmap import load_envmap, normalize_envmap, save_envmap_exr
     from mitexture.assets.images import load_image
     from mitexture.assets.mesh import load_mesh
@@ -74,87 +80,24 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--steps", type=int)
     ap.add_argument("--set", action="append", default=[])
+    ap.add_argument(
+        "--train-env", default="st_fagans", help="fit_grid key or shared/data/hdri file"
+    )
+    ap.add_argument("--test-env", default="mud_road", help="the relighting envmap")
+    ap.add_argument("--out", type=Path)
     ap.add_argument("--work", type=Path)
-    ap.add_argument("--views", type=int, default=24)
-    ap.add_argument("--res", type=int, default=256)
-    ap.add_argument(
-        "--train-env",
-        default="mud_road_puresky_1k.hdr",
-        help="envmap of the training views (in shared/data/hdri)",
-    )
-    ap.add_argument(
-        "--test-env", default="studio_small_03_1k.hdr", help="envmap of the relighting evaluation"
-    )
+    ap.add_argument("--cases", type=Path)
+    ap.add_argument("--inverse-crime", action="store_true", help="sanity only (old ground truth)")
     args = ap.parse_args(argv)
+    import fit_grid
 
-    from mitexture.assets.envmap import load_envmap
-    from mitexture.assets.mesh import load_mesh
-    from mitexture.config import FitConfig, load_config
-    from mitexture.pipeline.fit import run_fit
-    from mitexture.pipeline.result import load_result
-    from mitexture.pipeline.synthetic import relit_psnr
-    from mitexture.render.camera import standard_views
-
-    work = args.work or Path(tempfile.mkdtemp(prefix="fit_spot_"))
-    work.mkdir(parents=True, exist_ok=True)
-    t0 = time.perf_counter()
-    mesh_path, envs, gt = spot_case(
-        work, n_views=args.views, res=args.res, train_env=args.train_env, test_env=args.test_env
-    )
-    t_case = time.perf_counter() - t0
-    overrides = ([f"optim.steps={args.steps}"] if args.steps else []) + args.set
-    cfg = load_config(FitConfig, None, overrides)
-    t0 = time.perf_counter()
-    metrics = run_fit(
-        work / "views", mesh_path, envs["train"], work / "result", cfg, overwrite=True
-    )
-    t_fit = time.perf_counter() - t0
-    loaded = load_result(work / "result")
-    mesh, maps = loaded.mesh, loaded.maps()
-    cams = list(standard_views(mesh.center, mesh.radius, res=args.res).values())
-    test_env = load_envmap(envs["test"])
-    train_env = load_envmap(envs["train"])
-    mesh0 = load_mesh(mesh_path)
-    rows = {
-        "fit relit (test envmap, unseen views)": relit_psnr(
-            mesh0, gt, maps, test_env, cams, spp=EVAL_SPP
-        ),
-        "fit, train envmap, unseen views": relit_psnr(
-            mesh0, gt, maps, train_env, cams, spp=EVAL_SPP
-        ),
-        "ground truth re-rendered (ceiling)": relit_psnr(
-            mesh0, gt, gt, test_env, cams, spp=EVAL_SPP
-        ),
-    }
-    import torch
-    import torch.nn.functional as F
-
-    r = cfg.texture.res
-    boxed = {
-        k: F.interpolate(torch.from_numpy(v).permute(2, 0, 1)[None], size=(r, r), mode="area")[0]
-        .permute(1, 2, 0)
-        .numpy()
-        for k, v in gt.items()
-    }
-    rows[f"ground truth box-filtered to {r}"] = relit_psnr(
-        mesh0, gt, boxed, test_env, cams, spp=EVAL_SPP
-    )
-    print(
-        f"\nspot fit: {args.views} views {args.res}px, texture {r}, steps {cfg.optim.steps}, "
-        f"spp {cfg.render.spp}, batch {cfg.optim.batch}"
-    )
-    print(
-        f"case generation {t_case:.1f} s, fit wall time {t_fit:.1f} s "
-        f"({metrics['timings']['ms_per_step']:.0f} ms/step), train PSNR "
-        f"{metrics['train_psnr_db']:.2f} dB"
-    )
-    for k, v in rows.items():
-        print(f"  {k:45s} {v:6.2f} dB")
-    (work / "bench.json").write_text(
-        json.dumps({"rows": rows, "fit_s": t_fit, "metrics": metrics}, indent=2)
-    )
-    print(f"(work folder: {work})")
-    return 0
+    cmd = ["--meshes", "spot", "--envs", args.train_env, "--relight-env", args.test_env]
+    cmd += [f"--steps={args.steps}"] if args.steps else []
+    cmd += [x for s in args.set for x in ("--set", s)]
+    for flag, value in (("--out", args.out), ("--work", args.work), ("--cases", args.cases)):
+        cmd += [flag, str(value)] if value else []
+    cmd += ["--inverse-crime"] if args.inverse_crime else []
+    return fit_grid.main(cmd)
 
 
 if __name__ == "__main__":
