@@ -100,9 +100,8 @@ def run_fit(case: Path, mesh: Path, out: Path, overrides: list[str]) -> tuple[di
            "--overwrite", "--quiet"]  # fmt: skip
     for o in overrides:
         cmd += ["--set", o]
-    env = dict(
-        os.environ, PYTHONPATH=os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")])
-    )
+    path = [str(ROOT)] + ([os.environ["PYTHONPATH"]] if os.environ.get("PYTHONPATH") else [])
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join(path))
     out.parent.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     proc = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True)
@@ -128,7 +127,8 @@ def run_cell(mesh_name: str, env_name: str, relight: str, args) -> dict:
     overrides = ([f"optim.steps={args.steps}"] if args.steps else []) + args.set
     metrics, fit_s = run_fit(case, fit_mesh, args.work / name / "result", overrides)
     t0 = time.perf_counter()
-    score = gt.score_result(case, args.work / name / "result", mesh=mesh_path)
+    score = gt.score_result(case, args.work / name / "result", mesh=mesh_path,
+                            sheet=args.work / name / "relit.png")  # fmt: skip
     db = info["db"]
     return {
         "kind": "ground truth by path tracing",

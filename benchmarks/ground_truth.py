@@ -698,6 +698,7 @@ def make_case(
     write_views(out / "views", train, views)
     log(f"  {len(train)} views rendered in {time.perf_counter() - t1:.0f} s "
         f"({100 * clipped:.2f} % of object pixels clip)")  # fmt: skip
+    t1 = time.perf_counter()
     gt = render(s, maps, env_novel, novel, spp=spp, max_depth=max_depth, seed=100)
     np.savez_compressed(
         out / "gt_novel.npz",
@@ -724,6 +725,11 @@ def make_case(
         floors[f"ceiling_{n}"] = score(
             render(s, low, env_novel, novel, spp=spp, max_depth=max_depth, seed=400 + n)
         )
+    log(
+        f"  relit ground truth, noise floor, baseline and ceilings ({5 * len(novel)} views) in "
+        f"{time.perf_counter() - t1:.0f} s: floor {np.mean(floors['noise_floor']):.2f} dB, "
+        f"ceilings {np.mean(floors['ceiling_512']):.2f} / {np.mean(floors['ceiling_1024']):.2f}"
+    )
     case = {
         "mesh": str(mesh),
         "albedo": albedo,
@@ -830,13 +836,19 @@ def roughness_scores(gt_surface: Surface, gt_rough: np.ndarray, fit: Surface,
 
 
 def score_result(
-    case_dir: Path, result_dir: Path, *, mesh: Path | None = None, train_views: int = 4
+    case_dir: Path,
+    result_dir: Path,
+    *,
+    mesh: Path | None = None,
+    train_views: int = 4,
+    sheet: Path | None = None,
 ) -> dict:
     """Relit PSNR at the unseen views under the relight envmap, train PSNR at
     ``train_views`` of the training cameras (against the 8-bit views the fit was given),
     roughness and metallic scores: the fit's ``model.glb`` rendered by :func:`render`.
     ``mesh``: the case's source mesh file (default: the path its case.json names). Renders
-    at the case's own samples per pixel, so their noise is the noise floor's."""
+    at the case's own samples per pixel, so their noise is the noise floor's. ``sheet``: write
+    a PNG there, the relit ground truth above the fit's relit renders."""
     case = json.loads((case_dir / "case.json").read_text())
     md, spp = case["max_depth"], case["spp"]
     fit_s, fit_maps = read_glb_result(result_dir / "model.glb")
@@ -845,6 +857,12 @@ def score_result(
                    spp=spp, max_depth=md, seed=7)  # fmt: skip
     per_view = [psnr(over_white(*r), over_white(g, a), a > 0.5)
                 for r, g, a in zip(relit, gt["rgb"], gt["alpha"], strict=True)]  # fmt: skip
+    if sheet is not None:
+        from PIL import Image
+
+        truth = [over_white(g, a) for g, a in zip(gt["rgb"], gt["alpha"], strict=True)]
+        rows = [np.concatenate(truth, 1), np.concatenate([over_white(*r) for r in relit], 1)]
+        Image.fromarray((np.concatenate(rows, 0) * 255 + 0.5).astype(np.uint8)).save(sheet)
     meta = json.loads((case_dir / "views" / "transforms.json").read_text())
     picks = np.linspace(0, len(meta["frames"]) - 1, train_views).round().astype(int)
     frames = [meta["frames"][i] for i in picks]
