@@ -16,6 +16,7 @@ optim:
   lr: 0.03
   lr_final: 0.003
   loss: srgb_mse
+  clipped: lower_bound  # saturated (255) photo channels: "at least this bright"
   ema: 0.98
   tv_roughness: 0.03
   tv_metallic: 0.03

@@ -245,6 +245,10 @@ class OptimConfig(OptimBase):
     loss: Literal["srgb_mse", "l1", "l2"] = "srgb_mse"
     """Photometric loss on coverage-premultiplied colours: srgb_mse (squared error weighted by
     the sRGB slope at the photo; unbiased under render noise), or l1 / l2 on sRGB values."""
+    clipped: Literal["lower_bound", "ignore", "target"] = "lower_bound"
+    """Photo channels an 8/16-bit file stored at its maximum code (saturated, "at least this
+    bright"): lower_bound (no error while the render is at or above them, the loss's own
+    below), ignore (left out of the loss) or target (compared as exact values)."""
     metallic_prior: float = 0.005
     """Weight of mean(metallic): where photos cannot tell a dark metal from a dark
     dielectric, prefer the dielectric (metallic 0)."""

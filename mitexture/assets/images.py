@@ -42,6 +42,7 @@ __all__ = [
     "load_exr",
     "load_hdr",
     "load_image",
+    "load_image_saturation",
     "load_pixels",
     "save_exr",
     "save_png",
@@ -392,6 +393,29 @@ def _load_pil(path: Path) -> tuple[np.ndarray, bool]:
         return np.asarray(im.convert(target), dtype=np.float32) / 255.0, True
 
 
+def _load_stored(path: PathLike) -> tuple[np.ndarray, bool]:
+    """(H, W, C) float32 as the file stores it, and whether its values are integer codes
+    scaled to [0, 1] (8/16-bit PNG, JPEG, ...: sRGB colour) rather than linear floats."""
+    path = _require_file(path, "image")
+    ext = path.suffix.lower()
+    with open(path, "rb") as fh:
+        head = fh.read(32)
+    if ext == ".exr" or head[:4] == _EXR_MAGIC:
+        return load_exr(path), False
+    if ext in _HDR_SUFFIXES or head[:2] == b"#?":
+        return load_hdr(path), False
+    if _png_bit_depth(head) == 16:
+        arr, encoded = _load_png16(path), True
+    else:
+        arr, encoded = _load_pil(path)
+    return np.array(arr[..., None] if arr.ndim == 2 else arr, dtype=np.float32), encoded
+
+
+def _colour_channels(arr: np.ndarray) -> int:
+    """How many of an (H, W, C) image's channels are colour (the rest is alpha)."""
+    return 1 if arr.shape[2] <= 2 else 3
+
+
 def load_pixels(path: PathLike, *, srgb: bool = True) -> np.ndarray:
     """Load an image as (H, W, C) float32 with the file's own channels: 1 grey, 2 grey + alpha,
     3 RGB, 4 RGBA (a 16-bit grey + alpha PNG comes as RGBA).
@@ -401,21 +425,9 @@ def load_pixels(path: PathLike, *, srgb: bool = True) -> np.ndarray:
     (alpha never is); with ``srgb=False`` they are returned as stored (data maps such as
     roughness, metallic, masks). EXIF orientation is applied.
     """
-    path = _require_file(path, "image")
-    ext = path.suffix.lower()
-    with open(path, "rb") as fh:
-        head = fh.read(32)
-    if ext == ".exr" or head[:4] == _EXR_MAGIC:
-        return load_exr(path)
-    if ext in _HDR_SUFFIXES or head[:2] == b"#?":
-        return load_hdr(path)
-    if _png_bit_depth(head) == 16:
-        arr, encoded = _load_png16(path), True
-    else:
-        arr, encoded = _load_pil(path)
-    arr = np.array(arr[..., None] if arr.ndim == 2 else arr, dtype=np.float32)
+    arr, encoded = _load_stored(path)
     if srgb and encoded:
-        n_color = 1 if arr.shape[2] <= 2 else 3  # channels after the colour ones are alpha
+        n_color = _colour_channels(arr)
         arr[..., :n_color] = srgb_to_linear(arr[..., :n_color])
     return arr
 
@@ -427,6 +439,27 @@ def load_image(path: PathLike) -> np.ndarray:
     EXR and Radiance HDR are linear. EXIF orientation is applied; grayscale becomes RGB.
     """
     return _to_rgba(load_pixels(path), Path(path))
+
+
+def load_image_saturation(path: PathLike) -> tuple[np.ndarray, np.ndarray | None]:
+    """:func:`load_image`, and which colour channels the file stored at its maximum code
+    (255 in 8 bits, 65535 in 16): (H, W, 3) bool, grey broadcast to RGB; None for EXR and
+    Radiance HDR, whose floats are not clipped by the format.
+
+    A camera's saturated channel says "at least this bright", not "this bright" (``fit``
+    reads it as a lower bound). It is read from the stored codes, in straight colour, before
+    any decoding, premultiplication or resampling mixes clipped and unclipped values.
+    """
+    arr, encoded = _load_stored(path)
+    saturated = None
+    n_color = _colour_channels(arr)
+    if encoded:
+        # codes / maxval: the maximum code is exactly 1.0 in float32
+        saturated = arr[..., :n_color] >= 1.0
+        if n_color == 1:
+            saturated = np.repeat(saturated, 3, axis=2)
+        arr[..., :n_color] = srgb_to_linear(arr[..., :n_color])
+    return _to_rgba(arr, Path(path)), saturated
 
 
 def encode_png(array: np.ndarray, *, srgb: bool = True, bits: int = 8, name: str = "PNG") -> bytes:

@@ -18,7 +18,7 @@ from typing import Any, Literal
 
 import numpy as np
 
-from mitexture.assets.images import load_image, save_exr, save_png
+from mitexture.assets.images import load_image_saturation, save_exr, save_png
 from mitexture.errors import MitextureError
 from mitexture.files import write_json
 
@@ -45,6 +45,10 @@ class Views:
     """Horizontal field of view in degrees (shared by all frames)."""
     names: list[str]
     """One name per frame (the image file's stem)."""
+    saturated: np.ndarray | None = None
+    """(N, H, W, 3) bool: the colour channels whose file stored the maximum code (8-bit 255,
+    16-bit 65535), in straight colour: clipped, so only a lower bound on the true value.
+    None when no view comes from an integer-coded file (EXR / HDR views are not clipped)."""
 
     def __len__(self) -> int:
         return len(self.images)
@@ -97,9 +101,10 @@ def _fov_x(meta: dict, json_path: Path) -> float:
 def load_views(folder: PathLike) -> Views:
     """Read a view folder (transforms.json + images) into :class:`Views`.
 
-    Images load through :func:`~mitexture.assets.images.load_image` (PNG/JPEG decoded from
-    sRGB, EXR linear) and must all have one size. Raises MitextureError naming the file or
-    frame index for any missing or malformed piece.
+    Images load through :func:`~mitexture.assets.images.load_image_saturation` (PNG/JPEG
+    decoded from sRGB, EXR linear) and must all have one size; the channels an 8/16-bit file
+    stored at its maximum code are recorded in :attr:`Views.saturated`. Raises
+    MitextureError naming the file or frame index for any missing or malformed piece.
     """
     folder = Path(folder)
     if not folder.is_dir():
@@ -122,7 +127,7 @@ def load_views(folder: PathLike) -> Views:
     if not isinstance(frames, list) or not frames:
         raise MitextureError(f"no frames in {json_path}")
 
-    images, poses, names = [], [], []
+    images, poses, names, saturated = [], [], [], []
     for i, frame in enumerate(frames):
         where = f"frame {i} of {json_path}"
         if not isinstance(frame, dict):
@@ -137,7 +142,7 @@ def load_views(folder: PathLike) -> Views:
         if image_path is None:
             raise MitextureError(f"image {file_path!r} not found for {where}")
         try:
-            image = load_image(image_path)
+            image, sat = load_image_saturation(image_path)
         except MitextureError as exc:
             raise MitextureError(f"{exc} ({where})") from None
         if images and image.shape != images[0].shape:
@@ -146,6 +151,7 @@ def load_views(folder: PathLike) -> Views:
                 f"{images[0].shape[1]}x{images[0].shape[0]}: {image_path} ({where})"
             )
         images.append(image)
+        saturated.append(sat)
         poses.append(c2w_gl @ GL_TO_MITSUBA)
         names.append(
             Path(file_path).stem
@@ -153,11 +159,21 @@ def load_views(folder: PathLike) -> Views:
             else Path(file_path).name
         )
 
+    if all(sat is None for sat in saturated):
+        saturated = None
+    else:  # a float view among coded ones: none of its channels is clipped
+        saturated = np.stack(
+            [
+                np.zeros(images[0].shape[:2] + (3,), bool) if sat is None else sat
+                for sat in saturated
+            ]
+        )
     return Views(
         images=np.stack(images).astype(np.float32),
         to_world=np.stack(poses).astype(np.float64),
         fov_x_deg=math.degrees(fov_x),
         names=names,
+        saturated=saturated,
     )
 
 

@@ -20,20 +20,41 @@ from .fit_views import FitViews
 from .run_template import RunTemplate
 
 
-def premultiplied_targets(images: np.ndarray):
-    """(N, H, W, 4) straight-alpha linear images -> torch (N, H, W, 4) premultiplied."""
+def premultiplied_targets(images: np.ndarray, saturated: np.ndarray | None = None):
+    """(N, H, W, 4) straight-alpha linear images -> torch (N, H, W, 4) premultiplied.
+
+    ``saturated`` ((N, H, W, 3) bool, :attr:`~mitexture.assets.views.Views.saturated`): the
+    colour channels the files clipped. Where any covered pixel has one, three channels
+    follow the four, (N, H, W, 7): each colour channel's clipped coverage, ``saturated *
+    alpha``, premultiplied like the colour so that :func:`resample_targets` mixes it with
+    the same weights (its ratio to the coverage is the share of the pixel's covered area
+    that was clipped; :class:`~mitexture.pipeline.fit_drjit.PhotometricTarget` reads it).
+    Without clipped pixels the targets are the four channels, as before.
+    """
     import torch
 
     t = torch.from_numpy(np.ascontiguousarray(images, np.float32)).clone()
     t[..., :3] *= t[..., 3:4]
-    return t
+    if saturated is None:
+        return t
+    sat = np.asarray(saturated, bool)
+    if sat.shape != t.shape[:-1] + (3,):
+        raise ValueError(f"saturated {sat.shape} does not match the images {tuple(t.shape)}")
+    clipped = torch.from_numpy(sat.astype(np.float32)) * t[..., 3:4]
+    if not bool((clipped > 0).any()):
+        return t
+    return torch.cat([t, clipped], dim=-1)
 
 
 def resample_targets(targets, width: int):
-    """Resize (N, H, W, 4) premultiplied images to ``width`` pixels wide (aspect kept).
+    """Resize (N, H, W, C) premultiplied images to ``width`` pixels wide (aspect kept): the
+    four channels of :func:`premultiplied_targets`, or its seven with the clipped coverage.
 
     Area averaging when shrinking is exact for premultiplied colour and coverage, so the
-    targets stay comparable to box-filtered renders.
+    targets stay comparable to box-filtered renders. The clipped coverage is resampled with
+    the same (non-negative) weights: a pixel that mixes clipped and unclipped ones keeps a
+    clipped coverage above 0, and its colour is a lower bound of the true mix (a mean of
+    lower bounds and exact values is a lower bound of the true mean).
     """
     import torch.nn.functional as F
 
@@ -47,6 +68,18 @@ def resample_targets(targets, width: int):
     else:
         x = F.interpolate(x, size=(height, width), mode="bilinear", align_corners=False)
     return x.permute(0, 2, 3, 1).contiguous()
+
+
+def clipped_share(targets) -> float:
+    """The share of the covered colour channels of ``targets`` (:func:`premultiplied_targets`,
+    resampled or not) that are clipped, in part or whole: 0 for four-channel targets."""
+    from ..tensors import to_numpy
+
+    t = np.asarray(to_numpy(targets))
+    if t.shape[-1] < 7:
+        return 0.0
+    covered = t[..., 3] > 0
+    return float((t[..., 4:7][covered] > 0).mean()) if covered.any() else 0.0
 
 
 def fit_textures(renderer, cameras, targets, cfg: FitConfig, *, mesh=None, progress=True):
@@ -165,7 +198,8 @@ class FitRun(RunTemplate):
         from ..render.camera import Camera
 
         views, cfg = self.views, self.cfg
-        self.targets = resample_targets(premultiplied_targets(views.images), cfg.render.res)
+        targets = premultiplied_targets(views.images, views.saturated)
+        self.targets = resample_targets(targets, cfg.render.res)
         h, w = self.targets.shape[1:3]
         self.cameras = [Camera(m, views.fov_x_deg, w, h) for m in views.to_world]
         trainer, objective, self.lod = make_fit(cfg, renderer, self.cameras, self.targets, mesh)
@@ -187,6 +221,7 @@ class FitRun(RunTemplate):
             # e.g. the pyramid's finest level: res / 2**detail_skip
             **trainer.texture.metrics(),
             "texel_lod": self.lod,  # the views' mip level
+            "clipped_share": clipped_share(self.targets),  # saturated photo channels
         }
 
 

@@ -36,11 +36,31 @@ def _linear_to_srgb(x):
     return dr.select(x <= _SRGB_T, x * 12.92, high)
 
 
-class PhotometricTarget:
-    """One premultiplied linear (H, W, 4) view as the flat Dr.Jit arrays the loss reads."""
+CLIPPED_MODES = ("lower_bound", "ignore", "target")
+"""How the loss reads a clipped target channel (``optim.clipped``): as a lower bound (no
+error while the render is at or above it), not at all, or as the value it shows."""
 
-    def __init__(self, image: np.ndarray):
-        img = np.ascontiguousarray(image, np.float32)
+
+class PhotometricTarget:
+    """One premultiplied linear (H, W, 4) view as the flat Dr.Jit arrays the loss reads.
+
+    A (H, W, 7) view (:func:`~mitexture.pipeline.fit.premultiplied_targets` of clipped
+    files) carries each colour channel's clipped coverage after the four. A channel with
+    clipped coverage above 0 is a lower bound: the file's maximum code says "at least this
+    bright", and a pixel that mixes clipped and unclipped area (resampled) is a lower bound
+    of the true mix too, however small the clipped share. ``clipped`` (``optim.clipped``,
+    :data:`CLIPPED_MODES`): ``lower_bound`` marks those channels in :attr:`lower` for the
+    one-sided error; ``ignore`` leaves them out of the loss; ``target`` compares them as
+    exact values (the loss of a four-channel view)."""
+
+    def __init__(self, image: np.ndarray, clipped: str = "lower_bound"):
+        if clipped not in CLIPPED_MODES:
+            raise ValueError(f"clipped must be one of {CLIPPED_MODES}, not {clipped!r}")
+        img = np.asarray(image, np.float32)
+        if img.ndim != 3 or img.shape[-1] not in (4, 7):
+            raise ValueError(f"a target is (H, W, 4) or (H, W, 7), not {img.shape}")
+        clip = img[..., 4:]
+        img = np.ascontiguousarray(img[..., :4])
         self.shape = img.shape
         self.value = mi.Float(img.ravel())
         slope = _srgb_slope(img)
@@ -49,7 +69,18 @@ class PhotometricTarget:
         covered = np.repeat(img[..., 3:4] > 0, 4, axis=-1)
         covered[..., 3] = False
         self.covered = mi.Bool(covered.ravel())
-        self.colour = mi.Bool(np.tile(np.array([1, 1, 1, 0], bool), img.shape[0] * img.shape[1]))
+        colour = np.tile(np.array([1, 1, 1, 0], bool), img.shape[0] * img.shape[1])
+        hit = np.zeros(img.shape, bool)
+        if clip.size and clipped != "target":
+            hit[..., :3] = clip > 0
+        self.lower = None
+        """Channels whose error is one-sided (``mi.Bool``), None where there are none: the
+        loss is then the same expression as for an unclipped view."""
+        if hit.any() and clipped == "lower_bound":
+            self.lower = mi.Bool(hit.ravel())
+        elif hit.any():  # ignore
+            colour &= ~hit.ravel()
+        self.colour = mi.Bool(colour)
 
 
 def photometric_loss(render, target: PhotometricTarget, kind: str = "srgb_mse"):
@@ -63,6 +94,11 @@ def photometric_loss(render, target: PhotometricTarget, kind: str = "srgb_mse"):
       Mitsuba decorrelates the primal and adjoint samples), so a few spp per step converge
       to the right maps instead of brighter, rougher ones.
     * ``l1``, ``l2``: on sRGB-encoded values (biased by render noise; for comparison).
+
+    A clipped target channel (``target.lower``) is a lower bound, for every kind: its error
+    is zero (and so its gradient) while the render is at or above the target, the kind's
+    own error below it. It still counts in the mean, so clipping changes no other pixel's
+    weight.
     """
     x = render.array
     n = dr.width(x)
@@ -71,9 +107,14 @@ def photometric_loss(render, target: PhotometricTarget, kind: str = "srgb_mse"):
     alpha = dr.gather(mi.Float, dr.detach(x), (dr.arange(mi.UInt32, n) // 4) * 4 + 3)
     mask = target.colour & ((alpha > 0) | target.covered)
     if kind == "srgb_mse":
-        err = dr.square(target.slope * (x - target.value))
+        diff = x - target.value
     else:
         diff = _linear_to_srgb(x) - _linear_to_srgb(target.value)
+    if target.lower is not None:  # above a lower bound is no error (sRGB is monotonic)
+        diff = dr.select(target.lower, dr.minimum(diff, 0.0), diff)
+    if kind == "srgb_mse":
+        err = dr.square(target.slope * diff)
+    else:
         err = dr.abs(diff) if kind == "l1" else dr.square(diff)
     count = dr.maximum(dr.sum(dr.select(mask, 1.0, 0.0)), 1.0)
     return dr.sum(dr.select(mask, err, 0.0)) / count
@@ -151,13 +192,15 @@ class FitObjective(FitViews):
     the photometric loss plus the material priors in Dr.Jit, ``dr.backward`` per view (one
     view's graph at a time) into the texture's parameters: the Dr.Jit texture's own, a
     torch texture's across the bridge (:class:`TorchMaps`).
-    ``targets``: premultiplied (N, H, W, 4) views (torch or numpy)."""
+    ``targets``: premultiplied (N, H, W, 4) views, or (N, H, W, 7) with their clipped
+    coverage (:func:`~mitexture.pipeline.fit.premultiplied_targets`; torch or numpy)."""
 
     def __init__(self, cfg, renderer, texture, cameras, targets):
         from ..tensors import to_numpy
 
         super().__init__(cfg, renderer, texture, cameras)
-        self.views = [PhotometricTarget(im) for im in np.asarray(to_numpy(targets))]
+        clipped = cfg.optim.clipped
+        self.views = [PhotometricTarget(im, clipped) for im in np.asarray(to_numpy(targets))]
         # where the step's maps come from and their gradients go
         self.source = texture if texture.backend == "drjit" else TorchMaps(texture)
 
