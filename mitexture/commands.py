@@ -162,7 +162,8 @@ def cmd_transfer(args) -> int:
     how = "cached" if p["cached"] else f"{p['steps_trained']} steps"
     print(
         f"wrote {args.out}: personalised model {p['cache_key']} ({how}), "
-        f"{t['steps']} distillation steps, {t['total_s']:.0f} s ({t['ms_per_step']:.0f} ms/step)"
+        f"{t['steps']} distillation steps, {t['total_s']:.0f} s ({t['ms_per_step']:.0f} ms/step), "
+        f"exposure x{metrics['exposure']:.3g}"
     )
     return 0
 

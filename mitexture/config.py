@@ -84,10 +84,19 @@ class TransferRenderConfig(RenderConfig):
     whose gradient is kept (an unbiased estimate): the prior sees little Monte Carlo noise,
     which it would read as texture, and only the cheap spp render pays for the backward
     pass (measured in benchmarks/README.md, render_noise.py)."""
+    exposure: float | Literal["auto"] = "auto"
+    """The camera's exposure: the multiplier on the linear renders the denoisers and the
+    colour anchor see (and renders/ shows). auto: fixed at the start of the run so that a
+    flat texture of the photos' mean colour renders with the photos' median foreground
+    luminance (the photos are auto-exposed; an envmap scaled by s gives the same texture);
+    a number: that multiplier (1 = the envmap's brightness as given). The envmap keeps its
+    brightness for relighting and the exports (mitexture/render/exposure.py)."""
 
     def validate(self) -> None:
         super().validate()
         _positive(self, "forward_spp", zero=True)  # 0 = render.spp
+        if self.exposure != "auto" and not self.exposure > 0:
+            raise MitextureError(f"render.exposure must be auto or > 0, got {self.exposure}")
 
 
 @dataclass
@@ -876,13 +885,16 @@ def load_saved_config(cls: type[T], path: str | Path) -> T:
     """A run's own saved configuration (``checkpoints/config.yaml``), in today's terms, so
     that a run saved by an earlier version resumes as it started: ``guidance.cfg_phi`` 0
     meant "the same as guidance.cfg" before it became eps_phi's own scale, and a transfer
-    saved before ``render.forward_spp`` existed showed the denoisers its spp render."""
+    saved before ``render.forward_spp`` existed showed the denoisers its spp render, and
+    one saved before ``render.exposure`` showed them the renders unexposed (1)."""
     data = read_yaml(path)
     guidance, render = data.get("guidance"), data.get("render")
     if isinstance(guidance, dict) and guidance.get("cfg_phi") == 0:
         guidance["cfg_phi"] = guidance.get("cfg", 1.0)
     if cls is TransferConfig and isinstance(render, dict) and "forward_spp" not in render:
         render["forward_spp"] = 0
+    if cls is TransferConfig and isinstance(render, dict) and "exposure" not in render:
+        render["exposure"] = 1.0  # the renders were not exposed before render.exposure
     from_dict(cls, data)  # unknown keys with their full names
     return load_config(cls, base=data)
 

@@ -366,13 +366,25 @@ class RunFolder:
 
     # -- the end ------------------------------------------------------------------------------
     def finalize(
-        self, renderer, mesh: MeshData, maps: dict, cfg, metrics: dict, *, envmap_path, t_start
+        self,
+        renderer,
+        mesh: MeshData,
+        maps: dict,
+        cfg,
+        metrics: dict,
+        *,
+        envmap_path,
+        t_start,
+        exposure: float = 1.0,
     ) -> None:
-        """Write textures, exports, standard renders and config, then (last) metrics.json."""
+        """Write textures, exports, standard renders (their linear RGB times ``exposure``,
+        the camera's; the exports keep the envmap as given) and config, then (last)
+        metrics.json."""
         from ..config import save_config
         from ..display import save_render_png
         from ..export import export_all
         from ..render.camera import standard_views
+        from ..render.exposure import expose
         from ..texture.dilate import chart_mask
 
         t0 = time.perf_counter()
@@ -398,7 +410,7 @@ class RunFolder:
         if not any((img[..., 3] > 0.5).any() for img in views.values()):
             raise MitextureError("the result's renders show no object: no result is written")
         for name, img in views.items():
-            save_render_png(out / RENDERS / f"{name}.png", img)
+            save_render_png(out / RENDERS / f"{name}.png", expose(img, exposure))
         save_config(cfg, out / CONFIG)
         metrics.setdefault("timings", {})["export_s"] = time.perf_counter() - t0
         metrics["timings"]["total_s"] = time.perf_counter() - t_start

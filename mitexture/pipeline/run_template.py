@@ -99,6 +99,11 @@ class RunTemplate:
         """The command's keys of metrics.json, after ``command`` and before ``curve``."""
         return {}
 
+    def view_exposure(self) -> float:
+        """The camera exposure of the result's standard renders (``renders/``): the
+        multiplier on their linear RGB (default 1: the envmap's brightness as given)."""
+        return 1.0
+
     # -- the template ---------------------------------------------------------------------------
     @contextlib.contextmanager
     def timed(self, key: str):
@@ -163,6 +168,13 @@ class RunTemplate:
             }
             envmap_path = self.inputs["envmap"]  # the result's own copy is made of it
             run.finalize(
-                renderer, mesh, maps, cfg, metrics, envmap_path=envmap_path, t_start=t_start
+                renderer,
+                mesh,
+                maps,
+                cfg,
+                metrics,
+                envmap_path=envmap_path,
+                t_start=t_start,
+                exposure=self.view_exposure(),
             )
             return metrics

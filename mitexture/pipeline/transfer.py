@@ -2,10 +2,11 @@
 
 1. Personalise the diffusion model on the photos (DreamBooth, cached on disk).
 2. PGSD: each step samples a camera around the mesh, renders it with the current maps under
-   the run's envmap (white background), renders its geometry condition (normal or depth map
-   for the ControlNet), encodes the render with the VAE, and back-propagates the PGSD
-   gradient through the encoder and ``dr.wrap`` into the texture; then it trains the camera
-   encoder rho on the same render.
+   the run's envmap, exposed to the photos (``render.exposure``: one multiplier fixed at the
+   start, :mod:`mitexture.render.exposure`) and composited over white, renders its geometry
+   condition (normal or depth map for the ControlNet), encodes the render with the VAE, and
+   back-propagates the PGSD gradient through the encoder and ``dr.wrap`` into the texture;
+   then it trains the camera encoder rho on the same render.
 
 Everything a step draws (camera, timestep, noise, Monte Carlo seed) is a function of
 (seed, step), so a resumed run continues exactly as an uninterrupted one would.
@@ -107,14 +108,17 @@ class Distiller:
         )
         self.use_condition = models.controlnet is not None
         self.colour_target = None  # (3,) sRGB, for optim.colour_anchor
+        self.exposure = 1.0  # the camera's: on every linear render before the sRGB encode
 
     def state_dict(self) -> dict:
         """What a checkpoint holds of the objective besides the Trainer's state: eps_phi's
-        extras (rho, LoRA, the copy) and their optimiser."""
-        return {"guidance": self.guidance.state_dict()}
+        extras (rho, LoRA, the copy) and their optimiser, and the run's exposure."""
+        return {"guidance": self.guidance.state_dict(), "exposure": self.exposure}
 
     def load_state_dict(self, state: dict) -> None:
         self.guidance.load_state_dict(state["guidance"])
+        if "exposure" in state:  # the run's own, not one measured again on resuming
+            self.exposure = float(state["exposure"])
 
     # -- the objective ----------------------------------------------------------------------
     def _generator(self, step: int):
@@ -129,6 +133,7 @@ class Distiller:
         from ..guidance.camera_encoder import camera_features
         from ..guidance.pgsd import srgb_over_white
         from ..guidance.prompts import view_name
+        from ..render.exposure import expose
         from ..texture.bitmap import total_variation
 
         cfg, oc = self.cfg, self.cfg.optim
@@ -144,6 +149,8 @@ class Distiller:
                 forward_spp=cfg.render.forward_spp,
                 seed=cfg.seed * 7_919 + step,
             )
+            # exposed as the photos are: what the denoisers and the colour anchor judge
+            rgba = expose(rgba, self.exposure)
             image = srgb_over_white(rgba)
         cond = None
         with timings.phase("condition"):
@@ -214,6 +221,13 @@ class Distiller:
 
         self.colour_target = torch.as_tensor(np.asarray(rgb_srgb, np.float32))
 
+    def set_exposure(self, k: float) -> None:
+        """The multiplier on every linear render before it is encoded (the camera's
+        exposure: :func:`run_exposure`)."""
+        if not (np.isfinite(k) and k > 0):
+            raise MitextureError(f"the exposure must be a positive number, got {k}")
+        self.exposure = float(k)
+
 
 def make_trainer(cfg: TransferConfig, texture):
     """The Trainer of a distillation (its phases, the optim and hashgrid sections)."""
@@ -244,6 +258,30 @@ def mean_photo_colour(photos) -> np.ndarray:
         w = (m > 0.5).astype(np.float64)
         means.append((img * w[..., None]).reshape(-1, 3).sum(0) / max(w.sum(), 1.0))
     return np.clip(np.mean(means, 0), 0, 1).astype(np.float32)
+
+
+def run_exposure(cfg: TransferConfig, renderer, mesh, photos, albedo_linear) -> float:
+    """The run's exposure: ``render.exposure`` when it is a number, else (auto) the one at
+    which a flat texture of linear colour ``albedo_linear`` (the photos' mean colour), with
+    the configured initial roughness and metallic, renders at the 4 standard views with
+    the photos' median foreground luminance under ``renderer``'s envmap. Measured once, at
+    the start: a run's exposure never moves (a running one would let the albedo's brightness
+    drift with it), so a resume needs only the checkpoint's value."""
+    from ..material import CHANNELS
+    from ..render.camera import standard_views
+    from ..render.exposure import EXPOSURE_RES, auto_exposure, photo_luminance
+
+    if cfg.render.exposure != "auto":
+        return float(cfg.render.exposure)
+    t = cfg.texture
+    res = (t.res, t.res)  # the renderer's maps (make_renderer's texture_res)
+    value = {"albedo": albedo_linear, "roughness": t.init_roughness, "metallic": t.init_metallic}
+    maps = {
+        k: np.broadcast_to(np.asarray(v, np.float32), (*res, CHANNELS[k])).copy()
+        for k, v in value.items()
+    }
+    cams = standard_views(mesh.center, mesh.radius, res=min(cfg.render.res, EXPOSURE_RES))
+    return auto_exposure(renderer, maps, cams.values(), photo_luminance(photos), seed=cfg.seed)
 
 
 def colour_anchor_loss(image, alpha, target):
@@ -384,6 +422,7 @@ class TransferRun(RunTemplate):
                 save_envmap_exr(self.inputs["envmap"], envmap)
 
     def build(self, renderer, mesh):
+        from ..assets.images import srgb_to_linear
         from ..assets.masks import write_mask_report
 
         cfg, photos = self.cfg, self.photos
@@ -393,16 +432,19 @@ class TransferRun(RunTemplate):
             self.psi, models = personalize_stage(cfg, photos, self.models, progress=self.progress)
         self.prompt = cfg.guidance.prompt or self.psi.prompt
         photo_srgb = mean_photo_colour(photos)
-        init_rgb = None
-        if cfg.texture.init_from_photos:
-            from ..assets.images import srgb_to_linear
-
-            init_rgb = srgb_to_linear(photo_srgb)
+        photo_rgb = srgb_to_linear(photo_srgb)
+        init_rgb = photo_rgb if cfg.texture.init_from_photos else None
         trainer, dist = make_distillation(
             cfg, renderer, mesh, models, self.psi.unet, self.prompt, init_rgb=init_rgb
         )
         dist.set_colour_target(photo_srgb)
+        with self.timed("exposure_s"):  # a resume's state then restores the run's own
+            dist.set_exposure(run_exposure(cfg, renderer, mesh, photos, photo_rgb))
+        self.dist = dist
         return trainer, dist
+
+    def view_exposure(self) -> float:
+        return self.dist.exposure
 
     def checkpoint_extras(self) -> dict:
         return {"personalize": self.psi.key}
@@ -415,4 +457,5 @@ class TransferRun(RunTemplate):
             "controlnet": m.controlnet if m.use_controlnet else None,
             "prompt": self.prompt,
             "personalize": self.psi.info(),
+            "exposure": self.dist.exposure,
         }
