@@ -130,3 +130,35 @@ def test_fit_separates_roughness_stripes(spot_small):
     lo, hi = fit_r[cov & (gt_r < 0.5)].mean(), fit_r[cov & (gt_r > 0.5)].mean()
     print(f"roughness glossy {lo:.3f} matte {hi:.3f}")
     assert hi - lo > 0.05, (lo, hi)  # measured 0.497 vs 0.599 (90 steps)
+
+
+def test_the_training_psnr_leaves_the_renders_monte_carlo_noise_out():
+    """metrics.json's train_psnr_db is the noise-free render's PSNR: from two renders with
+    independent noise it matches the PSNR of their mean without noise, where one noisy
+    render's PSNR falls with the noise (the shape of a fit's 16-spp renders under a few
+    bright lights)."""
+    from mitexture.pipeline.fit import psnr, psnr_foreground, psnr_noise_free
+    from mitexture.pipeline.fit_drjit import _srgb_slope as slope
+
+    rng = np.random.default_rng(0)
+    h = w = 96
+    target = np.zeros((h, w, 4), np.float32)
+    target[16:80, 16:80, :3] = rng.uniform(0.1, 0.6, (64, 64, 3))
+    target[16:80, 16:80, 3] = 1.0
+    mean = target.copy()
+    mean[..., :3] *= 1.0 + 0.1 * rng.standard_normal((h, w, 3)).astype(np.float32)  # the error
+    mask = target[..., 3] > 0.5
+    # the noise-free render's PSNR, to first order in its error (as the loss weighs it)
+    truth = psnr(
+        slope(target[..., :3]) * mean[..., :3], slope(target[..., :3]) * target[..., :3], mask
+    )
+    for sigma in (0.03, 0.06):
+        noisy = []
+        for _ in range(2):
+            r = mean.copy()
+            r[..., :3] += (
+                sigma * rng.standard_normal((h, w, 3)).astype(np.float32) * target[..., 3:]
+            )
+            noisy.append(r)
+        assert abs(psnr_noise_free(*noisy, target) - truth) < 0.3, sigma
+        assert psnr_foreground(noisy[0], target) < truth - 1.0, sigma

@@ -209,11 +209,14 @@ class FitRun(RunTemplate):
         from ..tensors import to_numpy
 
         cameras, spp = self.cameras, max(16, self.cfg.render.spp)
-        # how well the maps explain the training views (a few, at higher spp)
+        # how well the maps explain the training views (a few): two independent renders
+        # each, so that their Monte Carlo noise is not counted as the maps' error
         train_psnr = []
         for i in np.linspace(0, len(cameras) - 1, min(4, len(cameras))).astype(int):
-            img = renderer.render_image(maps, cameras[i], spp=spp, seed=7 + i)
-            train_psnr.append(psnr_foreground(img, to_numpy(self.targets[i])))
+            pair = [
+                renderer.render_image(maps, cameras[i], spp=spp, seed=7 + 2 * i + k) for k in (0, 1)
+            ]
+            train_psnr.append(psnr_noise_free(*pair, to_numpy(self.targets[i])))
         curve = trainer.curve
         return {
             "final_loss": curve[-1]["loss"] if curve else float("nan"),
@@ -223,6 +226,29 @@ class FitRun(RunTemplate):
             "texel_lod": self.lod,  # the views' mip level
             "clipped_share": clipped_share(self.targets),  # saturated photo channels
         }
+
+
+def psnr_noise_free(render_a: np.ndarray, render_b: np.ndarray, target: np.ndarray) -> float:
+    """sRGB PSNR over the target's foreground of the noise-free render, estimated from two
+    renders with independent samples (premultiplied RGBA).
+
+    A render's squared error is the squared error of its mean plus its Monte Carlo variance,
+    which at a fit's spp is the larger part under a few bright lights (st_fagans_interior:
+    22 dB at 16 spp, 29 dB at 1024, the same maps). The product of the two renders'
+    residuals has the first as its expectation and no variance term. The residuals are
+    linear ones weighted by the sRGB slope at the target (the loss's srgb_mse), so that the
+    sRGB curve's curvature does not turn noise into error either.
+    """
+    from .fit_drjit import _srgb_slope
+
+    mask = target[..., 3] > 0.5
+    if not mask.any():
+        return float("inf")
+    t = target[..., :3].astype(np.float64)
+    slope = _srgb_slope(np.clip(t, 0, 1))
+    res = [slope * (np.minimum(x[..., :3], 1.0) - t) for x in (render_a, render_b)]
+    mse = float((res[0] * res[1])[mask].mean())
+    return float("inf") if mse <= 0 else 10 * math.log10(1.0 / mse)
 
 
 def psnr_foreground(render: np.ndarray, target: np.ndarray) -> float:
