@@ -360,12 +360,19 @@ class TinyConfig:
     """UNet block widths (one per resolution level)."""
     layers_per_block: int = 1
     """ResNet layers per UNet block."""
-    steps: int = 1500
-    """Training steps of the prior (the personalisation stage)."""
+    steps: int = 750
+    """Training steps of the prior (the personalisation stage). 750 at lr 4e-3 with a
+    warm-up denoise held-out photos as well as 1500 at 1e-3 without (benchmarks/README.md,
+    prior_quality.py) in half the time."""
     batch: int = 16
     """Patches per training step."""
-    lr: float = 1e-3
-    """AdamW learning rate (cosine decay to 10 %)."""
+    lr: float = 4e-3
+    """AdamW peak learning rate (8e-3 varies more from seed to seed; 1.6e-2 diverges)."""
+    warmup: int = 50
+    """Linear learning-rate warm-up steps (at most a tenth of tiny.steps), then a cosine
+    decay to ``lr_final`` x ``lr``."""
+    lr_final: float = 0.05
+    """The learning rate at the last step, as a fraction of ``lr``."""
     photo_res: int = 112
     """The photos' foreground is scaled so its longest side has this many pixels; renders
     show the object at about this size too."""
@@ -378,6 +385,7 @@ class TinyConfig:
 
     def validate(self) -> None:
         _positive(self, "size", "layers_per_block", "steps", "batch", "lr", "photo_res")
+        _positive(self, "warmup", "lr_final", zero=True)
         if not self.channels or any(c <= 0 for c in self.channels):
             raise MitextureError("tiny.channels must be a non-empty list of positive widths")
         if self.size % (2 ** (len(self.channels) - 1)):

@@ -39,6 +39,41 @@ def test_patches_lie_on_the_object():
     assert white.max() < 0.06
 
 
+def test_the_batched_sampler_draws_whole_crops_of_the_foreground_at_every_scale():
+    """The one-gather sampler must give what slicing would: each patch a contiguous crop (or
+    its mirror) of one scaled photo, lying on the foreground, with every scale, both photos
+    and both flips drawn."""
+    h, w = 40, 56
+    img = np.ones((h, w, 3), np.float32)
+    mask = np.zeros((h, w), np.float32)
+    mask[4:36, 4:52] = 1.0
+    # photo 0: a horizontal ramp in red, a vertical one in green; photo 1: blue
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
+    img[..., 0], img[..., 1] = xx / w, yy / h
+    img[..., 2] = 0.5
+    other = img.copy()
+    other[..., 2] = 0.0
+    photos = Photos([img, other], [mask, mask], [])
+    sampler = tiny.PatchSampler(photos, size=8, photo_res=32, scales=(0.8, 1.25), min_fg=0.95)
+    p = (sampler.sample(400, torch.Generator().manual_seed(0)) + 1) / 2
+    assert p.shape == (400, 3, 8, 8)
+    red, green, blue = p[:, 0], p[:, 1], p[:, 2]
+    # one row of red is the same ramp in every row, one column of green likewise: one crop
+    torch.testing.assert_close(red, red[:, :1].expand_as(red))
+    torch.testing.assert_close(green, green[:, :, :1].expand_as(green))
+    assert ((green[:, 1:] - green[:, :-1]) > 0).all()  # top to bottom, never flipped in y
+    dx = (red[:, :, 1:] - red[:, :, :-1]).mean((1, 2))
+    assert (dx > 0).any() and (dx < 0).any()  # flipped in x and not
+    # the step of the ramp tells the scale (0.8 -> wider steps than 1.25)
+    steps = dx.abs()
+    assert steps.max() > 1.4 * steps.min()
+    assert (blue.flatten(1).std(1) < 1e-6).all() and set(
+        blue[:, 0, 0].round(decimals=2).tolist()
+    ) == {0.0, 0.5}
+    # on the foreground only: the white background has red = green = blue = 1
+    assert (p < 0.999).any(1).float().mean() == 1.0
+
+
 def test_foreground_crops_follow_the_alpha_and_carry_gradients():
     img = torch.rand(1, 3, 40, 40, requires_grad=True)
     alpha = torch.zeros(40, 40)
@@ -320,10 +355,16 @@ def test_the_prior_step_in_channels_last_and_fused_adamw_is_the_nchw_step():
     assert any(not torch.equal(pa, p0) for pa, p0 in moved)
 
 
-def test_the_prior_rate_decays_by_a_cosine_to_a_tenth():
-    rates = [tiny.prior_lr(1e-3, s, 100) for s in range(101)]
-    assert rates[0] == pytest.approx(1e-3) and rates[50] == pytest.approx(0.55e-3)
-    assert rates[100] == pytest.approx(1e-4) and all(np.diff(rates) <= 0)
+def test_the_prior_rate_warms_up_linearly_then_decays_to_its_final_fraction():
+    rates = [tiny.prior_lr(2e-3, s, 100, warmup=10, final=0.05) for s in range(101)]
+    np.testing.assert_allclose(rates[:10], 2e-3 * np.arange(1, 11) / 10)
+    assert rates[10] == pytest.approx(2e-3) and rates[100] == pytest.approx(1e-4)
+    assert all(np.diff(rates[10:]) <= 0)
+    # a short run warms up for a tenth of its steps at most
+    short = [tiny.prior_lr(2e-3, s, 20, warmup=10) for s in range(21)]
+    assert short[:4] == pytest.approx(
+        [1e-3, 2e-3, 2e-3, 2e-3 * (0.1 + 0.9 * 0.5 * (1 + np.cos(np.pi / 18)))]
+    )
 
 
 def test_the_bfloat16_prior_step_follows_the_float32_gradient():

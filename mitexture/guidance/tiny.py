@@ -118,16 +118,19 @@ def normalise_photos(photos, photo_res: int) -> list[tuple[torch.Tensor, torch.T
 class PatchSampler:
     """Random foreground patches of the normalised photos, with rescales and flips.
 
-    Patch centres are drawn among the pixels whose whole patch is at least ``min_fg``
-    foreground (found once per scale with a box filter), so no patch shows background.
+    Patch corners are drawn among the pixels whose whole patch is at least ``min_fg``
+    foreground (found once per scale with a box filter), so no patch shows background. Each
+    patch picks a scale, then a photo at that scale, then a position in it, uniformly. All
+    photos at all scales live in one flat (3, N) buffer, so a batch is one gather.
     """
 
     def __init__(self, photos, size: int, photo_res: int, scales=(0.8, 1.0, 1.25), min_fg=0.95):
         self.size = size
-        self.levels = []  # per scale: list of (image, valid centre indices)
+        flat, corners, widths = [], [], []  # per (scale, photo) entry
+        level_of = []  # the scale index of each entry
+        offset = 0
         base = normalise_photos(photos, photo_res)
-        for s in scales:
-            entries = []
+        for li, s in enumerate(scales):
             for im, m in base:
                 h, w = im.shape[1:]
                 hh, ww = max(size, round(h * s)), max(size, round(w * s))
@@ -136,27 +139,43 @@ class PatchSampler:
                 cover = F.avg_pool2d(ms[None], size, stride=1)[0, 0]  # (hh-size+1, ww-size+1)
                 idx = torch.nonzero(cover >= min_fg)
                 if len(idx):
-                    entries.append((ims, idx))
-            if entries:
-                self.levels.append(entries)
-        if not self.levels:
+                    flat.append(ims.reshape(3, -1))
+                    corners.append(offset + idx[:, 0] * ww + idx[:, 1])
+                    widths.append(ww)
+                    level_of.append(li)
+                    offset += hh * ww
+        if not flat:
             raise ValueError(
                 f"no {size}x{size} patch lies inside the photos' foreground; the objects are "
                 "too small or too thin for tiny.size"
             )
+        self.buffer = torch.cat(flat, 1)  # (3, N)
+        self.corners = torch.cat(corners)  # flat top-left indices, entry after entry
+        counts = torch.tensor([len(c) for c in corners])
+        self.corner_start = torch.cumsum(counts, 0) - counts
+        self.corner_count = counts
+        self.width = torch.tensor(widths)
+        levels = torch.tensor(level_of)
+        self.levels = torch.unique(levels)  # scales with at least one patch
+        # entries were appended scale by scale, so each scale's are one contiguous run
+        self.entry_count = torch.stack([(levels == li).sum() for li in self.levels])
+        self.entry_start = torch.cumsum(self.entry_count, 0) - self.entry_count
+        self._dy = torch.arange(size).view(1, size, 1)
+        self._dx = torch.arange(size).view(1, 1, size)
 
     def sample(self, n: int, gen: torch.Generator) -> torch.Tensor:
         """(n, 3, size, size) patches in [-1, 1]."""
-        out = []
-        for _ in range(n):
-            level = self.levels[int(torch.randint(len(self.levels), (1,), generator=gen))]
-            im, idx = level[int(torch.randint(len(level), (1,), generator=gen))]
-            y, x = idx[int(torch.randint(len(idx), (1,), generator=gen))].tolist()
-            p = im[:, y : y + self.size, x : x + self.size]
-            if bool(torch.rand((), generator=gen) < 0.5):
-                p = p.flip(-1)
-            out.append(p)
-        return torch.stack(out) * 2.0 - 1.0
+        u = torch.rand(4, n, generator=gen)
+        lvl = (u[0] * len(self.levels)).long().clamp_max(len(self.levels) - 1)
+        cnt = self.entry_count[lvl]
+        entry = self.entry_start[lvl] + (u[1] * cnt).long().clamp_max(cnt - 1)
+        cnt = self.corner_count[entry]
+        pos = self.corner_start[entry] + (u[2] * cnt).long().clamp_max(cnt - 1)
+        w = self.width[entry].view(n, 1, 1)
+        flip = (u[3] < 0.5).view(n, 1, 1)
+        dx = torch.where(flip, self.size - 1 - self._dx, self._dx)
+        index = self.corners[pos].view(n, 1, 1) + self._dy * w + dx  # (n, size, size)
+        return self.buffer[:, index].transpose(0, 1) * 2.0 - 1.0
 
 
 def foreground_crops(image, alpha, size: int, n: int, gen: torch.Generator, min_fg=0.9):
@@ -235,9 +254,15 @@ def prior_step(
     return float(loss.detach())
 
 
-def prior_lr(lr: float, step: int, steps: int) -> float:
-    """Cosine decay to 10 %: a from-scratch model needs a large rate early, a small one late."""
-    return lr * (0.1 + 0.45 * (1 + np.cos(np.pi * step / max(1, steps))))
+def prior_lr(lr: float, step: int, steps: int, warmup: int = 0, final: float = 0.1) -> float:
+    """Linear warm-up over ``warmup`` steps (at most a tenth of ``steps``: a short run is
+    not spent warming up), then a cosine decay to ``final`` x ``lr``: a from-scratch model
+    needs a large rate early, a small one late."""
+    warmup = min(warmup, steps // 10)
+    if step < warmup:
+        return lr * (step + 1) / warmup
+    x = (step - warmup) / max(1, steps - warmup)
+    return lr * (final + (1 - final) * 0.5 * (1 + np.cos(np.pi * x)))
 
 
 def train_tiny_prior(photos, tiny_cfg, *, seed: int = 0, progress: bool = True, device="cpu"):
@@ -259,7 +284,7 @@ def train_tiny_prior(photos, tiny_cfg, *, seed: int = 0, progress: bool = True, 
     bar = tqdm(range(c.steps), desc="personalize (tiny)", unit="step", disable=not progress)
     for step in bar:
         for g in opt.param_groups:
-            g["lr"] = prior_lr(c.lr, step, c.steps)
+            g["lr"] = prior_lr(c.lr, step, c.steps, c.warmup, c.lr_final)
         x0 = sampler.sample(c.batch, gen).to(device)
         noise = torch.randn(x0.shape, generator=gen).to(device)
         t = torch.randint(0, 1000, (x0.shape[0],), generator=gen).to(device)
