@@ -175,8 +175,7 @@ class PatchSampler:
         flip = (u[3] < 0.5).view(n, 1, 1)
         dx = torch.where(flip, self.size - 1 - self._dx, self._dx)
         index = self.corners[pos].view(n, 1, 1) + self._dy * w + dx  # (n, size, size)
-        # (n, 3, size, size) in memory order: the convolutions read a contiguous batch
-        return self.buffer[:, index].transpose(0, 1).contiguous() * 2.0 - 1.0
+        return self.buffer[:, index].transpose(0, 1) * 2.0 - 1.0
 
 
 def foreground_crops(image, alpha, size: int, n: int, gen: torch.Generator, min_fg=0.9):
