@@ -39,6 +39,10 @@ class RenderConfig:
     """Threads for Dr.Jit and torch together (0 = all cores)."""
     rfilter: Literal["box", "gaussian", "tent"] = "box"
     """Film reconstruction filter (box integrates each pixel exactly)."""
+    sampler: Literal["independent", "multijitter"] = "independent"
+    """Mitsuba sampler of the renders: independent (uniform random numbers) or multijitter
+    (stratified in each dimension, any sample count: less Monte Carlo noise for the same spp
+    where the light comes from a few small bright regions)."""
     views_res: int = 512
     """Size of the 4 standard views written to renders/ at the end."""
     views_spp: int = 64
@@ -261,11 +265,17 @@ class OptimConfig(OptimBase):
     metallic_prior: float = 0.005
     """Weight of mean(metallic): where photos cannot tell a dark metal from a dark
     dielectric, prefer the dielectric (metallic 0)."""
+    moment_floor: float = 1.0
+    """Bitmap texels: Adam's second moment is floored at this times its level's mean over
+    the texels with gradients (0 = plain Adam). Plain Adam moves every texel by about lr a
+    step whatever its evidence, so texels few pixels see random-walk on Monte Carlo noise
+    into speckle; floored, texels with weaker gradients than their level's typical one move
+    in proportion to them, as under SGD (benchmarks/README.md, fit_grid.py)."""
 
     def validate(self) -> None:
         super().validate()
         _positive(self, "batch")
-        _positive(self, "metallic_prior", zero=True)
+        _positive(self, "metallic_prior", "moment_floor", zero=True)
 
 
 @dataclass

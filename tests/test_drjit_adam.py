@@ -10,6 +10,7 @@ are the reasons DrJitAdam is not the library's (beside a kernel and a full pass 
 from __future__ import annotations
 
 import numpy as np
+import pytest
 import torch
 
 from mitexture.render import init
@@ -78,3 +79,40 @@ def test_adam_equals_torch_at_a_fits_gradient_scale():
             a, b = sd["state"][lvl][k].numpy(), sd_t["state"][lvl][k].numpy()
             np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-3 * float(np.abs(b).max()))
         assert float(sd["state"][lvl]["step"]) == 5
+
+
+def test_the_moment_floor_moves_weakly_observed_texels_in_proportion_to_their_evidence():
+    """optim.moment_floor: texels whose gradients are far weaker than their level's typical
+    one (a texel few pixels see) move in proportion to their gradient, not by about lr as
+    under plain Adam, while texels at the typical size move as plain Adam moves them; the
+    moments (the checkpoint) are plain Adam's either way; texels without gradient (outside
+    the charts) do not lower the level's mean."""
+    rng = np.random.default_rng(1)
+    moved = {}
+    for floor in (0.0, 1.0):
+        tex = DrJitBitmapTexture(16, 1, material_skip=0)
+        n = dr.width(tex.levels[0]["albedo"])
+        strong = np.arange(n) % 4 == 0  # a quarter of the texels: the typical gradient
+        unseen = np.arange(n) % 4 == 1
+        opt = DrJitAdam(tex, [{"levels": [0], "lr": 0.01, "base_lr": 0.01}], moment_floor=floor)
+        start = np.array(tex.levels[0]["albedo"])
+        for _ in range(10):
+            g = {}
+            for k, v in tex.levels[0].items():
+                w = dr.width(v)
+                a = np.where(np.arange(w) % 4 == 0, 1e-6, 1e-8) * rng.choice([-1.0, 1.0], w)
+                a[np.arange(w) % 4 == 1] = 0.0
+                g[k] = mi.Float(a.astype(np.float32))
+            tex.grads = [g]
+            opt.step()
+            tex.maps()
+        d = np.abs(np.array(tex.levels[0]["albedo"]) - start)
+        moved[floor] = (d[strong].mean(), d[~strong & ~unseen].mean(), d[unseen].max())
+        state = opt.state_dict()["state"][0]["exp_avg_sq"]
+        assert float(state.max()) > 0
+    adam_strong, adam_weak, _ = moved[0.0]
+    strong_, weak_, unseen_ = moved[1.0]
+    assert adam_weak > 0.3 * adam_strong  # plain Adam: the weak texels move nearly as far
+    assert weak_ < 0.05 * strong_  # floored: 100x weaker gradients, far smaller steps
+    assert strong_ == pytest.approx(adam_strong, rel=0.35)
+    assert unseen_ == 0.0

@@ -325,3 +325,23 @@ def test_an_open_surface_is_textured_from_behind_too():
     assert on.sum() > 50
     f_mean, b_mean = front[on, :3].mean(), back[on, :3].mean()
     assert f_mean > 0.3 and abs(b_mean - f_mean) < 0.05 * f_mean
+
+
+def test_the_multijitter_sampler_is_unbiased_with_less_noise_at_the_same_spp(sphere):
+    """render.sampler multijitter: under a small bright window (light from a few directions,
+    where a fit's noise comes from) the same mean as independent samples, with less
+    variance from seed to seed at a fit's 8 spp."""
+    env = np.full((32, 64, 3), 0.05, np.float32)
+    env[6:10, 20:26] = 40.0  # a window above and to the side
+    cam = orbit_camera(20.0, 10.0, DIST, width=RES)
+    maps = constant_maps(4, 0.6, 0.4, 0.0)
+    stats = {}
+    for kind in ("independent", "multijitter"):
+        r = Renderer(sphere, env, texture_res=4, sampler=kind)
+        imgs = np.stack([r.render(maps, cam, spp=8, seed=s).numpy()[..., :3] for s in range(12)])
+        stats[kind] = (imgs.mean(0), imgs.var(0).mean())
+    (mean_i, var_i), (mean_m, var_m) = stats["independent"], stats["multijitter"]
+    assert var_m < 0.7 * var_i, (var_m, var_i)
+    hit = mean_i.sum(-1) > 0
+    # unbiased: the means agree to within their own noise (12 x 8 samples each)
+    assert abs(mean_m[hit].mean() - mean_i[hit].mean()) < 0.05 * mean_i[hit].mean()

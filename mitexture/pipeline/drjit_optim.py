@@ -46,8 +46,16 @@ class DrJitAdam:
       carries its gradients by hand, and keeps no ``state_dict`` in torch's layout.
     """
 
-    def __init__(self, texture, groups: list[dict], betas=(0.9, 0.99), eps: float = 1e-8):
+    def __init__(
+        self,
+        texture,
+        groups: list[dict],
+        betas=(0.9, 0.99),
+        eps: float = 1e-8,
+        moment_floor: float = 0.0,
+    ):
         self.texture = texture
+        self.moment_floor = float(moment_floor)
         self.param_groups = [dict(g) for g in groups]
         self.betas, self.eps = tuple(float(b) for b in betas), float(eps)
         self.t = [0] * texture.n_levels
@@ -80,13 +88,25 @@ class DrJitAdam:
                     m = dr.fma(self.exp_avg[lvl][k], b1, (1 - b1) * g)
                     v = dr.fma(self.exp_avg_sq[lvl][k], b2, (1 - b2) * g * g)
                     self.exp_avg[lvl][k], self.exp_avg_sq[lvl][k] = m, v
-                    new[k] = p - step_size * m / (dr.sqrt(v) / bc2_sqrt + self.eps)
+                    if self.moment_floor > 0:
+                        v_level = self._level_moment(v)
+                        denom = dr.sqrt(dr.maximum(v, v_level * self.moment_floor))
+                    else:
+                        denom = dr.sqrt(v)
+                    new[k] = p - step_size * m / (denom / bc2_sqrt + self.eps)
                     if lvl == tex.native_level(k):
                         tex.defer([m, v, new[k]])  # fused into the next maps()
                     else:
                         fresh += [m, v, new[k]]
                 tex.set_level(lvl, new)
         dr.schedule(fresh)  # evaluated with the moving average's update, in one pass
+
+    @staticmethod
+    def _level_moment(v):
+        """The mean second moment over the level's texels that have one (a width-1 array;
+        texels no pixel has reached, outside the uv charts, do not dilute it)."""
+        dr.eval(v)  # the reduction reads it; the update kernel reads it back
+        return dr.sum(v) / dr.maximum(mi.Float(dr.count(v > 0)), 1.0)
 
     def state_dict(self) -> dict:
         """``torch.optim.Adam``'s layout: per level ``step``, ``exp_avg``, ``exp_avg_sq``."""

@@ -39,6 +39,7 @@ class Renderer:
         variant: str = "llvm_ad_rgb",
         threads: int = 0,
         rfilter: str = "box",
+        sampler: str = "independent",
     ):
         self.mi = mi = init(variant, threads)
         import drjit as dr
@@ -60,6 +61,7 @@ class Renderer:
             envmap_rotation_deg=envmap_rotation_deg,
             max_depth=max_depth,
             rfilter=rfilter,
+            sampler=sampler,
             frame=self.frame,
         )
         self.params = mi.traverse(self.scene)
@@ -256,4 +258,5 @@ def make_renderer(
         variant=rc.variant,
         threads=rc.threads,
         rfilter=rc.rfilter,
+        sampler=rc.sampler,
     )

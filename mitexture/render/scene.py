@@ -97,6 +97,7 @@ def build_scene(
     height: int = 256,
     fov_x_deg: float = 40.0,
     rfilter: str = "box",
+    sampler: str = "independent",
     frame=None,
 ):
     """The Mitsuba scene of a textured mesh lit by an envmap (emitters hidden from the camera),
@@ -133,7 +134,7 @@ def build_scene(
             "pixel_format": "rgba",
             "rfilter": {"type": rfilter},
         },
-        "sampler": {"type": "independent"},
+        "sampler": {"type": sampler},
     }
     return mi.load_dict(
         {

@@ -193,7 +193,7 @@ class DrJitBitmapTexture(BitmapLayout):
             ]
         else:
             groups = [{"levels": list(range(n)), "lr": optim.lr, "base_lr": optim.lr}]
-        return DrJitAdam(self, groups)
+        return DrJitAdam(self, groups, moment_floor=optim.moment_floor)
 
     def make_average(self, decay: float):
         """:class:`~mitexture.pipeline.drjit_optim.DrJitEMA` of the levels."""
