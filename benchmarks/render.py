@@ -120,6 +120,7 @@ class Bare:
     """The Mitsuba tutorial loop (its own scene, same mesh/maps/envmap/integrator)."""
 
     def __init__(self, mi, dr, mesh, env_path, camera, ref, tex_res, spp):
+        from mitexture.config import FitRenderConfig
         from mitexture.render.scene import mitsuba_mesh
 
         self.mi, self.dr, self.spp = mi, dr, spp
@@ -164,7 +165,8 @@ class Bare:
                         "pixel_format": "rgba",
                         "rfilter": {"type": "box"},
                     },
-                    "sampler": {"type": "independent"},
+                    # the fit's own sampler: the same settings, the loop's cost alone
+                    "sampler": {"type": FitRenderConfig().sampler},
                 },
             }
         )

@@ -41,8 +41,7 @@ class RenderConfig:
     """Film reconstruction filter (box integrates each pixel exactly)."""
     sampler: Literal["independent", "multijitter"] = "independent"
     """Mitsuba sampler of the renders: independent (uniform random numbers) or multijitter
-    (stratified in each dimension, any sample count: less Monte Carlo noise for the same spp
-    where the light comes from a few small bright regions)."""
+    (stratified in each dimension, for any sample count)."""
     views_res: int = 512
     """Size of the 4 standard views written to renders/ at the end."""
     views_spp: int = 64
@@ -66,6 +65,10 @@ class FitRenderConfig(RenderConfig):
     adjoint, so samples in the image buy most of what samples in both buy, for less: under
     the warehouse's lamps 8 / 4 relights 0.5-1.5 dB better than 4 / 4 for 6-18 % more time
     per step (benchmarks/README.md, fit_grid.py)."""
+    sampler: Literal["independent", "multijitter"] = "multijitter"
+    """multijitter: a fit's error is mostly its renders' Monte Carlo noise, and stratified
+    samples halve its variance at 8 spp under a window-lit interior for about 1.1x the
+    render's time (benchmarks/README.md, fit_grid.py)."""
 
     def validate(self) -> None:
         super().validate()

@@ -43,11 +43,10 @@ class DemoSettings:
     eval_spp: int = 16
 
 
-DEMO = DemoSettings(overrides=("optim.steps=250", "tiny.steps=900"))
-"""What ``mitexture demo`` runs. The tiny backend's defaults take about 6 minutes on 2 cores
-from a cold cache (the prior 3, 400 distillation steps 2.5); the demo's bar is 5 minutes for
-everything, so it trains the prior for 900 steps and distils for 250 (measurements in
-``benchmarks/README.md``)."""
+DEMO = DemoSettings(overrides=("optim.steps=250",))
+"""What ``mitexture demo`` runs. The demo's bar is 5 minutes for everything from a cold cache
+on 2 cores, so it distils for 250 steps instead of the default's 400; the prior trains as by
+default (750 steps; measurements in ``benchmarks/README.md``)."""
 
 
 def prepare_out(out: Path) -> None:
