@@ -65,6 +65,11 @@ class FitRenderConfig(RenderConfig):
     adjoint, so samples in the image buy most of what samples in both buy, for less: under
     the warehouse's lamps 8 / 4 relights 0.5-1.5 dB better than 4 / 4 for 6-18 % more time
     per step (benchmarks/README.md, fit_grid.py)."""
+    max_depth: int = 3
+    """3: one indirect bounce. Real objects interreflect, and what direct light alone cannot
+    explain is baked into the albedo: relit, evo_bowl's inside under a warehouse's lamps
+    26.4 -> 29.2 dB, spot under st_fagans 31.9 -> 32.7 dB, for 1.5-1.7x the step
+    (benchmarks/README.md, fit_grid.py)."""
     sampler: Literal["independent", "multijitter"] = "multijitter"
     """multijitter: a fit's error is mostly its renders' Monte Carlo noise, and stratified
     samples halve its variance at 8 spp under a window-lit interior for about 1.1x the

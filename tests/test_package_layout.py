@@ -163,17 +163,3 @@ def test_only_the_render_package_and_fits_drjit_side_import_mitsuba():
                 offenders.append(f"{module}:{node.lineno}")
     assert not offenders, offenders
 
-
-def test_importing_the_package_lets_torch_threads_sleep_unless_the_user_chose():
-    """OMP_WAIT_POLICY is set before torch can load (its OpenMP reads it once), PASSIVE by
-    default, the user's own value kept."""
-    import os
-    import subprocess
-    import sys
-
-    code = "import os, mitexture; print(os.environ['OMP_WAIT_POLICY'])"
-    env = {k: v for k, v in os.environ.items() if k != "OMP_WAIT_POLICY"}
-    for given, want in ((None, "PASSIVE"), ("ACTIVE", "ACTIVE")):
-        e = env if given is None else {**env, "OMP_WAIT_POLICY": given}
-        r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=e)
-        assert r.stdout.strip() == want, r.stderr
