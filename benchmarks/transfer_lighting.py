@@ -51,6 +51,45 @@ LIGHTS = {  # name -> (hdri file or None for --envmap, brightness factor, add a 
     "interior": ("st_fagans_interior_1k.hdr", 1.0, False),
 }
 SCORES = ("colour_ratio", "patch_ratio", "luminance_detail_ratio", "chroma_detail_ratio")
+PROTOCOL = ROOT.parent / "shared" / "protocol" / "score_transfer.py"
+"""The held-out pairs' scorer (its own renderer, none of mitexture's code), when present."""
+
+
+def rgba_photos(photos: Path, masks: Path, out: Path) -> Path:
+    """The photos as RGBA PNGs (alpha = the run's masks), as the protocol's scorer reads them."""
+    import numpy as np
+    from PIL import Image
+
+    from mitexture.assets.photos import load_photos
+
+    if out.is_dir():
+        return out
+    ph = load_photos(photos, masks)
+    tmp = out.with_name(out.name + ".part")
+    tmp.mkdir(parents=True, exist_ok=True)
+    for path, img, m in zip(ph.paths, ph.images, ph.masks, strict=True):
+        rgba = np.concatenate([img, m[..., None]], -1)
+        Image.fromarray((np.clip(rgba, 0, 1) * 255 + 0.5).astype(np.uint8), "RGBA").save(
+            tmp / f"{Path(path).stem}.png"
+        )
+    tmp.rename(out)
+    return out
+
+
+def protocol_scores(result: Path, rgba: Path, envmap: Path, relight: Path) -> dict:
+    """score_transfer.py's scores of ``result`` under its envmap and relit (its own process)."""
+    import subprocess
+
+    done = subprocess.run(
+        [sys.executable, str(PROTOCOL), str(result), str(rgba), str(envmap), str(relight)],
+        capture_output=True, text=True, cwd=PROTOCOL.parent, check=True,
+    )  # fmt: skip
+    out = json.loads(done.stdout.strip().splitlines()[-1])
+    keys = {"ratio_color": "colour", "ratio_patch": "patch", "detail_ratio": "lum_detail",
+            "chroma_detail_ratio": "chroma_detail"}  # fmt: skip
+    row = {f"p_own_{v}": out[k] for k, v in keys.items()}
+    row.update({f"p_relit_{v}": out["relit"][k] for k, v in keys.items()})
+    return row
 
 
 def light_file(name: str, envmap: str, work: Path) -> Path:
@@ -119,6 +158,9 @@ def main() -> int:
             "minutes": wall / 60,
             "prior_cached": metrics["personalize"]["cached"],
         }
+        if PROTOCOL.is_file():
+            rgba = rgba_photos(photos, out / "inputs" / "masks", work / "rgba_photos")
+            row.update(protocol_scores(out, rgba, env, DATA / "hdri" / args.relight))
         rows.append(row)
         print(json.dumps(row), flush=True)
         first = sorted(p for p in photos.iterdir() if p.suffix.lower() in (".jpg", ".png"))[0]
@@ -143,6 +185,18 @@ def main() -> int:
             f"{r['own_chroma_detail_ratio']:.2f} | {100 * r['albedo_white_share']:.0f} % | "
             f"{r['minutes']:.1f} |"
         )
+    if all("p_relit_colour" in r for r in rows):
+        print(f"\nthe protocol's scorer (score_transfer.py), relit under {args.relight}:")
+        print("| light | relit colour | relit patch | relit lum. detail | relit chroma detail "
+              "| own colour / patch | own chroma detail |")  # fmt: skip
+        print("|---|---|---|---|---|---|---|")
+        for r in rows:
+            print(
+                f"| {r['light']} | {r['p_relit_colour']:.2f} | {r['p_relit_patch']:.2f} | "
+                f"{r['p_relit_lum_detail']:.2f} | {r['p_relit_chroma_detail']:.2f} | "
+                f"{r['p_own_colour']:.2f} / {r['p_own_patch']:.2f} | "
+                f"{r['p_own_chroma_detail']:.2f} |"
+            )
     im = Image.new("RGB", (5 * 196, len(sheet) * 196), "white")
     for i, tiles in enumerate(sheet):
         for j, t in enumerate(tiles[:5]):

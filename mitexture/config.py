@@ -103,10 +103,22 @@ class TransferRenderConfig(RenderConfig):
     luminance (the photos are auto-exposed; an envmap scaled by s gives the same texture);
     a number: that multiplier (1 = the envmap's brightness as given). The envmap keeps its
     brightness for relighting and the exports (mitexture/render/exposure.py)."""
+    light_rotation: Literal["fixed", "random"] = "fixed"
+    """How the envmap is turned about +Y during the distillation. fixed: always at
+    envmap.rotation_deg. random: each step at an azimuth of its own (uniform, on top of
+    envmap.rotation_deg), so a sun or a window lights every side of the object in turn and
+    no side's light or shadow is worth baking into the albedo; measured worse under a sun
+    (the texture turns to glossy metal patches instead: benchmarks/README.md,
+    transfer_lighting.py), so not the default. The exposure, the views, the report and the
+    exports use envmap.rotation_deg either way."""
 
     def validate(self) -> None:
         super().validate()
         _positive(self, "forward_spp", zero=True)  # 0 = render.spp
+        if self.light_rotation not in ("fixed", "random"):
+            raise MitextureError(
+                f"render.light_rotation must be fixed or random, got {self.light_rotation!r}"
+            )
         if self.exposure != "auto" and not self.exposure > 0:
             raise MitextureError(f"render.exposure must be auto or > 0, got {self.exposure}")
 
@@ -130,9 +142,15 @@ class TextureConfig:
     res / 2**(detail_skip + material_skip) at most (a prior; they are far less observable
     than albedo)."""
     chroma_skip: int = 0
-    """Finest pyramid levels whose albedo is one grey channel (a luminance offset added to
-    R, G and B alike): colour varies at res / 2**(detail_skip + chroma_skip) at most, while
-    luminance detail keeps every level (a prior against per-texel colour grain)."""
+    """Finest pyramid levels whose albedo is one grey channel: colour varies at
+    res / 2**(detail_skip + chroma_skip) at most, while luminance detail keeps every level
+    (a prior against per-texel colour grain)."""
+    grey_detail: Literal["relative", "additive"] = "relative"
+    """What chroma_skip's grey levels do to the coarser levels' colour. relative: scale it
+    (albedo = colour * (1 + detail): a dark or bright texel keeps its hue); additive: add
+    the same offset to R, G and B (a dark offset on a saturated colour clips its weakest
+    channel at 0 first and leaves a speck of stronger colour; benchmarks/README.md,
+    transfer_lighting.py)."""
     detail_skip: int | Literal["auto"] = "auto"
     """Finest levels of res, res/2, ... left out of the bitmap pyramid (the maps are the
     bilinear upsampling of the rest). ``auto``: fit measures how many texels one pixel of
@@ -145,6 +163,11 @@ class TextureConfig:
     """Initial roughness."""
     init_metallic: float = 0.0
     """Initial metallic."""
+    metallic_margin: float = 0.0
+    """Bitmaps: the metallic parameters start this far below init_metallic (the map starts
+    at max(0, init_metallic - margin)), a prior that metallic appears only where the
+    gradients keep asking for it (about margin / lr steps of a steady push), not where their
+    noise random-walks it up (benchmarks/README.md, transfer_lighting.py)."""
     init_from_photos: bool = False
     """transfer: start the albedo at the photos' mean foreground colour instead of
     init_albedo (bitmap textures)."""
@@ -161,7 +184,11 @@ class TextureConfig:
                 f"texture.kind must be one of {', '.join(texture_kinds())}, got {self.kind!r}"
             )
         _positive(self, "res", "levels")
-        _positive(self, "material_skip", "chroma_skip", zero=True)
+        _positive(self, "material_skip", "chroma_skip", "metallic_margin", zero=True)
+        if self.grey_detail not in ("relative", "additive"):
+            raise MitextureError(
+                f"texture.grey_detail must be relative or additive, got {self.grey_detail!r}"
+            )
         if self.detail_skip != "auto" and self.detail_skip < 0:
             raise MitextureError("texture.detail_skip must be 'auto' or >= 0")
         if not 0.0 <= self.roughness_min < self.roughness_max <= 1.0:

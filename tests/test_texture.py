@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 import torch
 
 from mitexture.texture.bitmap import BitmapTexture, total_variation
@@ -73,13 +74,8 @@ def opponent(albedo: torch.Tensor) -> torch.Tensor:
     return torch.stack([r - g, (r + g) / 2 - b], -1)
 
 
-def test_chroma_skip_leaves_colour_to_the_coarse_levels():
-    """Below chroma_skip a level is one grey channel: the maps' opponent chroma is that of
-    the coarse levels alone, their luminance has the fine detail, and the grey channel's
-    gradient is the sum of the map's R, G and B gradients."""
-    tex = BitmapTexture(32, 4, material_skip=1, chroma_skip=2)
-    assert [tex.level_channels(i) for i in range(4)] == [1, 3, 5, 5]
-    assert [p.shape[0] for p in tex.pyramid] == [1, 3, 5, 5]
+def _fine_and_coarse(tex):
+    """The albedo of ``tex`` after small random levels, and without its two finest."""
     torch.manual_seed(0)
     with torch.no_grad():
         for p in tex.pyramid[:-1]:
@@ -93,6 +89,40 @@ def test_chroma_skip_leaves_colour_to_the_coarse_levels():
         coarse = tex.maps()["albedo"]
         for p, f in zip(tex.pyramid[:2], fine, strict=True):
             p.copy_(f)
+    return full, coarse
+
+
+def test_relative_grey_detail_scales_the_coarse_colour():
+    """grey_detail relative (the default): below chroma_skip a level is one grey channel, a
+    luminance offset along the coarse levels' colour, so every texel keeps the coarse hue and
+    saturation (R : G : B) while its luminance has the fine detail; the grey channel's
+    gradient is the map's gradient along that colour over its luminance."""
+    tex = BitmapTexture(32, 4, material_skip=1, chroma_skip=2, init_albedo=0.4)
+    assert tex.grey_detail == "relative"
+    with torch.no_grad():  # a saturated brown: an offset would change its hue
+        tex.pyramid[-1][:3] = torch.tensor([0.45, 0.23, 0.12])[:, None, None]
+    full, coarse = _fine_and_coarse(tex)
+    ratio = full / coarse
+    torch.testing.assert_close(ratio[..., 0], ratio[..., 1], atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(ratio[..., 0], ratio[..., 2], atol=1e-5, rtol=1e-5)
+    assert (ratio[..., 0] - 1).abs().max() > 0.05  # the grey levels' detail
+    assert (opponent(full) - opponent(coarse)).abs().max() > 1e-3  # not an offset
+    lum = torch.tensor([0.2126, 0.7152, 0.0722])
+    w = torch.randn(32, 32, 3)
+    (tex.maps()["albedo"] * w).sum().backward()
+    coarse = coarse.detach()
+    want = (w * coarse).sum(-1) / (coarse @ lum)
+    torch.testing.assert_close(tex.pyramid[0].grad[0], want, atol=1e-4, rtol=1e-4)
+
+
+def test_chroma_skip_leaves_colour_to_the_coarse_levels():
+    """grey_detail additive: below chroma_skip a level is one grey channel: the maps'
+    opponent chroma is that of the coarse levels alone, their luminance has the fine
+    detail, and the grey channel's gradient is the sum of the map's R, G and B gradients."""
+    tex = BitmapTexture(32, 4, material_skip=1, chroma_skip=2, grey_detail="additive")
+    assert [tex.level_channels(i) for i in range(4)] == [1, 3, 5, 5]
+    assert [p.shape[0] for p in tex.pyramid] == [1, 3, 5, 5]
+    full, coarse = _fine_and_coarse(tex)
     torch.testing.assert_close(opponent(full), opponent(coarse), atol=1e-6, rtol=0)
     lum = torch.tensor([0.2126, 0.7152, 0.0722])
     assert ((full - coarse) @ lum).abs().max() > 0.05  # the grey levels' luminance detail
@@ -101,7 +131,8 @@ def test_chroma_skip_leaves_colour_to_the_coarse_levels():
     torch.testing.assert_close(tex.pyramid[0].grad[0], w.sum(-1), atol=1e-5, rtol=1e-5)
 
 
-def test_set_maps_with_chroma_skip_keeps_luminance_and_coarse_colour():
+@pytest.mark.parametrize("grey_detail", ["relative", "additive"])
+def test_set_maps_with_chroma_skip_keeps_luminance_and_coarse_colour(grey_detail):
     """set_maps puts colour at level chroma_skip and the luminance the coarse colour misses
     in the grey finest level: the maps' luminance is the input's, their chroma the input's
     area average (here a map whose colour varies at 4x4: nearly the input)."""
@@ -112,20 +143,24 @@ def test_set_maps_with_chroma_skip_keeps_luminance_and_coarse_colour():
         align_corners=False,
     )[0].permute(1, 2, 0)  # fmt: skip
     grey = torch.from_numpy(rng.uniform(-0.1, 0.1, (32, 32, 1)).astype(np.float32))
-    albedo = (colour + grey).numpy()
+    # fine detail of the kind each mode holds exactly: an offset, or a brightness factor
+    lum = torch.tensor([0.2126, 0.7152, 0.0722])
+    along = colour / (colour @ lum)[..., None]  # unit luminance, the colour's hue
+    albedo = (colour + grey if grey_detail == "additive" else colour + grey * along).numpy()
     maps = {
         "albedo": albedo,
         "roughness": np.full((32, 32, 1), 0.4, np.float32),
         "metallic": np.zeros((32, 32, 1), np.float32),
     }
-    tex = BitmapTexture(32, 3, chroma_skip=2)
+    tex = BitmapTexture(32, 3, chroma_skip=2, grey_detail=grey_detail)
     tex.set_maps(maps)
     got = tex.maps()["albedo"].detach()
     lum = torch.tensor([0.2126, 0.7152, 0.0722])
     torch.testing.assert_close(got @ lum, torch.from_numpy(albedo) @ lum, atol=1e-5, rtol=0)
     # the colour survives as far as an 8x8 pyramid level can hold it
+    # (relative: the fine detail scales the coarse colour's error too)
     err = (opponent(got) - opponent(torch.from_numpy(albedo))).abs()
-    assert err.mean() < 0.02 and err.max() < 0.1, (err.mean(), err.max())
+    assert err.mean() < 0.02 and err.max() < 0.12, (err.mean(), err.max())
     torch.testing.assert_close(tex.maps()["roughness"].detach(), torch.full((32, 32, 1), 0.4))
 
 
@@ -146,3 +181,27 @@ def test_chroma_skip_config_and_fit_backend():
     other = BitmapTexture(32, 3, material_skip=2)
     with pytest.raises(RuntimeError):
         tex.load_state_dict(other.state_dict())
+
+
+def test_metallic_margin_lets_only_a_steady_push_make_metal():
+    """texture.metallic_margin: the map starts at 0, zero-mean gradient noise leaves it there
+    over a run's worth of Adam steps, and a steady push makes metal after about margin / lr
+    steps; without the margin the same noise random-walks metallic up."""
+
+    def run(margin, drift):
+        tex = BitmapTexture(16, 2, metallic_margin=margin)
+        opt = torch.optim.Adam(tex.parameters(), lr=0.01)
+        g = torch.Generator().manual_seed(0)
+        for _ in range(300):
+            opt.zero_grad()
+            noise = torch.randn(16, 16, 1, generator=g)
+            (tex.maps()["metallic"] * -(noise + drift)).sum().backward()
+            opt.step()
+        return tex.maps()["metallic"].detach()
+
+    start = BitmapTexture(16, 2, metallic_margin=0.5).maps()["metallic"].detach()
+    assert float(start.max()) == 0.0
+    free, held = run(0.0, 0.0), run(0.5, 0.0)
+    assert free.mean() > 0.05  # noise alone: metal appears
+    assert held.mean() < 0.2 * free.mean()  # the margin holds most of it at 0
+    assert run(0.5, 1.0).min() > 0.5  # a steady push still gets through

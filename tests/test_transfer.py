@@ -293,3 +293,45 @@ def test_bad_inputs_are_one_line_errors(inputs, tiny_sd_dirs, cache, tmp_path, c
         assert not out.exists()
     assert main(["transfer", "--out", str(out)]) == 2
     assert "--images" in capsys.readouterr().err
+
+
+def test_each_step_sees_the_envmap_turned_to_its_own_azimuth(sphere, grad_env):
+    """render.light_rotation random: a step's renders (the backward's included, inside
+    compute) see the envmap at light_azimuth(cfg, step), the same as a renderer built at that
+    rotation; after the step, every render sees the run's own envmap.rotation_deg again.
+    fixed: the step sees the run's own light."""
+    from conftest import constant_maps
+
+    from mitexture.config import load_transfer_config
+    from mitexture.pipeline.transfer import Distiller, light_azimuth
+    from mitexture.render.bridge import Renderer
+    from mitexture.render.camera import orbit_camera
+
+    cfg = load_transfer_config(
+        None, ["envmap.rotation_deg=25", "seed=3", "render.light_rotation=random"]
+    )
+    maps = constant_maps(16, albedo=0.6, roughness=0.3)
+    cam = orbit_camera(20, 15, 3.2, (0, 0, 0), 40, 24)
+
+    def look(r):
+        return r.render_image(maps, cam, spp=16, seed=1)
+
+    renderer = Renderer(sphere, grad_env, texture_res=16, envmap_rotation_deg=25)
+    own = look(renderer)
+    dist = object.__new__(Distiller)  # the rotation only: no models needed
+    dist.cfg, dist.renderer = cfg, renderer
+    seen = {}
+    dist._compute = lambda step, timings: seen.setdefault(step, look(renderer))
+    for step in (0, 1):
+        dist.compute(step, None)
+        want = look(Renderer(sphere, grad_env, texture_res=16,
+                             envmap_rotation_deg=light_azimuth(cfg, step)))  # fmt: skip
+        np.testing.assert_allclose(seen[step], want, atol=1e-6)
+        np.testing.assert_allclose(look(renderer), own, atol=1e-6)  # turned back
+    assert np.abs(seen[0] - seen[1]).max() > 1e-2  # two steps, two lights
+    assert light_azimuth(cfg, 1) == light_azimuth(cfg, 1) != light_azimuth(cfg, 2)
+
+    cfg_fixed = load_transfer_config(None, ["envmap.rotation_deg=25"])  # fixed: the default
+    dist.cfg, seen = cfg_fixed, {}
+    dist.compute(0, None)
+    np.testing.assert_allclose(seen[0], own, atol=1e-6)

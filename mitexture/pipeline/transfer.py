@@ -51,6 +51,13 @@ def sample_camera(cfg: TransferConfig, mesh, step: int, res: int):
     return orbit_camera(az, el, dist, mesh.center, fov, res), az, el
 
 
+def light_azimuth(cfg: TransferConfig, step: int) -> float:
+    """The envmap's rotation about +Y at ``step`` under ``render.light_rotation: random``:
+    envmap.rotation_deg plus an azimuth uniform in [0, 360), a function of (seed, step)."""
+    rng = np.random.default_rng([cfg.seed, step, 0x11])
+    return float(cfg.envmap.rotation_deg + rng.uniform(0.0, 360.0))
+
+
 def render_for_prior(renderer, maps: dict, camera, *, spp: int, forward_spp: int, seed: int):
     """The render a distillation step hands the denoisers: linear RGBA (H, W, 4) with the
     value of a ``forward_spp`` render and the gradient of an ``spp`` one.
@@ -127,7 +134,20 @@ class Distiller:
         return torch.Generator().manual_seed(self.cfg.seed * 1_000_003 + step)
 
     def compute(self, step: int, timings) -> dict:
-        """Forward and backward of the texture's loss at ``step``."""
+        """Forward and backward of the texture's loss at ``step``, under the envmap turned to
+        the step's azimuth (``render.light_rotation``: random) and turned back after the
+        backward pass (which re-renders with the scene as it is then)."""
+        cfg = self.cfg
+        turned = cfg.render.light_rotation == "random"
+        if turned:
+            self.renderer.set_envmap(rotation_deg=light_azimuth(cfg, step))
+        try:
+            return self._compute(step, timings)
+        finally:  # every other render (exposure, views, exports) sees the run's own light
+            if turned:
+                self.renderer.set_envmap(rotation_deg=cfg.envmap.rotation_deg)
+
+    def _compute(self, step: int, timings) -> dict:
         import torch
 
         from ..guidance.camera_encoder import camera_features
@@ -275,7 +295,8 @@ def run_exposure(cfg: TransferConfig, renderer, mesh, photos, albedo_linear) -> 
         return float(cfg.render.exposure)
     t = cfg.texture
     res = (t.res, t.res)  # the renderer's maps (make_renderer's texture_res)
-    value = {"albedo": albedo_linear, "roughness": t.init_roughness, "metallic": t.init_metallic}
+    metallic = min(max(t.init_metallic - t.metallic_margin, 0.0), 1.0)  # the map's start
+    value = {"albedo": albedo_linear, "roughness": t.init_roughness, "metallic": metallic}
     maps = {
         k: np.broadcast_to(np.asarray(v, np.float32), (*res, CHANNELS[k])).copy()
         for k, v in value.items()

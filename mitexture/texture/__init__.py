@@ -82,6 +82,7 @@ def _bitmap(cfg, *, device, mesh, detail_skip, backend, checkpoint):
         init_metallic=tc.init_metallic,
         roughness_range=(tc.roughness_min, tc.roughness_max),
         material_skip=tc.material_skip,
+        metallic_margin=tc.metallic_margin,
         detail_skip=resolve_detail_skip(tc, detail_skip),
     )
     if backend == "drjit" and not tc.chroma_skip:
@@ -92,7 +93,14 @@ def _bitmap(cfg, *, device, mesh, detail_skip, backend, checkpoint):
 
     # a grey-detail pyramid (texture.chroma_skip) exists as a torch module only: fit's step
     # then brings its maps across the bridge, as the hash-grid field's
-    return BitmapTexture(tc.res, tc.levels, device=device, chroma_skip=tc.chroma_skip, **kw)
+    return BitmapTexture(
+        tc.res,
+        tc.levels,
+        device=device,
+        chroma_skip=tc.chroma_skip,
+        grey_detail=tc.grey_detail,
+        **kw,
+    )
 
 
 def _hashgrid(cfg, *, device, mesh, detail_skip, backend, checkpoint):

@@ -11,9 +11,14 @@ resolves are otherwise a null space of the photometric loss (only their average 
 pixel's footprint is observed), in which Adam's per-texel normalisation turns Monte Carlo
 noise into a random walk: texel speckle. ``chroma_skip`` gives the finest levels one grey
 channel for albedo instead of three: below res / 2**chroma_skip albedo detail is a
-luminance offset added alike to R, G and B, which leaves both opponent chroma differences
-(R - G, (R + G) / 2 - B) where the coarser levels put them, so per-texel colour grain
-cannot form while luminance detail can. Values are kept in range by
+luminance offset d on the colour c of the coarser levels, either along that colour
+(``grey_detail: relative``, the default: albedo = c * (1 + d / lum(c)), so a texel keeps its
+hue and saturation however dark or bright its detail makes it, as fur or a print's shading
+does) or added alike to R, G and B (``additive``: both opponent chroma differences R - G,
+(R + G) / 2 - B stay where the coarser levels put them, but a dark offset on a brown takes
+blue to 0 first and leaves a saturated red speck). Either way the offset is luminance, so
+both move it at the same rate, and per-texel colour grain cannot form while luminance
+detail can. Values are kept in range by
 a straight-through clamp: the forward pass clamps, the backward pass lets gradients through,
 so a texel pushed past a bound can still come back.
 """
@@ -28,6 +33,12 @@ from ..assets.images import REC709_LUMINANCE
 from ..material import MAPS, PACKED_CHANNELS, SLICES
 from ..tensors import to_numpy
 from .protocol import TorchTexture
+
+GREY_DETAIL = ("relative", "additive")
+"""How ``chroma_skip``'s grey levels act on the colour: along the colour or alike on R, G, B."""
+
+LUMINANCE_FLOOR = 1e-3
+"""Smallest colour luminance the relative grey detail divides by (a black colour)."""
 
 
 class _ClampST(torch.autograd.Function):
@@ -83,22 +94,30 @@ class BitmapLayout:
         material_skip: int = 0,
         detail_skip: int = 0,
         chroma_skip: int = 0,
+        grey_detail: str = "relative",
+        metallic_margin: float = 0.0,
     ) -> None:
         """``levels`` bitmaps at res / 2**detail_skip, then halving (the finest, level 0,
         first): the finest ``material_skip`` levels carry albedo only (roughness and
         metallic vary at res / 2**(detail_skip + material_skip) at most, a prior against
         fitting Monte Carlo noise into them), the finest ``chroma_skip`` levels albedo's
-        luminance only (one grey channel)."""
+        luminance only (one grey channel). ``metallic_margin``: the metallic parameters
+        start this far below ``init_metallic`` (the map, clamped, at
+        max(0, init_metallic - margin)), so metallic appears only where the gradients keep
+        asking for it, not where their noise random-walks it up."""
         self.res = int(res)
         self.n_levels = max(1, int(levels))
         self.detail_skip = max(0, int(detail_skip))
         self.material_skip = min(max(0, int(material_skip)), self.n_levels - 1)
         self.chroma_skip = min(max(0, int(chroma_skip)), self.n_levels - 1)
+        if grey_detail not in GREY_DETAIL:
+            raise ValueError(f"grey_detail must be one of {GREY_DETAIL}, got {grey_detail!r}")
+        self.grey_detail = grey_detail
         self.sizes = [max(1, self.res >> (lvl + self.detail_skip)) for lvl in range(self.n_levels)]
         self.initial = {
             "albedo": init_albedo,
             "roughness": init_roughness,
-            "metallic": init_metallic,
+            "metallic": init_metallic - max(0.0, float(metallic_margin)),
         }
         self.bounds = {
             "albedo": (0.0, 1.0),
@@ -138,6 +157,9 @@ class BitmapTexture(BitmapLayout, PackedTexture):
             pyr.append(torch.nn.Parameter(t.to(device)))
         self.pyramid = torch.nn.ParameterList(pyr)
         lo, hi = self.packed_bounds()
+        self.register_buffer(
+            "_luminance", torch.tensor(REC709_LUMINANCE, device=device)[:, None, None], False
+        )
         self.register_buffer("lo", lo.to(device))
         self.register_buffer("hi", hi.to(device))
 
@@ -169,19 +191,36 @@ class BitmapTexture(BitmapLayout, PackedTexture):
         maps are the bilinear upsampling of maps at the resolution they vary at: what
         ``fit``'s renderer is given (``DrJitBitmapTexture.maps``).
         """
+        relative = self.grey_detail == "relative" and self.chroma_skip > 0
         total = self.pyramid[-1]
         for lvl in range(self.n_levels - 2, -1, -1):
             if lvl == self.material_skip - 1:
                 # roughness and metallic are complete: clamp them where they vary
-                mats = _ClampST.apply(total[3:], self.lo[3:], self.hi[3:])
-                total = torch.cat([total[:3], mats])
-            level = self._as_five(lvl, self.pyramid[lvl])
+                mats = _ClampST.apply(total[3:5], self.lo[3:5], self.hi[3:5])
+                total = torch.cat([total[:3], mats, total[5:]])
+            if relative and lvl == self.chroma_skip - 1:
+                # the colour is complete: clamped where it varies, then a 6th channel sums
+                # the grey levels' brightness factor
+                colour = _ClampST.apply(total[:3], self.lo[:3], self.hi[:3])
+                total = torch.cat([colour, total[3:5], torch.zeros_like(total[:1])])
+            if relative and lvl < self.chroma_skip:
+                level = self.pyramid[lvl]
+                grey, mats = level[:1], level[1:3]
+                if lvl < self.material_skip:
+                    mats = level.new_zeros((2, *level.shape[-2:]))
+                level = torch.cat([level.new_zeros((3, *level.shape[-2:])), mats, grey])
+            else:
+                level = self._as_five(lvl, self.pyramid[lvl])
             total = (
                 F.interpolate(
                     total[None], size=tuple(level.shape[-2:]), mode="bilinear", align_corners=False
                 )[0]
                 + level
             )
+        if relative:
+            colour = total[:3]
+            lum = (colour * self._luminance).sum(0, keepdim=True).clamp_min(LUMINANCE_FLOOR)
+            total = torch.cat([colour * (1.0 + total[5:6] / lum), total[3:5]])
         total = _ClampST.apply(total, self.lo, self.hi)
         # the left-out detail levels: one doubling each (as if they were there, at zero);
         # bilinear weights are convex, so the maps stay in range
@@ -243,6 +282,7 @@ class BitmapTexture(BitmapLayout, PackedTexture):
                 size = tuple(self.pyramid[lvl].shape[-2:])
                 up = F.interpolate(up[None], size, mode="bilinear", align_corners=False)[0]
             w = torch.tensor(REC709_LUMINANCE)[:, None, None]
+            # either way the grey level holds the luminance the coarse colour misses
             self.pyramid[0][:1].copy_(((full[:3] - up) * w).sum(0, keepdim=True).to(dev))
         # roughness/metallic go to the finest level that holds them (its last 2 channels)
         self.pyramid[self.material_skip][-2:].copy_(area(full[3:], self.material_skip).to(dev))
