@@ -94,9 +94,9 @@ def _fine_and_coarse(tex):
 
 def test_relative_grey_detail_scales_the_coarse_colour():
     """grey_detail relative (the default): below chroma_skip a level is one grey channel, a
-    luminance offset along the coarse levels' colour, so every texel keeps the coarse hue and
-    saturation (R : G : B) while its luminance has the fine detail; the grey channel's
-    gradient is the map's gradient along that colour over its luminance."""
+    brightness factor on the coarse levels' colour, so every texel keeps the coarse hue and
+    saturation (R : G : B) while its brightness has the fine detail; the grey channel's
+    gradient is the map's gradient along that colour."""
     tex = BitmapTexture(32, 4, material_skip=1, chroma_skip=2, init_albedo=0.4)
     assert tex.grey_detail == "relative"
     with torch.no_grad():  # a saturated brown: an offset would change its hue
@@ -107,12 +107,10 @@ def test_relative_grey_detail_scales_the_coarse_colour():
     torch.testing.assert_close(ratio[..., 0], ratio[..., 2], atol=1e-5, rtol=1e-5)
     assert (ratio[..., 0] - 1).abs().max() > 0.05  # the grey levels' detail
     assert (opponent(full) - opponent(coarse)).abs().max() > 1e-3  # not an offset
-    lum = torch.tensor([0.2126, 0.7152, 0.0722])
     w = torch.randn(32, 32, 3)
     (tex.maps()["albedo"] * w).sum().backward()
-    coarse = coarse.detach()
-    want = (w * coarse).sum(-1) / (coarse @ lum)
-    torch.testing.assert_close(tex.pyramid[0].grad[0], want, atol=1e-4, rtol=1e-4)
+    want = (w * coarse.detach()).sum(-1)
+    torch.testing.assert_close(tex.pyramid[0].grad[0], want, atol=1e-5, rtol=1e-4)
 
 
 def test_chroma_skip_leaves_colour_to_the_coarse_levels():
@@ -144,9 +142,7 @@ def test_set_maps_with_chroma_skip_keeps_luminance_and_coarse_colour(grey_detail
     )[0].permute(1, 2, 0)  # fmt: skip
     grey = torch.from_numpy(rng.uniform(-0.1, 0.1, (32, 32, 1)).astype(np.float32))
     # fine detail of the kind each mode holds exactly: an offset, or a brightness factor
-    lum = torch.tensor([0.2126, 0.7152, 0.0722])
-    along = colour / (colour @ lum)[..., None]  # unit luminance, the colour's hue
-    albedo = (colour + grey if grey_detail == "additive" else colour + grey * along).numpy()
+    albedo = (colour + grey if grey_detail == "additive" else colour * (1 + 2 * grey)).numpy()
     maps = {
         "albedo": albedo,
         "roughness": np.full((32, 32, 1), 0.4, np.float32),

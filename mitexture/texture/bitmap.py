@@ -11,14 +11,15 @@ resolves are otherwise a null space of the photometric loss (only their average 
 pixel's footprint is observed), in which Adam's per-texel normalisation turns Monte Carlo
 noise into a random walk: texel speckle. ``chroma_skip`` gives the finest levels one grey
 channel for albedo instead of three: below res / 2**chroma_skip albedo detail is a
-luminance offset d on the colour c of the coarser levels, either along that colour
-(``grey_detail: relative``, the default: albedo = c * (1 + d / lum(c)), so a texel keeps its
-hue and saturation however dark or bright its detail makes it, as fur or a print's shading
-does) or added alike to R, G and B (``additive``: both opponent chroma differences R - G,
-(R + G) / 2 - B stay where the coarser levels put them, but a dark offset on a brown takes
-blue to 0 first and leaves a saturated red speck). Either way the offset is luminance, so
-both move it at the same rate, and per-texel colour grain cannot form while luminance
-detail can. Values are kept in range by
+brightness factor on the colour c of the coarser levels (``grey_detail: relative``, the
+default: albedo = c * (1 + d), so a texel keeps its hue and saturation however dark or
+bright its detail makes it, as fur or a print's shading does, and a dark colour's detail
+moves in proportion to its brightness) or a luminance offset added alike to R, G and B
+(``additive``: both opponent chroma differences R - G, (R + G) / 2 - B stay where the
+coarser levels put them, but a dark offset on a brown takes blue to 0 first and leaves a
+saturated red speck, and the offsets move at one rate on dark and bright colours alike).
+Either way per-texel colour grain cannot form while luminance detail can. Values are kept
+in range by
 a straight-through clamp: the forward pass clamps, the backward pass lets gradients through,
 so a texel pushed past a bound can still come back.
 """
@@ -35,10 +36,7 @@ from ..tensors import to_numpy
 from .protocol import TorchTexture
 
 GREY_DETAIL = ("relative", "additive")
-"""How ``chroma_skip``'s grey levels act on the colour: along the colour or alike on R, G, B."""
-
-LUMINANCE_FLOOR = 1e-3
-"""Smallest colour luminance the relative grey detail divides by (a black colour)."""
+"""How ``chroma_skip``'s grey levels act on the colour: a brightness factor or an offset."""
 
 
 class _ClampST(torch.autograd.Function):
@@ -157,9 +155,6 @@ class BitmapTexture(BitmapLayout, PackedTexture):
             pyr.append(torch.nn.Parameter(t.to(device)))
         self.pyramid = torch.nn.ParameterList(pyr)
         lo, hi = self.packed_bounds()
-        self.register_buffer(
-            "_luminance", torch.tensor(REC709_LUMINANCE, device=device)[:, None, None], False
-        )
         self.register_buffer("lo", lo.to(device))
         self.register_buffer("hi", hi.to(device))
 
@@ -217,10 +212,8 @@ class BitmapTexture(BitmapLayout, PackedTexture):
                 )[0]
                 + level
             )
-        if relative:
-            colour = total[:3]
-            lum = (colour * self._luminance).sum(0, keepdim=True).clamp_min(LUMINANCE_FLOOR)
-            total = torch.cat([colour * (1.0 + total[5:6] / lum), total[3:5]])
+        if relative:  # the grey levels' sum is a brightness factor on the colour
+            total = torch.cat([total[:3] * (1.0 + total[5:6]), total[3:5]])
         total = _ClampST.apply(total, self.lo, self.hi)
         # the left-out detail levels: one doubling each (as if they were there, at zero);
         # bilinear weights are convex, so the maps stay in range
@@ -282,8 +275,10 @@ class BitmapTexture(BitmapLayout, PackedTexture):
                 size = tuple(self.pyramid[lvl].shape[-2:])
                 up = F.interpolate(up[None], size, mode="bilinear", align_corners=False)[0]
             w = torch.tensor(REC709_LUMINANCE)[:, None, None]
-            # either way the grey level holds the luminance the coarse colour misses
-            self.pyramid[0][:1].copy_(((full[:3] - up) * w).sum(0, keepdim=True).to(dev))
+            miss = ((full[:3] - up) * w).sum(0, keepdim=True)  # the luminance up misses
+            if self.grey_detail == "relative":  # as a factor on up's luminance
+                miss = miss / (up * w).sum(0, keepdim=True).clamp_min(1e-4)
+            self.pyramid[0][:1].copy_(miss.to(dev))
         # roughness/metallic go to the finest level that holds them (its last 2 channels)
         self.pyramid[self.material_skip][-2:].copy_(area(full[3:], self.material_skip).to(dev))
 
