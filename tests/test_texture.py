@@ -93,12 +93,11 @@ def _fine_and_coarse(tex):
 
 
 def test_relative_grey_detail_scales_the_coarse_colour():
-    """grey_detail relative (the default): below chroma_skip a level is one grey channel, a
+    """grey_detail relative: below chroma_skip a level is one grey channel, a
     brightness factor on the coarse levels' colour, so every texel keeps the coarse hue and
     saturation (R : G : B) while its brightness has the fine detail; the grey channel's
     gradient is the map's gradient along that colour."""
-    tex = BitmapTexture(32, 4, material_skip=1, chroma_skip=2, init_albedo=0.4)
-    assert tex.grey_detail == "relative"
+    tex = BitmapTexture(32, 4, material_skip=1, chroma_skip=2, grey_detail="relative")
     with torch.no_grad():  # a saturated brown: an offset would change its hue
         tex.pyramid[-1][:3] = torch.tensor([0.45, 0.23, 0.12])[:, None, None]
     full, coarse = _fine_and_coarse(tex)
@@ -114,10 +113,11 @@ def test_relative_grey_detail_scales_the_coarse_colour():
 
 
 def test_chroma_skip_leaves_colour_to_the_coarse_levels():
-    """grey_detail additive: below chroma_skip a level is one grey channel: the maps'
+    """grey_detail additive (the default): below chroma_skip a level is one grey channel: the maps'
     opponent chroma is that of the coarse levels alone, their luminance has the fine
     detail, and the grey channel's gradient is the sum of the map's R, G and B gradients."""
-    tex = BitmapTexture(32, 4, material_skip=1, chroma_skip=2, grey_detail="additive")
+    tex = BitmapTexture(32, 4, material_skip=1, chroma_skip=2)
+    assert tex.grey_detail == "additive"
     assert [tex.level_channels(i) for i in range(4)] == [1, 3, 5, 5]
     assert [p.shape[0] for p in tex.pyramid] == [1, 3, 5, 5]
     full, coarse = _fine_and_coarse(tex)

@@ -11,13 +11,13 @@ resolves are otherwise a null space of the photometric loss (only their average 
 pixel's footprint is observed), in which Adam's per-texel normalisation turns Monte Carlo
 noise into a random walk: texel speckle. ``chroma_skip`` gives the finest levels one grey
 channel for albedo instead of three: below res / 2**chroma_skip albedo detail is a
-brightness factor on the colour c of the coarser levels (``grey_detail: relative``, the
-default: albedo = c * (1 + d), so a texel keeps its hue and saturation however dark or
-bright its detail makes it, as fur or a print's shading does, and a dark colour's detail
-moves in proportion to its brightness) or a luminance offset added alike to R, G and B
-(``additive``: both opponent chroma differences R - G, (R + G) / 2 - B stay where the
-coarser levels put them, but a dark offset on a brown takes blue to 0 first and leaves a
-saturated red speck, and the offsets move at one rate on dark and bright colours alike).
+luminance offset added alike to R, G and B (``grey_detail: additive``, the default: both
+opponent chroma differences R - G, (R + G) / 2 - B stay where the coarser levels put them,
+but a dark offset on a brown takes blue to 0 first and leaves a saturated red speck, and the
+offsets move at one rate on dark and bright colours alike) or a brightness factor on the
+colour c of the coarser levels (``relative``: albedo = c * (1 + d), so a texel keeps its hue
+and saturation however dark or bright its detail makes it, and a dark colour's detail moves
+in proportion to its brightness).
 Either way per-texel colour grain cannot form while luminance detail can. Values are kept
 in range by
 a straight-through clamp: the forward pass clamps, the backward pass lets gradients through,
@@ -92,7 +92,7 @@ class BitmapLayout:
         material_skip: int = 0,
         detail_skip: int = 0,
         chroma_skip: int = 0,
-        grey_detail: str = "relative",
+        grey_detail: str = "additive",
         metallic_margin: float = 0.0,
     ) -> None:
         """``levels`` bitmaps at res / 2**detail_skip, then halving (the finest, level 0,
