@@ -115,10 +115,6 @@ class TransferRenderConfig(RenderConfig):
     def validate(self) -> None:
         super().validate()
         _positive(self, "forward_spp", zero=True)  # 0 = render.spp
-        if self.light_rotation not in ("fixed", "random"):
-            raise MitextureError(
-                f"render.light_rotation must be fixed or random, got {self.light_rotation!r}"
-            )
         if self.exposure != "auto" and not self.exposure > 0:
             raise MitextureError(f"render.exposure must be auto or > 0, got {self.exposure}")
 
@@ -186,10 +182,6 @@ class TextureConfig:
             )
         _positive(self, "res", "levels")
         _positive(self, "material_skip", "chroma_skip", "metallic_margin", zero=True)
-        if self.grey_detail not in ("relative", "additive"):
-            raise MitextureError(
-                f"texture.grey_detail must be relative or additive, got {self.grey_detail!r}"
-            )
         if self.detail_skip != "auto" and self.detail_skip < 0:
             raise MitextureError("texture.detail_skip must be 'auto' or >= 0")
         if not 0.0 <= self.roughness_min < self.roughness_max <= 1.0:

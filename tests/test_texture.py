@@ -154,9 +154,10 @@ def test_set_maps_with_chroma_skip_keeps_luminance_and_coarse_colour(grey_detail
     lum = torch.tensor([0.2126, 0.7152, 0.0722])
     torch.testing.assert_close(got @ lum, torch.from_numpy(albedo) @ lum, atol=1e-5, rtol=0)
     # the colour survives as far as an 8x8 pyramid level can hold it
-    # (relative: the fine detail scales the coarse colour's error too)
+    # (relative: the fine detail scales the coarse colour's error too, by up to 1.2)
+    bound = 0.1 if grey_detail == "additive" else 0.12
     err = (opponent(got) - opponent(torch.from_numpy(albedo))).abs()
-    assert err.mean() < 0.02 and err.max() < 0.12, (err.mean(), err.max())
+    assert err.mean() < 0.02 and err.max() < bound, (err.mean(), err.max())
     torch.testing.assert_close(tex.maps()["roughness"].detach(), torch.full((32, 32, 1), 0.4))
 
 
