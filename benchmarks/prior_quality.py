@@ -1,10 +1,10 @@
 """The tiny prior's quality against its training cost: held-out denoising loss per variant.
 
 Each photo set's last photo is held out; every variant of ``TinyConfig`` trains on the others
-(``train_tiny_prior``, the code ``transfer`` runs, seed 0) and is scored by its epsilon MSE
-on fixed foreground patches of the held-out photo at fixed noise levels (the same patches
-and noise for every variant), and on fresh patches of its own training photos (so that
-under- and over-fitting read apart). Lower is better; the number that matters is the held-out
+(``train_tiny_prior``, the code ``transfer`` runs, seed ``--seed``, default 0) and is scored
+by its epsilon MSE on fixed foreground patches of the held-out photo at fixed noise levels
+(the same patches and noise for every variant), and on fresh patches of its own training
+photos (so that under- and over-fitting read apart). Lower is better; the number that matters is the held-out
 mean over the noise levels PGSD distils at (t in [20, 980]).
 
 The step's cost is timed separately, interleaved in one process (``--time``), because this
@@ -13,6 +13,7 @@ the projected training time (steps x ms per step).
 
     .venv/bin/python benchmarks/prior_quality.py [--sets bear_plushie,berry_bowl]
         [--variants old,new] [--variant 'name:steps=800,lr=0.002'] [--time 40] [--threads 2]
+        [--seed 1]
 """
 
 from __future__ import annotations
@@ -75,6 +76,7 @@ def main(argv=None) -> int:
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--patches", type=int, default=512, help="held-out patches per set")
     ap.add_argument("--out", type=Path, help="append the rows to this JSON-lines file")
+    ap.add_argument("--seed", type=int, default=0, help="the priors' training seed")
     args = ap.parse_args(argv)
     if not args.no_train and not args.photos.is_dir():
         print(
@@ -115,9 +117,14 @@ def main(argv=None) -> int:
         held = Photos(ph.images[-1:], ph.masks[-1:], ph.paths[-1:])
         for name, c in variants.items():
             t0 = time.perf_counter()
-            unet, losses = tiny.train_tiny_prior(train, c, seed=0, progress=False)
+            unet, losses = tiny.train_tiny_prior(train, c, seed=args.seed, progress=False)
             wall = time.perf_counter() - t0
-            row = {"set": s, "variant": name, "config": {k: getattr(c, k) for k in OLD}}
+            row = {
+                "set": s,
+                "variant": name,
+                "seed": args.seed,
+                "config": {k: getattr(c, k) for k in OLD},
+            }
             for label, photos, seed in (("held_out", held, 1), ("train", train, 2)):
                 per_t = eval_loss(unet, photos, c, ab, args.patches, seed)
                 row[label] = float(np.mean(list(per_t.values())))
