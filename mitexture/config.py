@@ -510,6 +510,12 @@ class GuidanceConfig:
     """Rank of that LoRA."""
     phi_updates: int = 1
     """Denoising-loss updates of rho (and LoRA) per step."""
+    phi_patches: int = 0
+    """How many of the step's latents (the tiny backend: its patches, random crops) rho and
+    eps_phi's weights train on; 0 = all of them. eps_phi's training is the largest part of a
+    tiny distillation step (a forward, a backward and AdamW over the copy); half the patches
+    cost a plush's texture patch quality under a soft sky for a tenth of the step
+    (benchmarks/README.md, transfer_lighting.py), so all of them by default."""
     cfg: float = 1.0
     """Classifier-free guidance scale of the personalised score eps_psi (1 = one conditional
     pass; otherwise a conditional and an unconditional pass, eps_u + cfg (eps_c - eps_u))."""
@@ -545,6 +551,7 @@ class GuidanceConfig:
         _positive(self, "camera_lr", "lora_rank", "phi_updates", "cfg", "cfg_phi")
         _positive(self, "phi_lr")
         _positive(self, "patches", "grad_clip", "encode_res", "camera_hidden", zero=True)
+        _positive(self, "phi_patches", zero=True)
         if not 0.0 < self.t_min < self.t_max <= 1.0:
             raise MitextureError("guidance.t_min/t_max must satisfy 0 < t_min < t_max <= 1")
         if self.t_max_final and not self.t_min < self.t_max_final <= 1.0:

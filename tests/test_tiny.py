@@ -114,6 +114,22 @@ def test_phi_copy_starts_equal_to_psi_so_the_first_gradient_is_zero():
     assert all(not p.requires_grad for p in unet.parameters())
 
 
+def test_phi_patches_trains_eps_phi_on_the_first_patches_only():
+    """guidance.phi_patches k: eps_phi's update is the update on the first k latents (their
+    cameras with them), the rest of the step's crops left out."""
+    unet = tiny.build_unet(16, [8, 16], seed=0).eval().requires_grad_(False)
+    models = tiny.tiny_models(unet)
+    z = torch.rand(4, 3, 16, 16) * 2 - 1
+    feats = torch.randn(4, 16)
+    after = []
+    for k, zz, ff in ((2, z, feats), (0, z[:2], feats[:2]), (0, z, feats)):
+        g = PGSD(models, unet, GuidanceConfig(phi="copy", view_prompts=False, phi_patches=k), "")
+        g.update_phi(zz, None, ff, "plain", torch.Generator().manual_seed(1))
+        after.append(torch.cat([p.detach().flatten() for p in g.phi_params]))
+    torch.testing.assert_close(after[0], after[1], rtol=0, atol=0)
+    assert not torch.equal(after[0], after[2])  # all four patches train it otherwise
+
+
 def test_transfer_without_a_model_uses_the_tiny_backend(tmp_path, monkeypatch, capsys):
 
     monkeypatch.setenv("MITEXTURE_CACHE", str(tmp_path / "cache"))

@@ -387,6 +387,13 @@ class PGSD:
         c = self.cfg
         n = self.num_train_timesteps
         z0 = latents.detach()
+        b0, k = z0.shape[0], c.phi_patches
+        if 0 < k < b0:  # the crops are random: the first k are a random sample of them
+
+            def rows(x):
+                return x[:k] if x is not None and x.shape[0] == b0 else x
+
+            z0, cond, camera = z0[:k], rows(cond), rows(camera)
         b = z0.shape[0]
         losses = []
         for _ in range(c.phi_updates):
