@@ -293,6 +293,9 @@ class OptimConfig(OptimBase):
     metallic_prior: float = 0.005
     """Weight of mean(metallic): where photos cannot tell a dark metal from a dark
     dielectric, prefer the dielectric (metallic 0)."""
+    tv_albedo: float = 0.0
+    """Total-variation weight on each albedo channel (0 = off): an edge-keeping prior against
+    texel speckle in the albedo, which costs most of a fit's relit error."""
     moment_floor: float = 1.0
     """Bitmap texels: Adam's second moment is floored at this times its level's mean over
     the texels with gradients (0 = plain Adam). Plain Adam moves every texel by about lr a
@@ -303,7 +306,7 @@ class OptimConfig(OptimBase):
     def validate(self) -> None:
         super().validate()
         _positive(self, "batch")
-        _positive(self, "metallic_prior", "moment_floor", zero=True)
+        _positive(self, "metallic_prior", "moment_floor", "tv_albedo", zero=True)
 
 
 @dataclass

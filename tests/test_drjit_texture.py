@@ -179,6 +179,30 @@ def test_material_priors_on_native_maps_value_the_written_maps(content, lo, hi):
     assert mean == pytest.approx(0.1 * float(full["metallic"].mean()), rel=1e-5)
 
 
+def test_albedo_tv_prior_is_the_mean_of_its_channels_tv():
+    """optim.tv_albedo on Dr.Jit maps: each channel's TV apart (a gather per channel, not
+    neighbouring channels taken for neighbouring texels), their mean, as torch's prior of
+    the same (H, W, 3) map; its gradient is that of torch's."""
+    from mitexture.config import OptimConfig
+    from mitexture.pipeline.fit_drjit import material_priors
+
+    rng = np.random.default_rng(3)
+    albedo = rng.random((12, 12, 3)).astype(np.float32)
+    albedo[..., 1] *= 0.1  # channels of different contrast: a mix-up shows
+    oc = OptimConfig()
+    oc.tv_roughness = oc.tv_metallic = oc.metallic_prior = 0.0
+    oc.tv_albedo = 0.2
+    a = mi.TensorXf(albedo)
+    dr.enable_grad(a)
+    loss = material_priors({"albedo": a}, 12, oc)
+    dr.backward(loss)
+    ref_in = torch.from_numpy(albedo).requires_grad_(True)
+    ref = 0.2 * total_variation(ref_in)
+    ref.backward()
+    assert float(loss[0]) == pytest.approx(float(ref), rel=1e-5)
+    np.testing.assert_allclose(np.array(dr.grad(a)), ref_in.grad.numpy(), rtol=1e-4, atol=1e-7)
+
+
 @pytest.mark.parametrize("content", ["smooth", "noise"])
 def test_renders_of_native_maps_match_renders_of_the_written_maps(sphere, content):
     """fit renders roughness and metallic at their native 16^2; the result's renders use the

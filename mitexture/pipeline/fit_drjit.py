@@ -121,10 +121,11 @@ def photometric_loss(render, target: PhotometricTarget, kind: str = "srgb_mse"):
 
 
 def material_priors(maps: dict, res: int, oc):
-    """``optim``'s TV priors on roughness and metallic (the mean absolute difference of
-    neighbouring texels, :func:`mitexture.texture.bitmap.total_variation`) and its metallic
-    prior (the mean), for maps at their native size (``DrJitBitmapTexture.maps``; a torch
-    texture's are at ``res``), valued as on the written ``res``^2 maps: a 1-element
+    """``optim``'s TV priors on roughness, metallic and (``tv_albedo``) the albedo (the mean
+    absolute difference of neighbouring texels, :func:`mitexture.texture.bitmap.
+    total_variation`; the albedo's the mean over its channels) and its metallic prior (the
+    mean), for maps at their native size (``DrJitBitmapTexture.maps``; a torch texture's are
+    at ``res``), valued as on the written ``res``^2 maps: a 1-element
     ``mi.Float``.
 
     TV of the bilinear upsampling of an n^2 map is TV(n^2) * n / res where the map is smooth
@@ -140,6 +141,13 @@ def material_priors(maps: dict, res: int, oc):
         if weight > 0:
             n = maps[name].shape[0]
             loss += (weight * n / res) * total_variation(maps[name].array, n, n)
+    if oc.tv_albedo > 0:  # the mean of R's, G's and B's, as the torch prior of an RGB map
+        a = maps["albedo"]
+        n = a.shape[0]
+        texels = dr.arange(mi.UInt32, n * a.shape[1]) * 3
+        for c in range(3):
+            channel = dr.gather(mi.Float, a.array, texels + c)
+            loss += (oc.tv_albedo * n / res / 3) * total_variation(channel, n, a.shape[1])
     if oc.metallic_prior > 0:
         loss += oc.metallic_prior * dr.mean(maps["metallic"].array)
     return loss
