@@ -154,6 +154,12 @@ class TextureConfig:
     its training views covers (the mip level those views sample) and leaves out the levels
     no pixel resolves, whose texels would otherwise collect Monte Carlo noise as speckle;
     transfer keeps every level (its prior, not its pixels, decides the detail)."""
+    albedo_space: Literal["linear", "srgb"] = "linear"
+    """What fit's Dr.Jit bitmap levels hold for albedo: linear values, or sRGB-encoded ones
+    decoded into the map (Adam's steps, a fixed size per texel, are then even in sRGB: a
+    dark texel moves as far in its encoded value as a bright one, not as far in linear
+    albedo, where a step is several times its brightness). Bitmaps in fit only (transfer's
+    torch pyramid holds linear albedo)."""
     init_albedo: float = 0.5
     """Initial linear albedo (grey)."""
     init_roughness: float = 0.5

@@ -136,6 +136,51 @@ def test_maps_keep_their_bounds_exactly_and_gradients_pass_the_clamp():
     assert np.all(np.array(d.grads[0]["metallic"]) == 0.0)
 
 
+@pytest.mark.parametrize("res, levels, material_skip", [(32, 5, 2), (24, 4, 0)])
+def test_srgb_albedo_levels_decode_into_the_map_with_its_gradient(res, levels, material_skip):
+    """``albedo_space="srgb"``: the levels sum (and clamp) to the albedo's sRGB encoding,
+    decoded into the linear map the renderer sees; the levels' gradient is the map's through
+    the curve's slope. The reference: torch's linear pyramid holding the same levels, its
+    albedo decoded by torch's differentiable curve (autograd)."""
+    from mitexture.assets.images import srgb_to_linear_torch
+
+    t, lin = twin_textures(res, levels, material_skip, 0)
+    d = DrJitBitmapTexture(
+        res, levels, material_skip=material_skip, roughness_range=(0.1, 0.9), albedo_space="srgb"
+    )
+    d.load_state_dict({**t.state_dict(), "albedo_space": "srgb"})
+    mt, up = t.maps(), upsampled(d, d.maps())
+    ref = {**mt, "albedo": srgb_to_linear_torch(mt["albedo"])}
+    rng = np.random.default_rng(2)
+    w = {k: rng.normal(size=tuple(v.shape)).astype(np.float32) for k, v in mt.items()}
+    sum((ref[k] * torch.from_numpy(w[k])).sum() for k in MAPS).backward()
+    dr.backward(sum((dr.sum(up[k].array * mi.Float(w[k].ravel())) for k in MAPS), mi.Float(0)))
+    d.backward()
+    for k in MAPS:
+        np.testing.assert_allclose(np.array(up[k]), ref[k].detach().numpy(), atol=2e-6)
+    # the dark texels' slope (1/12.92 on the toe) is 20-30x the bright ones' smaller
+    a = mt["albedo"].detach().numpy()
+    assert a.min() == 0.0 and a.max() == 1.0 and np.mean(a < 0.04045) > 0.05
+    for g, p in zip(level_grads(d), t.pyramid, strict=True):
+        np.testing.assert_allclose(g, p.grad.numpy(), atol=1e-5 * np.abs(p.grad.numpy()).max())
+
+
+def test_srgb_albedo_starts_at_the_linear_colour_asked_for():
+    d = DrJitBitmapTexture(16, 3, albedo_space="srgb", init_albedo=0.2)
+    np.testing.assert_allclose(np.array(d.maps()["albedo"]), 0.2, rtol=1e-6)
+    d.init_albedo([0.01, 0.3, 0.9])
+    np.testing.assert_allclose(
+        np.array(d.maps()["albedo"]).reshape(-1, 3), [[0.01, 0.3, 0.9]] * 256, rtol=1e-5
+    )
+    # its levels mean another thing than a linear pyramid's: neither loads the other's
+    with pytest.raises(RuntimeError, match="srgb"):
+        DrJitBitmapTexture(16, 3).load_state_dict(d.state_dict())
+    with pytest.raises(RuntimeError, match="linear"):
+        d.load_state_dict(DrJitBitmapTexture(16, 3).state_dict())
+    with pytest.raises(ValueError, match="linear albedo only"):
+        BitmapTexture(16, 3, albedo_space="srgb")
+
+
 def texture_with(levels_content: str, seed: int = 0) -> DrJitBitmapTexture:
     """A 64^2, 4-level texture at material_skip 2 whose roughness/metallic (16^2) are smooth
     (only the coarsest level, 8^2, set) or texel noise (level 2 set), pushed partly out of

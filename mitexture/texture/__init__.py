@@ -72,6 +72,8 @@ def make_texture(
 
 def _bitmap(cfg, *, device, mesh, detail_skip, backend, checkpoint):
     """The bitmap pyramid, in Dr.Jit for a ``drjit`` loop, else a torch module."""
+    from ..errors import MitextureError
+
     tc = cfg.texture
     if checkpoint is not None:
         detail_skip = checkpoint_detail_skip(checkpoint, tc.res)
@@ -85,6 +87,13 @@ def _bitmap(cfg, *, device, mesh, detail_skip, backend, checkpoint):
         metallic_margin=tc.metallic_margin,
         detail_skip=resolve_detail_skip(tc, detail_skip),
     )
+    if tc.albedo_space != "linear":
+        if backend != "drjit" or tc.chroma_skip:
+            raise MitextureError(
+                f"texture.albedo_space {tc.albedo_space!r} needs fit's Dr.Jit bitmap "
+                "(not transfer, not texture.chroma_skip)"
+            )
+        kw["albedo_space"] = tc.albedo_space
     if backend == "drjit" and not tc.chroma_skip:
         from .drjit_bitmap import DrJitBitmapTexture
 

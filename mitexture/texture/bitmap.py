@@ -35,6 +35,9 @@ from ..material import MAPS, PACKED_CHANNELS, SLICES
 from ..tensors import to_numpy
 from .protocol import TorchTexture
 
+ALBEDO_SPACES = ("linear", "srgb")
+"""What a bitmap pyramid's albedo levels sum to: the linear map or its sRGB encoding."""
+
 GREY_DETAIL = ("relative", "additive")
 """How ``chroma_skip``'s grey levels act on the colour: a brightness factor or an offset."""
 
@@ -94,6 +97,7 @@ class BitmapLayout:
         chroma_skip: int = 0,
         grey_detail: str = "additive",
         metallic_margin: float = 0.0,
+        albedo_space: str = "linear",
     ) -> None:
         """``levels`` bitmaps at res / 2**detail_skip, then halving (the finest, level 0,
         first): the finest ``material_skip`` levels carry albedo only (roughness and
@@ -102,7 +106,9 @@ class BitmapLayout:
         luminance only (one grey channel). ``metallic_margin``: the metallic parameters
         start this far below ``init_metallic`` (the map, clamped, at
         max(0, init_metallic - margin)), so metallic appears only where the gradients keep
-        asking for it, not where their noise random-walks it up."""
+        asking for it, not where their noise random-walks it up. ``albedo_space``: what the
+        levels sum to for albedo, the linear map or its sRGB encoding (``srgb``: the Dr.Jit
+        pyramid only)."""
         self.res = int(res)
         self.n_levels = max(1, int(levels))
         self.detail_skip = max(0, int(detail_skip))
@@ -111,6 +117,9 @@ class BitmapLayout:
         if grey_detail not in GREY_DETAIL:
             raise ValueError(f"grey_detail must be one of {GREY_DETAIL}, got {grey_detail!r}")
         self.grey_detail = grey_detail
+        if albedo_space not in ALBEDO_SPACES:
+            raise ValueError(f"albedo_space must be one of {ALBEDO_SPACES}, got {albedo_space!r}")
+        self.albedo_space = albedo_space
         self.sizes = [max(1, self.res >> (lvl + self.detail_skip)) for lvl in range(self.n_levels)]
         self.initial = {
             "albedo": init_albedo,
@@ -146,6 +155,8 @@ class BitmapTexture(BitmapLayout, PackedTexture):
         roughness range, the skips)."""
         super().__init__()
         self.set_layout(res, levels, **layout)
+        if self.albedo_space != "linear":
+            raise ValueError("the torch bitmap holds linear albedo only (albedo_space)")
         init = self.packed_values(self.initial)
         pyr = []
         for lvl, r in enumerate(self.sizes):

@@ -9,7 +9,11 @@ The parameterisation is the same as ``BitmapTexture``'s, texel for texel: the sa
 (:class:`~mitexture.texture.bitmap.BitmapLayout`: levels, ``material_skip`` and
 ``detail_skip``, initial values, ranges), the same bilinear upsampling and straight-through
 clamp, and the same ``state_dict`` layout (``pyramid.<level>`` as (C, h, w) torch tensors),
-so a checkpoint of either loads into the other. Call after ``mitexture.render.init()``.
+so a checkpoint of either loads into the other. One option is this pyramid's alone:
+``albedo_space="srgb"``, albedo levels that sum to the map's sRGB encoding (decoded at the
+native level, before the renderer's lookups), so that Adam's steps, a fixed size per texel
+whatever its gradient's scale, are even in sRGB rather than in linear albedo. Call after
+``mitexture.render.init()``.
 """
 
 from __future__ import annotations
@@ -21,6 +25,28 @@ import numpy as np
 from ..material import CHANNELS, MAPS, SLICES
 from .bitmap import BitmapLayout, level_rates, resample_packed
 from .drjit_ops import resize_adjoint, resize_bilinear
+
+# the sRGB curve's breakpoint on the encoded side (IEC 61966-2-1)
+_DECODE_T = 0.04045
+
+
+def srgb_decode(s):
+    """Linear values of sRGB-encoded ``s`` in [0, 1] (the exact piecewise curve)."""
+    return dr.select(
+        s <= _DECODE_T, s / 12.92, dr.power((dr.maximum(s, _DECODE_T) + 0.055) / 1.055, 2.4)
+    )
+
+
+def srgb_decode_slope(s):
+    """d :func:`srgb_decode` / d ``s`` (the linear toe's 1 / 12.92 at and below the breakpoint)."""
+    high = (2.4 / 1.055) * dr.power((dr.maximum(s, _DECODE_T) + 0.055) / 1.055, 1.4)
+    return dr.select(s <= _DECODE_T, 1.0 / 12.92, high)
+
+
+def srgb_encode(x):
+    """sRGB encoding of linear ``x`` in [0, 1], :func:`srgb_decode`'s inverse."""
+    high = 1.055 * dr.power(dr.maximum(x, 0.0031308), 1 / 2.4) - 0.055
+    return dr.select(x <= 0.0031308, x * 12.92, high)
 
 
 class DrJitBitmapTexture(BitmapLayout):
@@ -48,9 +74,12 @@ class DrJitBitmapTexture(BitmapLayout):
             raise ValueError("the Dr.Jit bitmap has no grey-detail levels (chroma_skip)")
         self.set_layout(res, levels, **layout)
         self.levels: list[dict] = []
+        initial = dict(self.initial)
+        if self.albedo_space == "srgb":
+            initial["albedo"] = float(srgb_encode(mi.Float(initial["albedo"]))[0])
         for lvl, r in enumerate(self.sizes):
             # the coarsest level holds the initial values
-            value = self.initial if lvl == self.n_levels - 1 else dict.fromkeys(MAPS, 0.0)
+            value = initial if lvl == self.n_levels - 1 else dict.fromkeys(MAPS, 0.0)
             self.levels.append(
                 {
                     k: dr.full(mi.Float, float(value[k]), r * r * CHANNELS[k])
@@ -60,6 +89,7 @@ class DrJitBitmapTexture(BitmapLayout):
         self.grads: list[dict] = []
         self.zero_grad()
         self._maps: dict | None = None
+        self._slope = None  # d albedo / d levels' sum at the last maps() (albedo_space srgb)
         self._pending: list = []
 
     def level_maps(self, lvl: int) -> tuple[str, ...]:
@@ -97,7 +127,7 @@ class DrJitBitmapTexture(BitmapLayout):
         out = self._sum_levels(full=False)
         # the maps and the optimiser's deferred updates of their native levels are the same
         # size: one kernel computes the new level, its Adam moments and the map from it
-        dr.eval(out, self._pending)
+        dr.eval(out, self._pending, self._slope)
         self._pending = []
         for t in out.values():
             dr.enable_grad(t)
@@ -114,8 +144,9 @@ class DrJitBitmapTexture(BitmapLayout):
 
     def _sum_levels(self, full: bool = True) -> dict:
         """The maps' values: levels summed coarse to fine, upsampling by 2 at each level,
-        clamped to the maps' ranges at their native level, then (``full``) upsampled to
-        ``res`` (bilinear weights are convex: the maps stay in range)."""
+        clamped to the maps' ranges at their native level (then, ``albedo_space`` srgb,
+        decoded), then (``full``) upsampled to ``res`` (bilinear weights are convex: the maps
+        stay in range). Sets ``_slope``, the decoding's derivative (None when linear)."""
         out = {}
         with dr.suspend_grad():
             for k in MAPS:
@@ -128,6 +159,11 @@ class DrJitBitmapTexture(BitmapLayout):
                     total = total + self.levels[lvl][k]
                 lo, hi = self.bounds[k]
                 total = dr.clip(total, lo, hi)
+                if k == "albedo":
+                    self._slope = None
+                    if self.albedo_space == "srgb":
+                        self._slope = srgb_decode_slope(total)
+                        total = srgb_decode(total)
                 if full:
                     for nxt in self._upsampling_sizes(k):
                         total = resize_bilinear(total, (size, size), (nxt, nxt), c)
@@ -137,12 +173,15 @@ class DrJitBitmapTexture(BitmapLayout):
 
     def backward(self) -> None:
         """Add the gradients the last :meth:`maps` received to the levels' ``grads``:
-        straight through the clamp, then the upsampling's adjoint, fine to coarse."""
+        through the sRGB decoding (``albedo_space`` srgb), straight through the clamp, then
+        the upsampling's adjoint, fine to coarse."""
         if self._maps is None:
             raise RuntimeError("backward() before maps()")
         for k, t in self._maps.items():
             c = CHANNELS[k]
             g = dr.grad(t.array)
+            if k == "albedo" and self._slope is not None:
+                g = g * self._slope
             first = self.native_level(k)
             for lvl in range(first, self.n_levels):
                 if lvl > first:
@@ -205,6 +244,8 @@ class DrJitBitmapTexture(BitmapLayout):
         """Start the albedo at one linear colour (the coarsest level holds it)."""
         r = self.sizes[-1]
         rgb = mi.Float(np.asarray(rgb_linear, np.float32).ravel())
+        if self.albedo_space == "srgb":
+            rgb = srgb_encode(dr.clip(rgb, 0.0, 1.0))
         self.levels[-1]["albedo"] = dr.tile(rgb, r * r)
 
     # -- parameters -------------------------------------------------------------------------
@@ -255,9 +296,12 @@ class DrJitBitmapTexture(BitmapLayout):
             self.levels[lvl][k] = mi.Float(dr.detach(v))
 
     def state_dict(self) -> dict:
-        """``BitmapTexture``'s layout: ``pyramid.<l>`` (C, h, w) and the ``lo``/``hi`` bounds."""
+        """``BitmapTexture``'s layout: ``pyramid.<l>`` (C, h, w) and the ``lo``/``hi`` bounds
+        (and ``albedo_space`` where it is not linear: such levels mean something else)."""
         lo, hi = self.packed_bounds()
         state = {"lo": lo, "hi": hi}
+        if self.albedo_space != "linear":
+            state["albedo_space"] = self.albedo_space
         for lvl in range(self.n_levels):
             state[f"pyramid.{lvl}"] = self.level_tensor(lvl)
         return state
@@ -270,6 +314,11 @@ class DrJitBitmapTexture(BitmapLayout):
         if have != want:
             raise RuntimeError(
                 f"checkpoint levels {sorted(have)} do not match this texture's {sorted(want)}"
+            )
+        space = state.get("albedo_space", "linear")
+        if space != self.albedo_space:
+            raise RuntimeError(
+                f"the checkpoint's albedo levels are {space}, this texture's {self.albedo_space}"
             )
         arrays = [self.level_arrays(lvl, state[f"pyramid.{lvl}"]) for lvl in range(self.n_levels)]
         for lvl, a in enumerate(arrays):
