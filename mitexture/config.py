@@ -141,13 +141,15 @@ class TextureConfig:
     """Finest pyramid levels whose albedo is one grey channel: colour varies at
     res / 2**(detail_skip + chroma_skip) at most, while luminance detail keeps every level
     (a prior against per-texel colour grain)."""
-    grey_detail: Literal["additive", "relative"] = "additive"
+    grey_detail: Literal["additive", "relative", "srgb"] = "additive"
     """What chroma_skip's grey levels do to the coarser levels' colour. additive: add the
     same offset to R, G and B (a dark offset on a saturated colour clips its weakest channel
     at 0 first and leaves a speck of stronger colour); relative: scale it (albedo = colour *
     (1 + detail): a texel keeps its hue, a dark colour gets less detail). Measured in
     benchmarks/README.md (transfer_lighting.py): relative halves a red-brown plush's chroma
-    grain and costs a white bowl's dark berries their contrast, so not the default."""
+    grain and costs a white bowl's dark berries their contrast, so not the default. srgb:
+    add the offset to the colour's sRGB encoding (albedo = decode(encode(colour) + detail)),
+    the same on encoded R, G and B: the encoded map's opponent chroma stays the colour's."""
     detail_skip: int | Literal["auto"] = "auto"
     """Finest levels of res, res/2, ... left out of the bitmap pyramid (the maps are the
     bilinear upsampling of the rest). ``auto``: fit measures how many texels one pixel of

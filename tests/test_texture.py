@@ -112,6 +112,28 @@ def test_relative_grey_detail_scales_the_coarse_colour():
     torch.testing.assert_close(tex.pyramid[0].grad[0], want, atol=1e-5, rtol=1e-4)
 
 
+def test_srgb_grey_detail_keeps_the_encoded_chroma():
+    """grey_detail srgb: the grey levels add one offset to the coarse colour's sRGB-encoded
+    R, G and B, so the encoded map's opponent chroma is the coarse levels' (a linear offset
+    changes it: the same offset is a larger step on a dark channel's encoding); the grey
+    channel's gradient is the map's through the decoding's slope at each channel."""
+    from mitexture.assets.images import linear_to_srgb_torch, srgb_to_linear_torch
+
+    tex = BitmapTexture(32, 4, material_skip=1, chroma_skip=2, grey_detail="srgb")
+    with torch.no_grad():  # a saturated brown, its blue channel dark
+        tex.pyramid[-1][:3] = torch.tensor([0.45, 0.23, 0.1])[:, None, None]
+    full, coarse = _fine_and_coarse(tex)
+    enc_full, enc_coarse = linear_to_srgb_torch(full), linear_to_srgb_torch(coarse)
+    torch.testing.assert_close(opponent(enc_full), opponent(enc_coarse), atol=2e-6, rtol=0)
+    assert (opponent(full) - opponent(coarse)).abs().max() > 1e-3  # linear chroma moves
+    assert (enc_full - enc_coarse).abs().max() > 0.05  # the grey levels' detail
+    w = torch.randn(32, 32, 3)
+    (tex.maps()["albedo"] * w).sum().backward()
+    enc = enc_full.detach().requires_grad_(True)
+    (srgb_to_linear_torch(enc) * w).sum().backward()
+    torch.testing.assert_close(tex.pyramid[0].grad[0], enc.grad.sum(-1), atol=1e-5, rtol=1e-4)
+
+
 def test_chroma_skip_leaves_colour_to_the_coarse_levels():
     """grey_detail additive (the default): below chroma_skip a level is one grey channel: the maps'
     opponent chroma is that of the coarse levels alone, their luminance has the fine
@@ -129,7 +151,7 @@ def test_chroma_skip_leaves_colour_to_the_coarse_levels():
     torch.testing.assert_close(tex.pyramid[0].grad[0], w.sum(-1), atol=1e-5, rtol=1e-5)
 
 
-@pytest.mark.parametrize("grey_detail", ["relative", "additive"])
+@pytest.mark.parametrize("grey_detail", ["relative", "additive", "srgb"])
 def test_set_maps_with_chroma_skip_keeps_luminance_and_coarse_colour(grey_detail):
     """set_maps puts colour at level chroma_skip and the luminance the coarse colour misses
     in the grey finest level: the maps' luminance is the input's, their chroma the input's
@@ -141,8 +163,15 @@ def test_set_maps_with_chroma_skip_keeps_luminance_and_coarse_colour(grey_detail
         align_corners=False,
     )[0].permute(1, 2, 0)  # fmt: skip
     grey = torch.from_numpy(rng.uniform(-0.1, 0.1, (32, 32, 1)).astype(np.float32))
-    # fine detail of the kind each mode holds exactly: an offset, or a brightness factor
-    albedo = (colour + grey if grey_detail == "additive" else colour * (1 + 2 * grey)).numpy()
+    # fine detail of the kind each mode holds exactly: an offset, a brightness factor or an
+    # offset to the encoding
+    from mitexture.assets.images import linear_to_srgb_torch, srgb_to_linear_torch
+
+    albedo = {
+        "additive": colour + grey,
+        "relative": colour * (1 + 2 * grey),
+        "srgb": srgb_to_linear_torch(linear_to_srgb_torch(colour) + grey),
+    }[grey_detail].numpy()
     maps = {
         "albedo": albedo,
         "roughness": np.full((32, 32, 1), 0.4, np.float32),
@@ -152,7 +181,10 @@ def test_set_maps_with_chroma_skip_keeps_luminance_and_coarse_colour(grey_detail
     tex.set_maps(maps)
     got = tex.maps()["albedo"].detach()
     lum = torch.tensor([0.2126, 0.7152, 0.0722])
-    torch.testing.assert_close(got @ lum, torch.from_numpy(albedo) @ lum, atol=1e-5, rtol=0)
+    # (srgb: the luminance of the encoded map, the space its offsets are in)
+    space = linear_to_srgb_torch if grey_detail == "srgb" else (lambda x: x)
+    want = space(torch.from_numpy(albedo)) @ lum
+    torch.testing.assert_close(space(got) @ lum, want, atol=1e-5, rtol=0)
     # the colour survives as far as an 8x8 pyramid level can hold it
     # (relative: the fine detail scales the coarse colour's error too, by up to 1.2)
     bound = 0.1 if grey_detail == "additive" else 0.12

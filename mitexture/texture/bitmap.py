@@ -17,7 +17,11 @@ but a dark offset on a brown takes blue to 0 first and leaves a saturated red sp
 offsets move at one rate on dark and bright colours alike) or a brightness factor on the
 colour c of the coarser levels (``relative``: albedo = c * (1 + d), so a texel keeps its hue
 and saturation however dark or bright its detail makes it, and a dark colour's detail moves
-in proportion to its brightness).
+in proportion to its brightness), or an offset to the colour's sRGB encoding (``srgb``:
+albedo = decode(encode(c) + d), the same offset on the encoded R, G and B, so the opponent
+chroma of the encoded map, what a photo's colour differences are measured in, is the coarse
+levels' wherever no channel clips; a dark channel has the encoded headroom to 0 a bright
+one has, not its linear value).
 Either way per-texel colour grain cannot form while luminance detail can. Values are kept
 in range by
 a straight-through clamp: the forward pass clamps, the backward pass lets gradients through,
@@ -30,7 +34,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from ..assets.images import REC709_LUMINANCE
+from ..assets.images import REC709_LUMINANCE, linear_to_srgb_torch, srgb_to_linear_torch
 from ..material import MAPS, PACKED_CHANNELS, SLICES
 from ..tensors import to_numpy
 from .protocol import TorchTexture
@@ -38,8 +42,9 @@ from .protocol import TorchTexture
 ALBEDO_SPACES = ("linear", "srgb")
 """What a bitmap pyramid's albedo levels sum to: the linear map or its sRGB encoding."""
 
-GREY_DETAIL = ("relative", "additive")
-"""How ``chroma_skip``'s grey levels act on the colour: a brightness factor or an offset."""
+GREY_DETAIL = ("relative", "additive", "srgb")
+"""How ``chroma_skip``'s grey levels act on the colour: a brightness factor, an offset, or an
+offset to the colour's sRGB encoding."""
 
 
 class _ClampST(torch.autograd.Function):
@@ -198,6 +203,7 @@ class BitmapTexture(BitmapLayout, PackedTexture):
         ``fit``'s renderer is given (``DrJitBitmapTexture.maps``).
         """
         relative = self.grey_detail == "relative" and self.chroma_skip > 0
+        encoded = self.grey_detail == "srgb" and self.chroma_skip > 0
         total = self.pyramid[-1]
         for lvl in range(self.n_levels - 2, -1, -1):
             if lvl == self.material_skip - 1:
@@ -209,6 +215,11 @@ class BitmapTexture(BitmapLayout, PackedTexture):
                 # the grey levels' brightness factor
                 colour = _ClampST.apply(total[:3], self.lo[:3], self.hi[:3])
                 total = torch.cat([colour, total[3:5], torch.zeros_like(total[:1])])
+            if encoded and lvl == self.chroma_skip - 1:
+                # the colour is complete: clamped where it varies and encoded, the grey
+                # levels' offsets then add to the encoded R, G and B alike
+                colour = _ClampST.apply(total[:3], self.lo[:3], self.hi[:3])
+                total = torch.cat([linear_to_srgb_torch(colour), total[3:5]])
             if relative and lvl < self.chroma_skip:
                 level = self.pyramid[lvl]
                 grey, mats = level[:1], level[1:3]
@@ -226,6 +237,8 @@ class BitmapTexture(BitmapLayout, PackedTexture):
         if relative:  # the grey levels' sum is a brightness factor on the colour
             total = torch.cat([total[:3] * (1.0 + total[5:6]), total[3:5]])
         total = _ClampST.apply(total, self.lo, self.hi)
+        if encoded:  # albedo in [0, 1] encoded: decoded where it varies
+            total = torch.cat([srgb_to_linear_torch(total[:3]), total[3:5]])
         # the left-out detail levels: one doubling each (as if they were there, at zero);
         # bilinear weights are convex, so the maps stay in range
         for i in range(self.detail_skip, 0, -1):
@@ -281,12 +294,17 @@ class BitmapTexture(BitmapLayout, PackedTexture):
         self.pyramid[cs][:3].copy_(coarse.to(dev))
         if cs > 0:
             # the grey finer levels: the luminance the coarse colour's upsampling misses
-            up = coarse
+            # (srgb: the colour is encoded where it varies and upsampled encoded, as packed())
+            encoded = self.grey_detail == "srgb"
+            up = linear_to_srgb_torch(coarse) if encoded else coarse
             for lvl in range(cs - 1, -1, -1):
                 size = tuple(self.pyramid[lvl].shape[-2:])
                 up = F.interpolate(up[None], size, mode="bilinear", align_corners=False)[0]
             w = torch.tensor(REC709_LUMINANCE)[:, None, None]
-            miss = ((full[:3] - up) * w).sum(0, keepdim=True)  # the luminance up misses
+            if encoded:  # the encoded luminance up misses
+                miss = ((linear_to_srgb_torch(full[:3]) - up) * w).sum(0, keepdim=True)
+            else:
+                miss = ((full[:3] - up) * w).sum(0, keepdim=True)  # the luminance up misses
             if self.grey_detail == "relative":  # as a factor on up's luminance
                 miss = miss / (up * w).sum(0, keepdim=True).clamp_min(1e-4)
             self.pyramid[0][:1].copy_(miss.to(dev))
