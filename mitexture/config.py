@@ -141,15 +141,16 @@ class TextureConfig:
     """Finest pyramid levels whose albedo is one grey channel: colour varies at
     res / 2**(detail_skip + chroma_skip) at most, while luminance detail keeps every level
     (a prior against per-texel colour grain)."""
-    grey_detail: Literal["additive", "relative", "srgb"] = "additive"
-    """What chroma_skip's grey levels do to the coarser levels' colour. additive: add the
-    same offset to R, G and B (a dark offset on a saturated colour clips its weakest channel
-    at 0 first and leaves a speck of stronger colour); relative: scale it (albedo = colour *
-    (1 + detail): a texel keeps its hue, a dark colour gets less detail). Measured in
-    benchmarks/README.md (transfer_lighting.py): relative halves a red-brown plush's chroma
-    grain and costs a white bowl's dark berries their contrast, so not the default. srgb:
-    add the offset to the colour's sRGB encoding (albedo = decode(encode(colour) + detail)),
-    the same on encoded R, G and B: the encoded map's opponent chroma stays the colour's."""
+    grey_detail: Literal["additive", "relative", "srgb"] = "srgb"
+    """What chroma_skip's grey levels do to the coarser levels' colour. srgb: add one offset
+    to the colour's sRGB-encoded R, G and B (albedo = decode(encode(colour) + detail)), so
+    the encoded map's opponent chroma stays the colour's; additive: the same offset on
+    linear R, G and B (on a saturated colour an offset is a larger step on a dark channel's
+    encoding, and a dark offset clips its weakest channel at 0 first: a speck of stronger
+    colour); relative: scale the colour (albedo = colour * (1 + detail): a texel keeps its
+    hue, a dark colour gets less detail). Measured in benchmarks/README.md
+    (transfer_lighting.py): srgb takes a red-brown plush's relit chroma grain from 2.0-2.1
+    to 1.4-1.7 of the photos' and pales a white bowl's dark berries under a dim sky."""
     detail_skip: int | Literal["auto"] = "auto"
     """Finest levels of res, res/2, ... left out of the bitmap pyramid (the maps are the
     bilinear upsampling of the rest). ``auto``: fit measures how many texels one pixel of
@@ -956,9 +957,14 @@ def load_saved_config(cls: type[T], path: str | Path) -> T:
     that a run saved by an earlier version resumes as it started: ``guidance.cfg_phi`` 0
     meant "the same as guidance.cfg" before it became eps_phi's own scale, and a transfer
     saved before ``render.forward_spp`` existed showed the denoisers its spp render, and
-    one saved before ``render.exposure`` showed them the renders unexposed (1)."""
+    one saved before ``render.exposure`` showed them the renders unexposed (1), and
+    ``texture.grey_detail`` was ``additive`` before it became ``srgb`` (a run saved before
+    the key existed had that form)."""
     data = read_yaml(path)
     guidance, render = data.get("guidance"), data.get("render")
+    texture = data.get("texture")
+    if isinstance(texture, dict) and "grey_detail" not in texture:
+        texture["grey_detail"] = "additive"
     if isinstance(guidance, dict) and guidance.get("cfg_phi") == 0:
         guidance["cfg_phi"] = guidance.get("cfg", 1.0)
     if cls is TransferConfig and isinstance(render, dict) and "forward_spp" not in render:

@@ -109,20 +109,27 @@ def test_the_tiny_backend_refuses_what_only_stable_diffusion_computes(sets, word
 
 
 def test_a_saved_run_resumes_as_it_started(tmp_path):
-    """A transfer saved before cfg_phi became eps_phi's own scale (0 = "as cfg") and before
-    render.forward_spp existed reads back with the meaning it ran with."""
+    """A transfer saved before cfg_phi became eps_phi's own scale (0 = "as cfg"), before
+    render.forward_spp existed and before texture.grey_detail existed reads back with the
+    meaning it ran with; one saved with grey_detail keeps its own."""
     import yaml
 
     from mitexture.config import TransferConfig, load_saved_config, to_dict
 
     data = to_dict(TransferConfig())
+    assert data["texture"]["grey_detail"] == "srgb"
     data["guidance"].update(cfg=7.5, cfg_phi=0.0)
     del data["render"]["forward_spp"]
+    del data["texture"]["grey_detail"]
     p = tmp_path / "config.yaml"
     p.write_text(yaml.safe_dump(data))
     cfg = load_saved_config(TransferConfig, p)
     assert (cfg.guidance.cfg, cfg.guidance.cfg_phi) == (7.5, 7.5)
     assert cfg.render.forward_spp == 0
+    assert cfg.texture.grey_detail == "additive"
+    data["texture"]["grey_detail"] = "relative"
+    p.write_text(yaml.safe_dump(data))
+    assert load_saved_config(TransferConfig, p).texture.grey_detail == "relative"
     save_config(cfg, p)
     assert load_saved_config(TransferConfig, p) == cfg
 

@@ -162,4 +162,3 @@ def test_only_the_render_package_and_fits_drjit_side_import_mitsuba():
             if any(n.split(".")[0] in ("mitsuba", "drjit") for n in names):
                 offenders.append(f"{module}:{node.lineno}")
     assert not offenders, offenders
-

@@ -135,11 +135,10 @@ def test_srgb_grey_detail_keeps_the_encoded_chroma():
 
 
 def test_chroma_skip_leaves_colour_to_the_coarse_levels():
-    """grey_detail additive (the default): below chroma_skip a level is one grey channel: the maps'
+    """grey_detail additive: below chroma_skip a level is one grey channel: the maps'
     opponent chroma is that of the coarse levels alone, their luminance has the fine
     detail, and the grey channel's gradient is the sum of the map's R, G and B gradients."""
-    tex = BitmapTexture(32, 4, material_skip=1, chroma_skip=2)
-    assert tex.grey_detail == "additive"
+    tex = BitmapTexture(32, 4, material_skip=1, chroma_skip=2, grey_detail="additive")
     assert [tex.level_channels(i) for i in range(4)] == [1, 3, 5, 5]
     assert [p.shape[0] for p in tex.pyramid] == [1, 3, 5, 5]
     full, coarse = _fine_and_coarse(tex)

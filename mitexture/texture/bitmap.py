@@ -100,7 +100,7 @@ class BitmapLayout:
         material_skip: int = 0,
         detail_skip: int = 0,
         chroma_skip: int = 0,
-        grey_detail: str = "additive",
+        grey_detail: str = "srgb",
         metallic_margin: float = 0.0,
         albedo_space: str = "linear",
     ) -> None:
