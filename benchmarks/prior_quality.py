@@ -4,8 +4,8 @@ Each photo set's last photo is held out; every variant of ``TinyConfig`` trains 
 (``train_tiny_prior``, the code ``transfer`` runs, seed ``--seed``, default 0) and is scored
 by its epsilon MSE on fixed foreground patches of the held-out photo at fixed noise levels
 (the same patches and noise for every variant), and on fresh patches of its own training
-photos (so that under- and over-fitting read apart). Lower is better; the number that matters is the held-out
-mean over the noise levels PGSD distils at (t in [20, 980]).
+photos (so that under- and over-fitting read apart). Lower is better; the number that
+matters is the held-out mean over the noise levels PGSD distils at (t in [20, 980]).
 
 The step's cost is timed separately, interleaved in one process (``--time``), because this
 machine's speed drifts: ms per step of each variant, ``torch.set_num_threads`` fixed, and

@@ -131,8 +131,8 @@ def material_priors(maps: dict, res: int, oc):
     TV of the bilinear upsampling of an n^2 map is TV(n^2) * n / res where the map is smooth
     (exact along a row, where the upsampling is piecewise linear); the finer the content, the
     more the upsampling's blend of rows cancels, so the native prior is 1.0x (smooth content)
-    to 1.9x (texel noise) the written map's (1.16x on content twice the native texel), a prior against exactly the noise TV is there for
-    (measured: tests/test_drjit_texture.py). A doubling with clamped edges keeps a map's
+    to 1.9x (texel noise) the written map's (1.16x on content twice the native texel), a
+    prior against exactly the noise TV is there for (measured: tests/test_drjit_texture.py). A doubling with clamped edges keeps a map's
     mean, so the metallic prior is exact."""
     from ..texture.drjit_ops import total_variation
 
