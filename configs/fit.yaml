@@ -19,5 +19,6 @@ optim:
   clipped: lower_bound  # saturated (255) photo channels: "at least this bright"
   ema: 0.98
   tv_roughness: 0.03
+  tv_albedo: 0.03
   tv_metallic: 0.03
   metallic_prior: 0.005

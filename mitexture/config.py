@@ -302,11 +302,12 @@ class OptimConfig(OptimBase):
     metallic_prior: float = 0.005
     """Weight of mean(metallic): where photos cannot tell a dark metal from a dark
     dielectric, prefer the dielectric (metallic 0)."""
-    tv_albedo: float = 0.0
+    tv_albedo: float = 0.03
     """Total-variation weight on the albedo (the mean over its channels; 0 = off): an
     edge-keeping prior against texel speckle in the albedo, which costs most of a fit's relit
-    error. 0.03-0.1 relit the protocol's spot case 0.4 dB better; measured on that case only,
-    so off (benchmarks/README.md, fit_grid.py)."""
+    error. 0.03 relit spot +0.38 dB (the protocol's case) and +0.33 dB (trained under small
+    studio lamps), evo_bowl -0.09 dB (thin contour lines, its error mostly interreflection);
+    benchmarks/README.md, fit_grid.py."""
     moment_floor: float = 1.0
     """Bitmap texels: Adam's second moment is floored at this times its level's mean over
     the texels with gradients (0 = plain Adam). Plain Adam moves every texel by about lr a

@@ -209,7 +209,7 @@ def test_material_priors_on_native_maps_value_the_written_maps(content, lo, hi):
 
     d = texture_with(content)
     oc = OptimConfig()
-    oc.tv_roughness, oc.tv_metallic, oc.metallic_prior = 0.03, 0.05, 0.0
+    oc.tv_roughness, oc.tv_metallic, oc.metallic_prior, oc.tv_albedo = 0.03, 0.05, 0.0, 0.0
     native = d.maps()
     assert native["roughness"].shape[0] == 16
     full = {k: torch.from_numpy(v) for k, v in d.bake().items()}
