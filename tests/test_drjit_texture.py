@@ -244,7 +244,7 @@ def test_albedo_tv_prior_is_the_mean_of_its_channels_tv():
     ref_in = torch.from_numpy(albedo).requires_grad_(True)
     ref = 0.2 * total_variation(ref_in)
     ref.backward()
-    assert float(loss[0]) == pytest.approx(float(ref), rel=1e-5)
+    assert float(loss[0]) == pytest.approx(float(ref.detach()), rel=1e-5)
     np.testing.assert_allclose(np.array(dr.grad(a)), ref_in.grad.numpy(), rtol=1e-4, atol=1e-7)
 
 

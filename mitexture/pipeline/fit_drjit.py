@@ -18,22 +18,15 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
+from ..assets.images import _SRGB_ENCODE_T as _SRGB_T
+from ..texture.drjit_ops import linear_to_srgb
 from .fit_views import FitViews
-
-_SRGB_T = 0.0031308
 
 
 def _srgb_slope(x: np.ndarray, floor: float = 0.02) -> np.ndarray:
     """d sRGB(x) / dx at ``max(x, floor)``: how much a linear error shows once encoded."""
     x = np.maximum(x, floor)
     return np.where(x <= _SRGB_T, 12.92, (1.055 / 2.4) * x ** (1.0 / 2.4 - 1.0)).astype(np.float32)
-
-
-def _linear_to_srgb(x):
-    """Differentiable sRGB encoding of a Dr.Jit array (input clamped to >= 0; finite slope)."""
-    x = dr.maximum(x, 0.0)
-    high = 1.055 * dr.power(dr.maximum(x, _SRGB_T), 1.0 / 2.4) - 0.055
-    return dr.select(x <= _SRGB_T, x * 12.92, high)
 
 
 CLIPPED_MODES = ("lower_bound", "ignore", "target")
@@ -109,7 +102,7 @@ def photometric_loss(render, target: PhotometricTarget, kind: str = "srgb_mse"):
     if kind == "srgb_mse":
         diff = x - target.value
     else:
-        diff = _linear_to_srgb(x) - _linear_to_srgb(target.value)
+        diff = linear_to_srgb(x) - linear_to_srgb(target.value)
     if target.lower is not None:  # above a lower bound is no error (sRGB is monotonic)
         diff = dr.select(target.lower, dr.minimum(diff, 0.0), diff)
     if kind == "srgb_mse":
@@ -132,8 +125,8 @@ def material_priors(maps: dict, res: int, oc):
     (exact along a row, where the upsampling is piecewise linear); the finer the content, the
     more the upsampling's blend of rows cancels, so the native prior is 1.0x (smooth content)
     to 1.9x (texel noise) the written map's (1.16x on content twice the native texel), a
-    prior against exactly the noise TV is there for (measured: tests/test_drjit_texture.py). A doubling with clamped edges keeps a map's
-    mean, so the metallic prior is exact."""
+    prior against exactly the noise TV is there for (measured: tests/test_drjit_texture.py).
+    A doubling with clamped edges keeps a map's mean, so the metallic prior is exact."""
     from ..texture.drjit_ops import total_variation
 
     loss = mi.Float(0.0)

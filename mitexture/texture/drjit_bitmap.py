@@ -24,29 +24,13 @@ import numpy as np
 
 from ..material import CHANNELS, MAPS, SLICES
 from .bitmap import BitmapLayout, level_rates, resample_packed
-from .drjit_ops import resize_adjoint, resize_bilinear
-
-# the sRGB curve's breakpoint on the encoded side (IEC 61966-2-1)
-_DECODE_T = 0.04045
-
-
-def srgb_decode(s):
-    """Linear values of sRGB-encoded ``s`` in [0, 1] (the exact piecewise curve)."""
-    return dr.select(
-        s <= _DECODE_T, s / 12.92, dr.power((dr.maximum(s, _DECODE_T) + 0.055) / 1.055, 2.4)
-    )
-
-
-def srgb_decode_slope(s):
-    """d :func:`srgb_decode` / d ``s`` (the linear toe's 1 / 12.92 at and below the breakpoint)."""
-    high = (2.4 / 1.055) * dr.power((dr.maximum(s, _DECODE_T) + 0.055) / 1.055, 1.4)
-    return dr.select(s <= _DECODE_T, 1.0 / 12.92, high)
-
-
-def srgb_encode(x):
-    """sRGB encoding of linear ``x`` in [0, 1], :func:`srgb_decode`'s inverse."""
-    high = 1.055 * dr.power(dr.maximum(x, 0.0031308), 1 / 2.4) - 0.055
-    return dr.select(x <= 0.0031308, x * 12.92, high)
+from .drjit_ops import (
+    linear_to_srgb,
+    resize_adjoint,
+    resize_bilinear,
+    srgb_to_linear,
+    srgb_to_linear_slope,
+)
 
 
 class DrJitBitmapTexture(BitmapLayout):
@@ -76,7 +60,7 @@ class DrJitBitmapTexture(BitmapLayout):
         self.levels: list[dict] = []
         initial = dict(self.initial)
         if self.albedo_space == "srgb":
-            initial["albedo"] = float(srgb_encode(mi.Float(initial["albedo"]))[0])
+            initial["albedo"] = float(linear_to_srgb(mi.Float(initial["albedo"]))[0])
         for lvl, r in enumerate(self.sizes):
             # the coarsest level holds the initial values
             value = initial if lvl == self.n_levels - 1 else dict.fromkeys(MAPS, 0.0)
@@ -162,8 +146,8 @@ class DrJitBitmapTexture(BitmapLayout):
                 if k == "albedo":
                     self._slope = None
                     if self.albedo_space == "srgb":
-                        self._slope = srgb_decode_slope(total)
-                        total = srgb_decode(total)
+                        self._slope = srgb_to_linear_slope(total)
+                        total = srgb_to_linear(total)
                 if full:
                     for nxt in self._upsampling_sizes(k):
                         total = resize_bilinear(total, (size, size), (nxt, nxt), c)
@@ -245,7 +229,7 @@ class DrJitBitmapTexture(BitmapLayout):
         r = self.sizes[-1]
         rgb = mi.Float(np.asarray(rgb_linear, np.float32).ravel())
         if self.albedo_space == "srgb":
-            rgb = srgb_encode(dr.clip(rgb, 0.0, 1.0))
+            rgb = linear_to_srgb(dr.clip(rgb, 0.0, 1.0))
         self.levels[-1]["albedo"] = dr.tile(rgb, r * r)
 
     # -- parameters -------------------------------------------------------------------------

@@ -16,6 +16,27 @@ from __future__ import annotations
 import drjit as dr
 import mitsuba as mi
 
+from ..assets.images import _SRGB_DECODE_T, _SRGB_ENCODE_T
+
+
+def linear_to_srgb(x):
+    """Differentiable sRGB encoding of a Dr.Jit array (input clamped to >= 0; finite slope)."""
+    x = dr.maximum(x, 0.0)
+    high = 1.055 * dr.power(dr.maximum(x, _SRGB_ENCODE_T), 1.0 / 2.4) - 0.055
+    return dr.select(x <= _SRGB_ENCODE_T, x * 12.92, high)
+
+
+def srgb_to_linear(s):
+    """Linear values of sRGB-encoded ``s`` in [0, 1] (the exact piecewise curve)."""
+    high = dr.power((dr.maximum(s, _SRGB_DECODE_T) + 0.055) / 1.055, 2.4)
+    return dr.select(s <= _SRGB_DECODE_T, s / 12.92, high)
+
+
+def srgb_to_linear_slope(s):
+    """d :func:`srgb_to_linear` / d ``s`` (the linear toe's 1 / 12.92 at and below its end)."""
+    high = (2.4 / 1.055) * dr.power((dr.maximum(s, _SRGB_DECODE_T) + 0.055) / 1.055, 1.4)
+    return dr.select(s <= _SRGB_DECODE_T, 1.0 / 12.92, high)
+
 
 def _taps(p, n: int):
     """The two source rows (or columns) and the weight of the second for output row ``p``
