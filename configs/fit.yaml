@@ -4,7 +4,8 @@ render:
   res: 256          # views are resampled to this size
   spp: 8            # the image compared with each photo
   spp_grad: 4       # the gradient (adjoint) pass
-  max_depth: 2      # direct lighting
+  max_depth: 3      # one bounce of interreflection (real objects interreflect)
+  sampler: multijitter
   variant: llvm_ad_rgb
 texture:
   res: 1024
@@ -18,6 +19,7 @@ optim:
   loss: srgb_mse
   clipped: lower_bound  # saturated (255) photo channels: "at least this bright"
   ema: 0.98
+  moment_floor: 1.0   # Adam's denominator at least the level's mean second moment
   tv_roughness: 0.03
   tv_albedo: 0.03
   tv_metallic: 0.03

@@ -172,6 +172,17 @@ def test_the_committed_transfer_defaults_are_stable_diffusions():
     assert to_dict(spelled) == to_dict(defaults)
 
 
+def test_the_committed_fit_defaults_are_the_fits():
+    """configs/fit.yaml spells out fit's defaults: loading it changes nothing (it had kept
+    max_depth 2 after the default became 3)."""
+    from pathlib import Path
+
+    from mitexture.config import to_dict
+
+    path = Path(__file__).resolve().parents[1] / "configs" / "fit.yaml"
+    assert to_dict(load_config(FitConfig, path)) == to_dict(load_config(FitConfig))
+
+
 def test_set_reads_each_value_as_its_fields_type():
     """--set's text becomes the field's type: a string field takes it as typed (a name that
     looks like a number stays a name), lists, bools and unions are read as YAML."""
