@@ -143,14 +143,15 @@ class TextureConfig:
     (a prior against per-texel colour grain)."""
     grey_detail: Literal["additive", "relative", "srgb"] = "srgb"
     """What chroma_skip's grey levels do to the coarser levels' colour. srgb: add one offset
-    to the colour's sRGB-encoded R, G and B (albedo = decode(encode(colour) + detail)), so
-    the encoded map's opponent chroma stays the colour's; additive: the same offset on
+    to the colour's sRGB-encoded R, G and B (albedo = decode(encode(colour) + detail), the
+    offset limited to what takes the lowest channel to 0 or the highest to 1), so the
+    encoded map's opponent chroma stays the colour's; additive: the same offset on
     linear R, G and B (on a saturated colour an offset is a larger step on a dark channel's
     encoding, and a dark offset clips its weakest channel at 0 first: a speck of stronger
     colour); relative: scale the colour (albedo = colour * (1 + detail): a texel keeps its
     hue, a dark colour gets less detail). Measured in benchmarks/README.md
     (transfer_lighting.py): srgb takes a red-brown plush's relit chroma grain from 2.0-2.1
-    to 1.4-1.7 of the photos' and pales a white bowl's dark berries under a dim sky."""
+    to 1.1-1.3 of the photos' and pales a white bowl's dark berries under a dim sky."""
     detail_skip: int | Literal["auto"] = "auto"
     """Finest levels of res, res/2, ... left out of the bitmap pyramid (the maps are the
     bilinear upsampling of the rest). ``auto``: fit measures how many texels one pixel of

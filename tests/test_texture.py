@@ -132,6 +132,15 @@ def test_srgb_grey_detail_keeps_the_encoded_chroma():
     enc = enc_full.detach().requires_grad_(True)
     (srgb_to_linear_torch(enc) * w).sum().backward()
     torch.testing.assert_close(tex.pyramid[0].grad[0], enc.grad.sum(-1), atol=1e-5, rtol=1e-4)
+    # offsets past a channel's bound: the colour's lowest channel stops at 0 (its highest at
+    # 1) and the others with it, so the chroma is still the coarse levels' (clipped one by
+    # one, blue went to 0 alone: a saturated red speck)
+    with torch.no_grad():
+        tex.pyramid[0][:1] = torch.linspace(-1, 1, 32)[None, :, None].expand(1, 32, 32)
+    dark_and_light = linear_to_srgb_torch(tex.maps()["albedo"].detach())
+    assert (dark_and_light.amin(-1) < 1e-6).float().mean() > 0.2
+    assert (dark_and_light.amax(-1) > 1 - 1e-6).float().mean() > 0.1
+    torch.testing.assert_close(opponent(dark_and_light), opponent(enc_coarse), atol=2e-6, rtol=0)
 
 
 def test_chroma_skip_leaves_colour_to_the_coarse_levels():

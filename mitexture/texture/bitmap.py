@@ -20,8 +20,9 @@ and saturation however dark or bright its detail makes it, and a dark colour's d
 in proportion to its brightness), or an offset to the colour's sRGB encoding (``srgb``:
 albedo = decode(encode(c) + d), the same offset on the encoded R, G and B, so the opponent
 chroma of the encoded map, what a photo's colour differences are measured in, is the coarse
-levels' wherever no channel clips; a dark channel has the encoded headroom to 0 a bright
-one has, not its linear value).
+levels' everywhere: the offset stops where the lowest channel reaches 0 or the highest 1,
+so no channel clips alone; a dark channel has the encoded headroom to 0 a bright one has,
+not its linear value).
 Either way per-texel colour grain cannot form while luminance detail can. Values are kept
 in range by
 a straight-through clamp: the forward pass clamps, the backward pass lets gradients through,
@@ -217,10 +218,12 @@ class BitmapTexture(BitmapLayout, PackedTexture):
                 total = torch.cat([colour, total[3:5], torch.zeros_like(total[:1])])
             if encoded and lvl == self.chroma_skip - 1:
                 # the colour is complete: clamped where it varies and encoded, the grey
-                # levels' offsets then add to the encoded R, G and B alike
+                # levels' offsets (a 6th channel) then add to the encoded R, G and B alike
                 colour = _ClampST.apply(total[:3], self.lo[:3], self.hi[:3])
-                total = torch.cat([linear_to_srgb_torch(colour), total[3:5]])
-            if relative and lvl < self.chroma_skip:
+                total = torch.cat(
+                    [linear_to_srgb_torch(colour), total[3:5], torch.zeros_like(total[:1])]
+                )
+            if (relative or encoded) and lvl < self.chroma_skip:  # grey: a 6th channel
                 level = self.pyramid[lvl]
                 grey, mats = level[:1], level[1:3]
                 if lvl < self.material_skip:
@@ -236,6 +239,16 @@ class BitmapTexture(BitmapLayout, PackedTexture):
             )
         if relative:  # the grey levels' sum is a brightness factor on the colour
             total = torch.cat([total[:3] * (1.0 + total[5:6]), total[3:5]])
+        if encoded:
+            # the offset is limited to what takes the colour's lowest channel to 0 or its
+            # highest to 1, so no channel clips alone: clipped one by one, a dark offset on
+            # a red-brown took blue to 0 first (30 % of a plush's texels), a saturated
+            # speck whose encoded chroma is not the colour's (the relit chroma grain)
+            colour = total[:3]
+            offset = _ClampST.apply(
+                total[5:6], -colour.amin(0, keepdim=True), 1.0 - colour.amax(0, keepdim=True)
+            )
+            total = torch.cat([colour + offset, total[3:5]])
         total = _ClampST.apply(total, self.lo, self.hi)
         if encoded:  # albedo in [0, 1] encoded: decoded where it varies
             total = torch.cat([srgb_to_linear_torch(total[:3]), total[3:5]])
