@@ -211,19 +211,14 @@ class BitmapTexture(BitmapLayout, PackedTexture):
                 # roughness and metallic are complete: clamp them where they vary
                 mats = _ClampST.apply(total[3:5], self.lo[3:5], self.hi[3:5])
                 total = torch.cat([total[:3], mats, total[5:]])
-            if relative and lvl == self.chroma_skip - 1:
-                # the colour is complete: clamped where it varies, then a 6th channel sums
-                # the grey levels' brightness factor
+            if (relative or encoded) and lvl == self.chroma_skip - 1:
+                # the colour is complete: clamped where it varies (srgb: and encoded), then a
+                # 6th channel sums the grey levels (a brightness factor, or an offset to the
+                # encoded R, G and B alike), applied once at the finest level
                 colour = _ClampST.apply(total[:3], self.lo[:3], self.hi[:3])
+                colour = linear_to_srgb_torch(colour) if encoded else colour
                 total = torch.cat([colour, total[3:5], torch.zeros_like(total[:1])])
-            if encoded and lvl == self.chroma_skip - 1:
-                # the colour is complete: clamped where it varies and encoded, the grey
-                # levels' offsets (a 6th channel) then add to the encoded R, G and B alike
-                colour = _ClampST.apply(total[:3], self.lo[:3], self.hi[:3])
-                total = torch.cat(
-                    [linear_to_srgb_torch(colour), total[3:5], torch.zeros_like(total[:1])]
-                )
-            if (relative or encoded) and lvl < self.chroma_skip:  # grey: a 6th channel
+            if (relative or encoded) and lvl < self.chroma_skip:  # grey: the 6th channel
                 level = self.pyramid[lvl]
                 grey, mats = level[:1], level[1:3]
                 if lvl < self.material_skip:
