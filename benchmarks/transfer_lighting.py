@@ -41,6 +41,7 @@ MESHES = {
     "spot": "meshes/spot/spot.obj",
     "animal": "meshes/animal/animal.obj",
     "evo_bowl": "meshes/evo_bowl/evo_bowl.gltf",
+    "teapot_newell": "meshes/teapot_newell/teapot.obj",
 }
 LIGHTS = {  # name -> (hdri file or None for --envmap, brightness factor, add a sun)
     "x0.25": (None, 0.25, False),
