@@ -934,8 +934,8 @@ TINY_TRANSFER_DEFAULTS = {
     # colorful_sneaker): tie each render's mean colour to the photos' (0.1 / 0.3 / 1.0
     # measured on both: 0.3 best, benchmarks/README.md). lr 0.02: at 0.01 the 400 steps
     # end before the fine levels reach the detail the prior asks for (relit under a soft
-    # sky, luminance detail 0.53-0.68 of the photos'; 0.65-0.93 at 0.02, colour better on 8
-    # of 9 cells, patch on 7; transfer_lighting.py in benchmarks/README.md)
+    # sky, luminance detail 0.53-0.68 of the photos'; 0.65-0.93 at 0.02, colour better on 9
+    # of 10 cells, patch on 8; transfer_lighting.py in benchmarks/README.md)
     "optim": {"steps": 400, "lr": 0.02, "lr_final": 0.002, "ema": 0.9, "colour_anchor": 0.3},
 }
 """What ``transfer`` changes from TransferConfig's (Stable Diffusion) defaults when the
