@@ -43,7 +43,8 @@ RUN_FLAGS = {
         Flag(
             "--spp",
             "render.spp",
-            "samples per pixel of each step's image (its gradient pass: render.spp_grad)",
+            "samples per pixel of each step's image from the run's last stage on (the first "
+            "stages': render.spp_start; its gradient pass: render.spp_grad)",
         ),
         Flag("--texture-res", "texture.res", "texture resolution"),
         Flag(

@@ -58,13 +58,21 @@ class FitRenderConfig(RenderConfig):
     """How fit renders its training views at each step."""
 
     spp: int = 8
-    """Samples per pixel of each step's image (the one compared with the photo)."""
+    """Samples per pixel of each step's image (the one compared with the photo); with
+    spp_start, of the last stage's."""
     spp_grad: int = 4
     """Samples per pixel of the gradient (adjoint) pass, at most spp (0 = spp). Near
     convergence most of the gradient's variance is the image's Monte Carlo noise times the
     adjoint, so samples in the image buy most of what samples in both buy, for less: under
     the warehouse's lamps 8 / 4 relights 0.5-1.5 dB better than 4 / 4 for 6-18 % more time
     per step (benchmarks/README.md, fit_grid.py)."""
+    spp_start: int = 4
+    """Samples per pixel of the first steps' image (0 = spp from the first step). Above 0
+    the samples double in stages of equal length, spp_start, 2 spp_start, ... up to spp,
+    the gradient pass's in the same ratio. What the maps keep of the renders' Monte Carlo
+    noise is the last stage's: the run's first half at 4 / 2 relit three spot cases
+    -0.10 to +0.08 dB against 8 / 4 throughout, in about 3/4 of the time; 12 / 4 at the
+    start and 4 / 2 at the end lost 0.3 dB (benchmarks/README.md, fit_grid.py)."""
     max_depth: int = 3
     """3: one indirect bounce. Real objects interreflect, and what direct light alone cannot
     explain is baked into the albedo: relit, evo_bowl's inside under a warehouse's lamps
@@ -77,12 +85,28 @@ class FitRenderConfig(RenderConfig):
 
     def validate(self) -> None:
         super().validate()
-        _positive(self, "spp_grad", zero=True)  # 0 = render.spp
+        _positive(self, "spp_grad", "spp_start", zero=True)  # 0 = render.spp
 
     @property
     def adjoint_spp(self) -> int:
         """The adjoint pass's samples per pixel: spp_grad, capped at spp (0 = spp)."""
         return min(self.spp_grad, self.spp) if self.spp_grad else self.spp
+
+    def stages(self) -> list[tuple[int, int]]:
+        """(image spp, adjoint spp) of each stage of a run, in order (:attr:`spp_start`):
+        one stage at (spp, adjoint_spp) without it."""
+        final = (self.spp, self.adjoint_spp)
+        if not 0 < self.spp_start < self.spp:
+            return [final]
+        image = [self.spp_start]
+        while image[-1] * 2 < self.spp:
+            image.append(image[-1] * 2)
+        return [(s, max(1, round(final[1] * s / self.spp))) for s in image] + [final]
+
+    def samples_at(self, step: int, steps: int) -> tuple[int, int]:
+        """(image spp, adjoint spp) of step ``step`` (0-based) of a ``steps``-step run."""
+        stages = self.stages()
+        return stages[min(len(stages) - 1, max(0, step) * len(stages) // max(1, steps))]
 
 
 @dataclass

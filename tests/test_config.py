@@ -31,6 +31,7 @@ def test_yaml_then_overrides(tmp_path):
         ("optim.steps=0", "optim.steps must be > 0"),
         ("render.res=-4", "render.res must be > 0"),
         ("render.spp_grad=-1", "render.spp_grad must be >= 0"),
+        ("render.spp_start=-2", "render.spp_start must be >= 0"),
         ("optim.loss=huber", "optim.loss"),
         ("noequals", "key=value"),
     ],
@@ -199,3 +200,22 @@ def test_set_reads_each_value_as_its_fields_type():
         load_transfer_config(None, ["tiny.channels=16"])
     with pytest.raises(MitextureError, match=r"did you mean guidance.mode\? --help-config"):
         load_transfer_config(None, ["guidance.mdoe=sds"])
+
+
+def test_fit_samples_double_in_equal_stages_up_to_render_spp():
+    cfg = load_config(FitConfig, overrides=["render.spp=16", "render.spp_grad=8",
+                                            "render.spp_start=4"])
+    rc = cfg.render
+    assert rc.stages() == [(4, 2), (8, 4), (16, 8)]
+    seen = [rc.samples_at(step, 600) for step in range(600)]
+    assert seen[0] == (4, 2) and seen[199] == (4, 2) and seen[200] == (8, 4)
+    assert seen[399] == (8, 4) and seen[400:] == [(16, 8)] * 200
+    # not a power-of-two ratio: the last stage is spp itself; past the end stays there
+    rc.spp, rc.spp_grad, rc.spp_start = 12, 6, 4
+    assert rc.stages() == [(4, 2), (8, 4), (12, 6)] and rc.samples_at(900, 600) == (12, 6)
+    # off (0) or at / above spp: one stage, the render's own samples
+    for start in (0, 12, 40):
+        rc.spp_start = start
+        assert rc.stages() == [(12, 6)] and rc.samples_at(0, 600) == (12, 6)
+    rc.spp, rc.spp_grad, rc.spp_start = 8, 1, 2  # the adjoint's share never rounds to 0
+    assert rc.stages() == [(2, 1), (4, 1), (8, 1)]

@@ -205,20 +205,22 @@ class FitObjective(FitViews):
         # where the step's maps come from and their gradients go
         self.source = texture if texture.backend == "drjit" else TorchMaps(texture)
 
-    def view_loss(self, maps: dict, i: int, seed: int):
+    def view_loss(self, maps: dict, i: int, seed: int, samples: tuple[int, int] | None = None):
         """The loss of training view ``i`` under ``maps`` (Dr.Jit tensors, as
         ``DrJitBitmapTexture.maps()`` or :meth:`TorchMaps.maps` give them), its render drawn
-        with ``seed``: the photometric loss plus the material priors."""
+        with ``seed`` at ``samples`` (image spp, adjoint spp; None: the last stage's,
+        ``FitRenderConfig.stages``): the photometric loss plus the material priors."""
         oc, res = self.cfg.optim, self.texture.res
-        rc = self.cfg.render
+        spp, spp_grad = samples or self.cfg.render.stages()[-1]
         img = self.renderer.render_drjit(
-            maps, self.cameras[i], spp=rc.spp, seed=seed, spp_grad=rc.adjoint_spp
+            maps, self.cameras[i], spp=spp, seed=seed, spp_grad=spp_grad
         )
         loss = photometric_loss(img, self.views[i], oc.loss)
         return loss + material_priors(maps, res, oc)
 
     def compute(self, step: int, timings) -> dict:
         oc = self.cfg.optim
+        samples = self.cfg.render.samples_at(step, oc.steps)
         losses = []
         for b in range(oc.batch):
             i, seed = self.view_at(step, b)
@@ -226,7 +228,7 @@ class FitObjective(FitViews):
                 maps = self.source.maps()
                 dr.eval(maps)
             with timings.phase("render"):
-                loss = self.view_loss(maps, i, seed)
+                loss = self.view_loss(maps, i, seed, samples)
                 dr.schedule(loss)  # evaluated with the adjoint's first kernel
             with timings.phase("backward"):
                 dr.backward(loss / oc.batch)
