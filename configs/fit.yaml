@@ -4,7 +4,8 @@ render:
   res: 256          # views are resampled to this size
   spp: 8            # the image compared with each photo
   spp_grad: 4       # the gradient (adjoint) pass
-  spp_start: 4      # the first half's image (4 / 2), then spp / spp_grad: the last stage's noise is what stays
+  spp_start: 4      # the first half at 4 / 2, then spp / spp_grad: the last stage's noise is what stays
+  res_start: 1.0    # every stage at render.res (0.5: the first half at half the width)
   max_depth: 3      # one bounce of interreflection (real objects interreflect)
   sampler: multijitter
   variant: llvm_ad_rgb

@@ -39,11 +39,15 @@ class Flag:
 RUN_FLAGS = {
     "fit": (
         Flag("--steps", "optim.steps", "optimisation steps"),
-        Flag("--res", "render.res", "render resolution (views are resampled to it)"),
+        Flag(
+            "--res",
+            "render.res",
+            "render resolution (views are resampled to it)",
+        ),
         Flag(
             "--spp",
             "render.spp",
-            "samples per pixel of each step's image from the run's last stage on (the first "
+            "samples per pixel of each step's image in the run's last stage (the first "
             "stages': render.spp_start; its gradient pass: render.spp_grad)",
         ),
         Flag("--texture-res", "texture.res", "texture resolution"),

@@ -59,7 +59,7 @@ class FitRenderConfig(RenderConfig):
 
     spp: int = 8
     """Samples per pixel of each step's image (the one compared with the photo); with
-    spp_start, of the last stage's."""
+    spp_start, the last stage's."""
     spp_grad: int = 4
     """Samples per pixel of the gradient (adjoint) pass, at most spp (0 = spp). Near
     convergence most of the gradient's variance is the image's Monte Carlo noise times the
@@ -67,12 +67,22 @@ class FitRenderConfig(RenderConfig):
     the warehouse's lamps 8 / 4 relights 0.5-1.5 dB better than 4 / 4 for 6-18 % more time
     per step (benchmarks/README.md, fit_grid.py)."""
     spp_start: int = 4
-    """Samples per pixel of the first steps' image (0 = spp from the first step). Above 0
-    the samples double in stages of equal length, spp_start, 2 spp_start, ... up to spp,
-    the gradient pass's in the same ratio. What the maps keep of the renders' Monte Carlo
-    noise is the last stage's: the run's first half at 4 / 2 relit three spot cases
-    -0.10 to +0.08 dB against 8 / 4 throughout, in about 3/4 of the time; 12 / 4 at the
-    start and 4 / 2 at the end lost 0.3 dB (benchmarks/README.md, fit_grid.py)."""
+    """Samples per pixel of the first stages' image (0 = spp throughout): the samples
+    double in stages of equal length, spp_start, 2 spp_start, ... up to spp, the gradient
+    pass's in the same ratio. What the maps keep of the renders' Monte Carlo noise is
+    mostly the last stage's: the same samples spent late rather than early relit the
+    protocol's spot case 0.55 dB better, and the first half at 4 / 2 relit three spot cases
+    (windows, small lamps, a sun) -0.10 to +0.08 dB against 8 / 4 throughout for 0.8-0.9x the
+    time (benchmarks/README.md, fit_grid.py)."""
+    res_start: float = 1.0
+    """Image width of the first stage's renders as a fraction of res (1 = res throughout):
+    the width doubles in stages of equal length up to res, each stage comparing its renders
+    with the views area-averaged to its size. With spp_start too, the run has as many
+    stages as the longer of the two doublings, and both reach res and spp in the last one.
+    0.5 (the first half at 128 of 256 px) relit spot 33.17 dB against 33.09 under an
+    interior's windows and the same under a sun for about 0.7x the time, but 31.20 against
+    31.88 under small studio lamps, whose noise the first half's quarter of the samples
+    leaves in the maps (benchmarks/README.md, fit_grid.py)."""
     max_depth: int = 3
     """3: one indirect bounce. Real objects interreflect, and what direct light alone cannot
     explain is baked into the albedo: relit, evo_bowl's inside under a warehouse's lamps
@@ -85,26 +95,39 @@ class FitRenderConfig(RenderConfig):
 
     def validate(self) -> None:
         super().validate()
-        _positive(self, "spp_grad", "spp_start", zero=True)  # 0 = render.spp
+        _positive(self, "spp_grad", "spp_start", zero=True)  # 0 = off
+        if not 0.0 < self.res_start <= 1.0:
+            raise MitextureError("render.res_start must be in (0, 1] (a fraction of render.res)")
 
     @property
     def adjoint_spp(self) -> int:
         """The adjoint pass's samples per pixel: spp_grad, capped at spp (0 = spp)."""
         return min(self.spp_grad, self.spp) if self.spp_grad else self.spp
 
-    def stages(self) -> list[tuple[int, int]]:
-        """(image spp, adjoint spp) of each stage of a run, in order (:attr:`spp_start`):
-        one stage at (spp, adjoint_spp) without it."""
-        final = (self.spp, self.adjoint_spp)
-        if not 0 < self.spp_start < self.spp:
-            return [final]
-        image = [self.spp_start]
-        while image[-1] * 2 < self.spp:
-            image.append(image[-1] * 2)
-        return [(s, max(1, round(final[1] * s / self.spp))) for s in image] + [final]
+    def stages(self) -> list[tuple[float, int, int]]:
+        """(image scale, image spp, adjoint spp) of each stage of a run, in order: the
+        scale is the stage's image width over ``res`` (:attr:`res_start`), the samples
+        :attr:`spp_start`'s. One stage at (1, spp, adjoint_spp) without either."""
 
-    def samples_at(self, step: int, steps: int) -> tuple[int, int]:
-        """(image spp, adjoint spp) of step ``step`` (0-based) of a ``steps``-step run."""
+        def doublings(start, end) -> list:
+            out = [start] if 0 < start < end else []
+            while out and out[-1] * 2 < end:
+                out.append(out[-1] * 2)
+            return out + [end]
+
+        widths, samples = doublings(self.res_start, 1.0), doublings(self.spp_start, self.spp)
+        n = max(len(widths), len(samples))
+        # each list right-aligned: its start value holds until its own doublings begin
+        widths = [widths[0]] * (n - len(widths)) + widths
+        samples = [samples[0]] * (n - len(samples)) + samples
+        grad = self.adjoint_spp
+        return [
+            (w, s, max(1, round(grad * s / self.spp))) for w, s in zip(widths, samples, strict=True)
+        ]
+
+    def stage_at(self, step: int, steps: int) -> tuple[float, int, int]:
+        """(image scale, image spp, adjoint spp) of step ``step`` (0-based) of a ``steps``-step
+        run."""
         stages = self.stages()
         return stages[min(len(stages) - 1, max(0, step) * len(stages) // max(1, steps))]
 

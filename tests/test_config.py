@@ -32,6 +32,8 @@ def test_yaml_then_overrides(tmp_path):
         ("render.res=-4", "render.res must be > 0"),
         ("render.spp_grad=-1", "render.spp_grad must be >= 0"),
         ("render.spp_start=-2", "render.spp_start must be >= 0"),
+        ("render.res_start=0", r"render.res_start must be in (0, 1]"),
+        ("render.res_start=2", r"render.res_start must be in (0, 1]"),
         ("optim.loss=huber", "optim.loss"),
         ("noequals", "key=value"),
     ],
@@ -202,20 +204,35 @@ def test_set_reads_each_value_as_its_fields_type():
         load_transfer_config(None, ["guidance.mdoe=sds"])
 
 
-def test_fit_samples_double_in_equal_stages_up_to_render_spp():
-    cfg = load_config(FitConfig, overrides=["render.spp=16", "render.spp_grad=8",
-                                            "render.spp_start=4"])
+def test_fit_stages_double_the_samples_and_the_image_size_up_to_the_last():
+    cfg = load_config(
+        FitConfig,
+        overrides=[
+            "render.spp=16",
+            "render.spp_grad=8",
+            "render.spp_start=4",
+            "render.res_start=1",
+        ],
+    )
     rc = cfg.render
-    assert rc.stages() == [(4, 2), (8, 4), (16, 8)]
-    seen = [rc.samples_at(step, 600) for step in range(600)]
-    assert seen[0] == (4, 2) and seen[199] == (4, 2) and seen[200] == (8, 4)
-    assert seen[399] == (8, 4) and seen[400:] == [(16, 8)] * 200
+    assert rc.stages() == [(1.0, 4, 2), (1.0, 8, 4), (1.0, 16, 8)]
+    seen = [rc.stage_at(step, 600) for step in range(600)]
+    assert seen[0] == (1.0, 4, 2) and seen[199] == (1.0, 4, 2) and seen[200] == (1.0, 8, 4)
+    assert seen[399] == (1.0, 8, 4) and seen[400:] == [(1.0, 16, 8)] * 200
     # not a power-of-two ratio: the last stage is spp itself; past the end stays there
     rc.spp, rc.spp_grad, rc.spp_start = 12, 6, 4
-    assert rc.stages() == [(4, 2), (8, 4), (12, 6)] and rc.samples_at(900, 600) == (12, 6)
+    assert rc.stages() == [(1.0, 4, 2), (1.0, 8, 4), (1.0, 12, 6)]
+    assert rc.stage_at(900, 600) == (1.0, 12, 6)
     # off (0) or at / above spp: one stage, the render's own samples
     for start in (0, 12, 40):
         rc.spp_start = start
-        assert rc.stages() == [(12, 6)] and rc.samples_at(0, 600) == (12, 6)
+        assert rc.stages() == [(1.0, 12, 6)] and rc.stage_at(0, 600) == (1.0, 12, 6)
     rc.spp, rc.spp_grad, rc.spp_start = 8, 1, 2  # the adjoint's share never rounds to 0
-    assert rc.stages() == [(2, 1), (4, 1), (8, 1)]
+    assert rc.stages() == [(1.0, 2, 1), (1.0, 4, 1), (1.0, 8, 1)]
+    # the default's first half at half the samples; the image size at half the width, and
+    # with both the shorter doubling waits at its start and both end in the last stage
+    assert FitConfig().render.stages() == [(1.0, 4, 2), (1.0, 8, 4)]
+    rc.res_start, rc.spp, rc.spp_grad, rc.spp_start = 0.5, 16, 8, 4
+    assert rc.stages() == [(0.5, 4, 2), (0.5, 8, 4), (1.0, 16, 8)]
+    rc.res_start, rc.spp_start = 0.25, 0
+    assert rc.stages() == [(0.25, 16, 8), (0.5, 16, 8), (1.0, 16, 8)]

@@ -523,11 +523,13 @@ def test_packet_adjoint_equals_the_per_element_one(h, w, c):
     assert np.array_equal(packets, elements)
 
 
-def test_fit_steps_render_with_their_stages_samples(sphere):
-    """With ``render.spp_start`` the objective renders each step's view with the samples of
-    that step's stage (image and adjoint pass), as ``FitRenderConfig.samples_at`` lays them
-    out, and the same Monte Carlo seed as without stages."""
+def test_fit_steps_render_with_their_stages_samples_and_size(sphere):
+    """With ``render.spp_start`` and ``render.res_start`` the objective renders each step's
+    view with the samples and the image size of that step's stage (image and adjoint pass),
+    as ``FitRenderConfig.stage_at`` lays them out, the same Monte Carlo seed as without
+    stages, and compares it with the view area-averaged to that size."""
     from mitexture.config import FitConfig
+    from mitexture.pipeline.fit import resample_targets
     from mitexture.pipeline.fit_drjit import FitObjective
     from mitexture.pipeline.trainer import PhaseTimings
     from mitexture.render.bridge import Renderer
@@ -537,21 +539,28 @@ def test_fit_steps_render_with_their_stages_samples(sphere):
         calls: list = []
 
         def render_drjit(self, maps, camera, *, spp=4, seed=0, spp_grad=0):
-            self.calls.append((spp, spp_grad, seed))
+            self.calls.append((camera.width, camera.height, spp, spp_grad, seed))
             return super().render_drjit(maps, camera, spp=spp, seed=seed, spp_grad=spp_grad)
 
     T, steps = 8, 6
     r = Recording(sphere, gradient_envmap(16, 32), texture_res=T)
-    cam = orbit_camera(20.0, 20.0, 3.0, width=8)
+    cam = orbit_camera(20.0, 20.0, 3.0, width=16)
     cfg = FitConfig()
     cfg.texture.res, cfg.texture.levels, cfg.optim.steps = T, 1, steps
     cfg.render.spp, cfg.render.spp_grad, cfg.render.spp_start = 8, 4, 2
-    target = torch.from_numpy(r.render_image({k: np.full((T, T, CHANNELS[k]), 0.5, np.float32)
-                                              for k in MAPS}, cam, spp=4))[None]
+    cfg.render.res, cfg.render.res_start = 16, 0.5
+    grey = {k: np.full((T, T, CHANNELS[k]), 0.5, np.float32) for k in MAPS}
+    target = torch.from_numpy(r.render_image(grey, cam, spp=4))[None]
     objective = FitObjective(cfg, r, DrJitBitmapTexture(T, 1), [cam], target)
     timings = PhaseTimings(objective.phases)
     Recording.calls.clear()
     for step in range(steps):
         objective.compute(step, timings)
-    assert [c[:2] for c in Recording.calls] == [(2, 1)] * 2 + [(4, 2)] * 2 + [(8, 4)] * 2
-    assert [c[2] for c in Recording.calls] == [objective.view_at(s, 0)[1] for s in range(steps)]
+    assert [c[:4] for c in Recording.calls] == (
+        [(8, 8, 2, 1)] * 2 + [(8, 8, 4, 2)] * 2 + [(16, 16, 8, 4)] * 2
+    )
+    assert [c[4] for c in Recording.calls] == [objective.view_at(s, 0)[1] for s in range(steps)]
+    # the half-size stage's loss is against the view area-averaged to 8 px
+    small = np.asarray(resample_targets(target, 8)[0])
+    _, views = objective.stage_views[0.5]
+    assert np.allclose(np.asarray(views[0].value).reshape(small.shape), small)

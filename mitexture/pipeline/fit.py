@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from ..config import FitConfig
-from .fit_views import FitViews
+from .fit_views import FitViews, resample_targets
 from .run_template import RunTemplate
 
 
@@ -44,30 +44,6 @@ def premultiplied_targets(images: np.ndarray, saturated: np.ndarray | None = Non
     if not bool((clipped > 0).any()):
         return t
     return torch.cat([t, clipped], dim=-1)
-
-
-def resample_targets(targets, width: int):
-    """Resize (N, H, W, C) premultiplied images to ``width`` pixels wide (aspect kept): the
-    four channels of :func:`premultiplied_targets`, or its seven with the clipped coverage.
-
-    Area averaging when shrinking is exact for premultiplied colour and coverage, so the
-    targets stay comparable to box-filtered renders. The clipped coverage is resampled with
-    the same (non-negative) weights: a pixel that mixes clipped and unclipped ones keeps a
-    clipped coverage above 0, and its colour is a lower bound of the true mix (a mean of
-    lower bounds and exact values is a lower bound of the true mean).
-    """
-    import torch.nn.functional as F
-
-    n, h, w, _ = targets.shape
-    if w == width:
-        return targets
-    height = max(1, round(h * width / w))
-    x = targets.permute(0, 3, 1, 2)
-    if width < w:
-        x = F.interpolate(x, size=(height, width), mode="area")
-    else:
-        x = F.interpolate(x, size=(height, width), mode="bilinear", align_corners=False)
-    return x.permute(0, 2, 3, 1).contiguous()
 
 
 def clipped_share(targets) -> float:

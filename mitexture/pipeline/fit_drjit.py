@@ -201,26 +201,32 @@ class FitObjective(FitViews):
 
         super().__init__(cfg, renderer, texture, cameras)
         clipped = cfg.optim.clipped
-        self.views = [PhotometricTarget(im, clipped) for im in np.asarray(to_numpy(targets))]
+        images = np.asarray(to_numpy(targets))
+        self.views = [PhotometricTarget(im, clipped) for im in images]
+        # each stage's image size (render.res_start): its cameras and the views resampled
+        self.stage_views = {1.0: (list(cameras), self.views)}
+        for scale, _, _ in cfg.render.stages():
+            if scale not in self.stage_views:
+                self.stage_views[scale] = scaled_views(cameras, images, scale, clipped)
         # where the step's maps come from and their gradients go
         self.source = texture if texture.backend == "drjit" else TorchMaps(texture)
 
-    def view_loss(self, maps: dict, i: int, seed: int, samples: tuple[int, int] | None = None):
+    def view_loss(self, maps: dict, i: int, seed: int, stage: tuple | None = None):
         """The loss of training view ``i`` under ``maps`` (Dr.Jit tensors, as
         ``DrJitBitmapTexture.maps()`` or :meth:`TorchMaps.maps` give them), its render drawn
-        with ``seed`` at ``samples`` (image spp, adjoint spp; None: the last stage's,
-        ``FitRenderConfig.stages``): the photometric loss plus the material priors."""
+        with ``seed`` in ``stage`` (image scale, image spp, adjoint spp, as
+        ``FitRenderConfig.stages``; None: the last): the photometric loss plus the
+        material priors."""
         oc, res = self.cfg.optim, self.texture.res
-        spp, spp_grad = samples or self.cfg.render.stages()[-1]
-        img = self.renderer.render_drjit(
-            maps, self.cameras[i], spp=spp, seed=seed, spp_grad=spp_grad
-        )
-        loss = photometric_loss(img, self.views[i], oc.loss)
+        scale, spp, spp_grad = stage or self.cfg.render.stages()[-1]
+        cameras, views = self.stage_views[scale]
+        img = self.renderer.render_drjit(maps, cameras[i], spp=spp, seed=seed, spp_grad=spp_grad)
+        loss = photometric_loss(img, views[i], oc.loss)
         return loss + material_priors(maps, res, oc)
 
     def compute(self, step: int, timings) -> dict:
         oc = self.cfg.optim
-        samples = self.cfg.render.samples_at(step, oc.steps)
+        stage = self.cfg.render.stage_at(step, oc.steps)
         losses = []
         for b in range(oc.batch):
             i, seed = self.view_at(step, b)
@@ -228,7 +234,7 @@ class FitObjective(FitViews):
                 maps = self.source.maps()
                 dr.eval(maps)
             with timings.phase("render"):
-                loss = self.view_loss(maps, i, seed, samples)
+                loss = self.view_loss(maps, i, seed, stage)
                 dr.schedule(loss)  # evaluated with the adjoint's first kernel
             with timings.phase("backward"):
                 dr.backward(loss / oc.batch)
@@ -240,3 +246,22 @@ class FitObjective(FitViews):
         with timings.phase("backward"):
             total = sum(float(loss[0]) for loss in losses) / oc.batch
         return {"step": step, "loss": total}
+
+
+def scaled_views(cameras, images: np.ndarray, scale: float, clipped: str):
+    """(cameras, PhotometricTargets) of a stage whose images are ``scale`` times the views'
+    width: the same poses at the smaller size, the targets area-averaged to it
+    (:func:`~mitexture.pipeline.fit_views.resample_targets`, exact for premultiplied colour,
+    coverage and the clipped coverage)."""
+    import dataclasses
+
+    import torch
+
+    from ..tensors import to_numpy
+    from .fit_views import resample_targets
+
+    width = max(1, round(images.shape[2] * scale))
+    small = to_numpy(resample_targets(torch.from_numpy(np.ascontiguousarray(images)), width))
+    h, w = small.shape[1:3]
+    cams = [dataclasses.replace(c, width=w, height=h) for c in cameras]
+    return cams, [PhotometricTarget(im, clipped) for im in small]

@@ -1,6 +1,7 @@
 """What fit's step keeps of its views between steps: the training views' order and the
 progress-bar loss (:class:`~mitexture.pipeline.fit_drjit.FitObjective`'s base; the
-Trainer's phases without importing Dr.Jit)."""
+Trainer's phases without importing Dr.Jit), and the views resampled to a render's size
+(:func:`resample_targets`: the run's, and each stage's of ``render.res_start``)."""
 
 from __future__ import annotations
 
@@ -37,3 +38,27 @@ class FitViews:
         loss = record["loss"]
         self._loss_ema = loss if self._loss_ema is None else 0.95 * self._loss_ema + 0.05 * loss
         return {"loss": f"{self._loss_ema:.4f}"}
+
+
+def resample_targets(targets, width: int):
+    """Resize (N, H, W, C) premultiplied images to ``width`` pixels wide (aspect kept): the
+    four channels of :func:`premultiplied_targets`, or its seven with the clipped coverage.
+
+    Area averaging when shrinking is exact for premultiplied colour and coverage, so the
+    targets stay comparable to box-filtered renders. The clipped coverage is resampled with
+    the same (non-negative) weights: a pixel that mixes clipped and unclipped ones keeps a
+    clipped coverage above 0, and its colour is a lower bound of the true mix (a mean of
+    lower bounds and exact values is a lower bound of the true mean).
+    """
+    import torch.nn.functional as F
+
+    n, h, w, _ = targets.shape
+    if w == width:
+        return targets
+    height = max(1, round(h * width / w))
+    x = targets.permute(0, 3, 1, 2)
+    if width < w:
+        x = F.interpolate(x, size=(height, width), mode="area")
+    else:
+        x = F.interpolate(x, size=(height, width), mode="bilinear", align_corners=False)
+    return x.permute(0, 2, 3, 1).contiguous()
