@@ -4,8 +4,8 @@ render:
   res: 256          # views are resampled to this size
   spp: 8            # the image compared with each photo
   spp_grad: 4       # the gradient (adjoint) pass
-  spp_start: 4      # the first half at 4 / 2, then spp / spp_grad: the last stage's noise is what stays
-  res_start: 1.0    # every stage at render.res (0.5: the first half at half the width)
+  spp_start: 0      # every step at spp / spp_grad (4: the first half at 4 / 2; worse under lamps)
+  res_start: 1.0    # every step at render.res (0.5: the first half at half the width)
   max_depth: 3      # one bounce of interreflection (real objects interreflect)
   sampler: multijitter
   variant: llvm_ad_rgb

@@ -39,16 +39,12 @@ class Flag:
 RUN_FLAGS = {
     "fit": (
         Flag("--steps", "optim.steps", "optimisation steps"),
-        Flag(
-            "--res",
-            "render.res",
-            "render resolution (views are resampled to it)",
-        ),
+        Flag("--res", "render.res", "render resolution (views are resampled to it)"),
         Flag(
             "--spp",
             "render.spp",
-            "samples per pixel of each step's image in the run's last stage (the first "
-            "stages': render.spp_start; its gradient pass: render.spp_grad)",
+            "samples per pixel of each step's image (of the last stage's with "
+            "render.spp_start; its gradient pass: render.spp_grad)",
         ),
         Flag("--texture-res", "texture.res", "texture resolution"),
         Flag(

@@ -66,23 +66,22 @@ class FitRenderConfig(RenderConfig):
     adjoint, so samples in the image buy most of what samples in both buy, for less: under
     the warehouse's lamps 8 / 4 relights 0.5-1.5 dB better than 4 / 4 for 6-18 % more time
     per step (benchmarks/README.md, fit_grid.py)."""
-    spp_start: int = 4
+    spp_start: int = 0
     """Samples per pixel of the first stages' image (0 = spp throughout): the samples
     double in stages of equal length, spp_start, 2 spp_start, ... up to spp, the gradient
-    pass's in the same ratio. What the maps keep of the renders' Monte Carlo noise is
-    mostly the last stage's: the same samples spent late rather than early relit the
-    protocol's spot case 0.55 dB better, and the first half at 4 / 2 relit three spot cases
-    (windows, small lamps, a sun) -0.10 to +0.08 dB against 8 / 4 throughout for 0.8-0.9x the
-    time (benchmarks/README.md, fit_grid.py)."""
+    pass's in the same ratio. What the maps keep of the renders' noise is mostly the last
+    stage's under soft or sunlit light, not under lamps: the first half at 4 / 2 relit spot
+    -0.02 to +0.08 dB under an interior's windows and a sun for 0.8-0.9x the time, but
+    spot under small studio lamps -0.10 and animal under a warehouse's lamps -0.42 dB
+    (benchmarks/README.md, fit_grid.py)."""
     res_start: float = 1.0
     """Image width of the first stage's renders as a fraction of res (1 = res throughout):
     the width doubles in stages of equal length up to res, each stage comparing its renders
     with the views area-averaged to its size. With spp_start too, the run has as many
     stages as the longer of the two doublings, and both reach res and spp in the last one.
-    0.5 (the first half at 128 of 256 px) relit spot 33.17 dB against 33.09 under an
+    0.5 (the first half at 128 of 256 px) relit spot 33.14-33.17 dB against 33.09 under an
     interior's windows and the same under a sun for about 0.7x the time, but 31.20 against
-    31.88 under small studio lamps, whose noise the first half's quarter of the samples
-    leaves in the maps (benchmarks/README.md, fit_grid.py)."""
+    31.88 under small studio lamps (benchmarks/README.md, fit_grid.py)."""
     max_depth: int = 3
     """3: one indirect bounce. Real objects interreflect, and what direct light alone cannot
     explain is baked into the albedo: relit, evo_bowl's inside under a warehouse's lamps

@@ -229,9 +229,9 @@ def test_fit_stages_double_the_samples_and_the_image_size_up_to_the_last():
         assert rc.stages() == [(1.0, 12, 6)] and rc.stage_at(0, 600) == (1.0, 12, 6)
     rc.spp, rc.spp_grad, rc.spp_start = 8, 1, 2  # the adjoint's share never rounds to 0
     assert rc.stages() == [(1.0, 2, 1), (1.0, 4, 1), (1.0, 8, 1)]
-    # the default's first half at half the samples; the image size at half the width, and
-    # with both the shorter doubling waits at its start and both end in the last stage
-    assert FitConfig().render.stages() == [(1.0, 4, 2), (1.0, 8, 4)]
+    # the default: one stage; the image size at half the width, and with both the
+    # shorter doubling waits at its start and both end in the last stage
+    assert FitConfig().render.stages() == [(1.0, 8, 4)]
     rc.res_start, rc.spp, rc.spp_grad, rc.spp_start = 0.5, 16, 8, 4
     assert rc.stages() == [(0.5, 4, 2), (0.5, 8, 4), (1.0, 16, 8)]
     rc.res_start, rc.spp_start = 0.25, 0
