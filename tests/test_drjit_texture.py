@@ -529,7 +529,6 @@ def test_fit_steps_render_with_their_stages_samples_and_size(sphere):
     as ``FitRenderConfig.stage_at`` lays them out, the same Monte Carlo seed as without
     stages, and compares it with the view area-averaged to that size."""
     from mitexture.config import FitConfig
-    from mitexture.pipeline.fit import resample_targets
     from mitexture.pipeline.fit_drjit import FitObjective
     from mitexture.pipeline.trainer import PhaseTimings
     from mitexture.render.bridge import Renderer
@@ -560,7 +559,8 @@ def test_fit_steps_render_with_their_stages_samples_and_size(sphere):
         [(8, 8, 2, 1)] * 2 + [(8, 8, 4, 2)] * 2 + [(16, 16, 8, 4)] * 2
     )
     assert [c[4] for c in Recording.calls] == [objective.view_at(s, 0)[1] for s in range(steps)]
-    # the half-size stage's loss is against the view area-averaged to 8 px
-    small = np.asarray(resample_targets(target, 8)[0])
+    # the half-size stage's loss is against the view area-averaged to 8 px: each of its
+    # pixels the mean of a 2 x 2 block of the 16 px view (premultiplied colour, coverage)
+    small = target[0].numpy().reshape(8, 2, 8, 2, 4).mean(axis=(1, 3))
     _, views = objective.stage_views[0.5]
-    assert np.allclose(np.asarray(views[0].value).reshape(small.shape), small)
+    assert np.allclose(np.asarray(views[0].value).reshape(small.shape), small, atol=1e-6)
